@@ -1,0 +1,69 @@
+"""The ``fleet`` command: one console script, one subcommand per capability.
+
+Each subcommand lives in its own module with ``main(argv) -> int``; this file only
+dispatches. Exit status: 0 success, 2 bad input, 1 other failure, 130/143 on
+SIGINT/SIGTERM (shared/interfaces.md).
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import sys
+
+from .errors import ConfigError
+
+# name -> (module, summary). Modules are imported lazily so `fleet check` stays fast.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "check": ("fleetlib.config_cli:check_main", "validate a fleet file (exit 2 with every error)"),
+    "new": ("fleetlib.config_cli:new_main", "write a fleet file for N robots"),
+    "sim": ("sim_server.node:main", "run the pybullet simulator server for a fleet file"),
+    "keys": ("fleetlib.inspect:keys_main", "list live key expressions with rate and size"),
+    "echo": ("fleetlib.inspect:echo_main", "print decoded messages of a key expression"),
+    "drive": ("fleetlib.inspect:drive_main", "drive one robot: fleet drive NAME V W"),
+    "bench": ("fleetlib.bench:main", "benchmarks (seif, sim); one JSON object on stdout"),
+    "demo": ("fleetlib.demo:main", "SEIF demo on a simulated landmark world, with figures"),
+}
+
+
+def _usage() -> str:
+    lines = ["usage: fleet COMMAND [ARGS...]", "", "commands:"]
+    for name, (_, summary) in COMMANDS.items():
+        lines.append(f"  {name:<8} {summary}")
+    lines.append("")
+    lines.append("`fleet COMMAND --help` for a command's options.")
+    return "\n".join(lines)
+
+
+def _resolve(target: str):
+    mod_name, func_name = target.split(":")
+    return getattr(importlib.import_module(mod_name), func_name)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0 if argv else 2
+    cmd, rest = argv[0], argv[1:]
+    if cmd not in COMMANDS:
+        import difflib
+
+        near = difflib.get_close_matches(cmd, list(COMMANDS), n=1)
+        hint = f" (did you mean {near[0]!r}?)" if near else ""
+        print(f"fleet: unknown command {cmd!r}{hint}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    func = _resolve(COMMANDS[cmd][0])
+    try:
+        rc = func(rest)
+    except ConfigError as e:
+        print(str(e), file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,96 @@
+"""Every key expression of the project is built here, and nowhere else.
+
+The contract is ``shared/interfaces.md``: ``robot/<name>/<topic>`` per robot and
+``sim/...`` for evaluation. Robot names are single key chunks.
+"""
+
+from __future__ import annotations
+
+import re
+
+_CHUNK = re.compile(r"^[A-Za-z0-9_-]+$")
+
+ROBOT_PREFIX = "robot"
+SIM_CLOCK = "sim/clock"
+SIM_WORLD = "sim/world"
+SIM_STATUS = "sim/status"
+SIM_READY = "sim/ready"
+
+
+def is_valid_chunk(name: str) -> bool:
+    """True when ``name`` is one Zenoh key chunk: letters, digits, '_' or '-'."""
+    return isinstance(name, str) and bool(_CHUNK.match(name))
+
+
+def _robot(name: str, topic: str) -> str:
+    if not is_valid_chunk(name):
+        raise ValueError(f"robot name {name!r} is not a single key chunk (letters, digits, '_' or '-')")
+    return f"{ROBOT_PREFIX}/{name}/{topic}"
+
+
+def odom(name: str) -> str:
+    return _robot(name, "odom")
+
+
+def camera(name: str) -> str:
+    return _robot(name, "camera")
+
+
+def cmd_vel(name: str) -> str:
+    return _robot(name, "cmd_vel")
+
+
+def detections(name: str) -> str:
+    return _robot(name, "detections")
+
+
+def landmarks(name: str) -> str:
+    return _robot(name, "landmarks")
+
+
+def map_(name: str) -> str:
+    return _robot(name, "map")
+
+
+def merged(name: str) -> str:
+    return _robot(name, "merged")
+
+
+def posterior(name: str) -> str:
+    return _robot(name, "posterior")
+
+
+def alive(name: str) -> str:
+    return _robot(name, "alive")
+
+
+def stats(name: str) -> str:
+    """Agent statistics (update times per measurement, drop counters): an extension of the contract."""
+    return _robot(name, "stats")
+
+
+def frame_ack(name: str) -> str:
+    """Lockstep: an agent says which camera frame it has consumed (extension)."""
+    return _robot(name, "frame_ack")
+
+
+def truth(name: str) -> str:
+    if not is_valid_chunk(name):
+        raise ValueError(f"robot name {name!r} is not a single key chunk")
+    return f"sim/truth/{name}"
+
+
+ALL_ROBOTS_LANDMARKS = f"{ROBOT_PREFIX}/*/landmarks"
+ALL_ROBOTS_ALIVE = f"{ROBOT_PREFIX}/*/alive"
+ALL_TRUTH = "sim/truth/*"
+EVERYTHING = "**"
+
+
+def robot_of(key: str) -> str | None:
+    """The robot name in ``robot/<name>/...``, else None."""
+    parts = str(key).split("/")
+    if len(parts) >= 3 and parts[0] == ROBOT_PREFIX:
+        return parts[1]
+    if len(parts) == 3 and parts[0] == "sim" and parts[1] == "truth":
+        return parts[2]
+    return None

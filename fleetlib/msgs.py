@@ -1,0 +1,253 @@
+"""Every message schema on the bus, in one place (contract: shared/interfaces.md).
+
+Each payload is a msgpack map with ``schema`` ("Name/1") and ``stamp`` (simulation
+time, s). Decoding is strict about types (msgspec Structs) and tolerant of extra
+fields (the contract may be extended). ``decode`` raises ``MessageError`` for
+anything that is not a well-formed, finite message of the expected schema;
+receivers count it, log it once per sender and drop it.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import msgspec
+
+from .errors import MessageError
+
+
+class Msg(msgspec.Struct, kw_only=True):
+    schema: str = ""
+    stamp: float = 0.0
+
+    SCHEMA = ""  # overridden per class
+
+    def __post_init__(self) -> None:
+        if not self.schema:
+            self.schema = type(self).SCHEMA
+
+
+class Odom(Msg, kw_only=True):
+    SCHEMA = "Odom/1"
+    pose: list[float]          # [x, y, theta] in the odometry frame (starts at 0, 0, 0)
+    twist: list[float]         # [v m/s, w rad/s]
+    seq: int = 0
+
+
+class Camera(Msg, kw_only=True):
+    SCHEMA = "Camera/1"
+    width: int
+    height: int
+    rgb: bytes                 # rgb8, row-major, height*width*3
+    depth: bytes               # float32 metres, height*width
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    encoding: str = "rgb8"
+    depth_dtype: str = "float32"
+    frame: int = 0             # frame counter (lockstep)
+    odom_pose: list[float] | None = None  # odometry pose at the instant of the image
+
+
+class CmdVel(Msg, kw_only=True):
+    SCHEMA = "CmdVel/1"
+    linear: float
+    angular: float
+
+
+class Detection(msgspec.Struct, kw_only=True, omit_defaults=True):
+    range: float
+    bearing: float
+    id: int | None = None      # a landmark id ...
+    robot: str | None = None   # ... or a robot's name
+    pixels: int | None = None
+
+
+class Detections(Msg, kw_only=True):
+    SCHEMA = "Detections/1"
+    detections: list[Detection]
+    odom_pose: list[float] | None = None  # odometry pose at the instant of the detections
+
+
+class Landmarks(Msg, kw_only=True):
+    SCHEMA = "Landmarks/1"
+    ids: list[int]
+    version: int
+    frame: str = ""
+
+
+class LandmarkEstimate(msgspec.Struct, kw_only=True):
+    id: int
+    mean: list[float]
+    cov: list[list[float]]
+
+
+class Map(Msg, kw_only=True):
+    SCHEMA = "Map/1"
+    frame: str
+    pose: list[float]
+    pose_cov: list[list[float]]
+    landmarks: list[LandmarkEstimate]
+
+
+class PeerPose(msgspec.Struct, kw_only=True):
+    name: str
+    pose: list[float]
+
+
+class Merged(Msg, kw_only=True):
+    SCHEMA = "Merged/1"
+    frame: str
+    pose: list[float]
+    pose_cov: list[list[float]]
+    landmarks: list[LandmarkEstimate]
+    merged_with: list[str]
+    T_self_peer: dict[str, list[float]]
+    peer_poses: dict[str, list[float]] = {}
+    bytes_exchanged: int = 0
+
+
+class SparseMatrix(msgspec.Struct, kw_only=True):
+    rows: list[int]
+    cols: list[int]
+    vals: list[float]
+    shape: list[int] | None = None
+
+
+class Posterior(Msg, kw_only=True):
+    SCHEMA = "Posterior/1"
+    frame: str
+    ids: list[int]
+    omega: SparseMatrix
+    xi: list[float]
+    mu: list[float]
+    robot: str = ""
+    version: int = 0
+
+
+class Clock(Msg, kw_only=True):
+    SCHEMA = "Clock/1"
+    real_time_factor: float = 0.0
+    step: int = 0
+
+
+class Truth(Msg, kw_only=True):
+    SCHEMA = "Truth/1"
+    pose: list[float]
+
+
+class WorldLandmark(msgspec.Struct, kw_only=True):
+    id: int
+    color: list[float]
+    position: list[float]
+
+
+class WorldRobot(msgspec.Struct, kw_only=True):
+    name: str
+    pose: list[float]
+    marker_color: list[float] | None = None
+
+
+class World(Msg, kw_only=True):
+    SCHEMA = "World/1"
+    landmarks: list[WorldLandmark]
+    robots: list[WorldRobot]
+    walls: list[list[list[float]]] = []
+    obstacles: list[dict[str, list[float]]] = []
+
+
+_ENCODER = msgspec.msgpack.Encoder()
+_DECODERS: dict[type, msgspec.msgpack.Decoder] = {}
+
+
+def encode(msg: Msg) -> bytes:
+    """Encode a message to msgpack bytes."""
+    return _ENCODER.encode(msg)
+
+
+def _finite(obj: Any, where: str) -> None:
+    if isinstance(obj, float):
+        if not math.isfinite(obj):
+            raise MessageError(f"{where}: non-finite number {obj!r}")
+    elif isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            _finite(v, f"{where}[{i}]")
+    elif isinstance(obj, dict):
+        for k, v in obj.items():
+            _finite(v, f"{where}.{k}")
+    elif isinstance(obj, msgspec.Struct):
+        for f in obj.__struct_fields__:
+            _finite(getattr(obj, f), f"{where}.{f}" if where else f)
+
+
+def _check_len(values: list | None, n: int, what: str) -> None:
+    if values is not None and len(values) != n:
+        raise MessageError(f"{what}: expected {n} numbers, got {len(values)}")
+
+
+def validate(msg: Msg) -> Msg:
+    """Semantic checks beyond types: finiteness, lengths, sizes. Raises MessageError."""
+    _finite(msg, "")
+    if isinstance(msg, Odom):
+        _check_len(msg.pose, 3, "pose")
+        _check_len(msg.twist, 2, "twist")
+    elif isinstance(msg, Camera):
+        if not (0 < msg.width <= 8192 and 0 < msg.height <= 8192):
+            raise MessageError(f"camera size {msg.width}x{msg.height} out of range")
+        if len(msg.rgb) != msg.width * msg.height * 3:
+            raise MessageError("rgb: size does not match width*height*3")
+        if len(msg.depth) != msg.width * msg.height * 4:
+            raise MessageError("depth: size does not match width*height float32")
+        if msg.fx <= 0 or msg.fy <= 0:
+            raise MessageError("camera focal lengths must be > 0")
+        _check_len(msg.odom_pose, 3, "odom_pose")
+    elif isinstance(msg, Detections):
+        for i, d in enumerate(msg.detections):
+            if (d.id is None) == (d.robot is None):
+                raise MessageError(f"detections[{i}]: exactly one of id or robot is required")
+            if d.range < 0:
+                raise MessageError(f"detections[{i}].range: negative range {d.range}")
+            if abs(d.bearing) > 2 * math.pi:
+                raise MessageError(f"detections[{i}].bearing: {d.bearing} is not an angle in radians")
+        _check_len(msg.odom_pose, 3, "odom_pose")
+    elif isinstance(msg, (Map, Merged)):
+        _check_len(msg.pose, 3, "pose")
+    elif isinstance(msg, Posterior):
+        n = 3 + 2 * len(msg.ids)
+        if len(msg.xi) != n or len(msg.mu) != n:
+            raise MessageError(f"posterior: xi/mu must have {n} entries for {len(msg.ids)} landmarks")
+        o = msg.omega
+        if not (len(o.rows) == len(o.cols) == len(o.vals)):
+            raise MessageError("posterior.omega: rows, cols and vals differ in length")
+        if any((r < 0 or r >= n) for r in o.rows) or any((c < 0 or c >= n) for c in o.cols):
+            raise MessageError("posterior.omega: index out of range")
+    elif isinstance(msg, Truth):
+        _check_len(msg.pose, 3, "pose")
+    return msg
+
+
+def decode(data: bytes, cls: type[Msg]) -> Msg:
+    """Decode and validate bytes as ``cls``; raise MessageError on anything wrong."""
+    dec = _DECODERS.get(cls)
+    if dec is None:
+        dec = _DECODERS[cls] = msgspec.msgpack.Decoder(cls)
+    try:
+        msg = dec.decode(data)
+    except (msgspec.DecodeError, msgspec.ValidationError, TypeError, ValueError) as e:
+        raise MessageError(f"{cls.SCHEMA}: {e}") from None
+    if msg.schema != cls.SCHEMA:
+        raise MessageError(f"schema {msg.schema!r} where {cls.SCHEMA!r} was expected")
+    return validate(msg)
+
+
+def decode_any(data: bytes) -> dict:
+    """Decode any msgpack map, for inspection tools (fleet echo). Raises MessageError."""
+    try:
+        obj = msgspec.msgpack.decode(data)
+    except (msgspec.DecodeError, ValueError) as e:
+        raise MessageError(str(e)) from None
+    if not isinstance(obj, dict):
+        raise MessageError("payload is not a msgpack map")
+    return obj
