@@ -127,6 +127,13 @@ class Posterior(Msg, kw_only=True):
     version: int = 0
 
 
+class FrameAck(Msg, kw_only=True):
+    """Lockstep: an agent has consumed camera frame ``frame`` of its robot."""
+
+    SCHEMA = "FrameAck/1"
+    frame: int
+
+
 class Clock(Msg, kw_only=True):
     SCHEMA = "Clock/1"
     real_time_factor: float = 0.0
