@@ -1,0 +1,398 @@
+"""Landmark and robot-marker perception from one RGB-D frame (pure: numpy + OpenCV, no I/O).
+
+What it does, per target (a landmark ball or another robot's coloured band):
+
+1. Colour segmentation in HSV. Every chromatic pixel (saturation >= ``min_saturation``,
+   value >= ``min_value``) is given to the target whose hue is nearest (circular hue
+   distance, so red's wrap at 0/360 deg is handled), if that distance is within the
+   target's hue tolerance (``hue_tol_deg``, narrowed to half the hue gap to the nearest
+   other target) and its saturation is at least ``saturation_ratio`` times the target's.
+   pybullet's TinyRenderer shades with a light (brightness changes, hue does not), so value
+   is not compared. Achromatic target colours (white, grey, black: saturation < 0.35) and
+   two targets of (nearly) the same hue cannot be told apart by this detector: they raise
+   ``DetectError``.
+2. Connected components (``cv2.connectedComponentsWithStats``, 8-connected); the largest
+   blob of each target is kept. It is rejected when it has fewer than ``min_pixels`` pixels,
+   when its bounding box comes within ``border_margin_px`` of the image border (clipped: the
+   visible part is not the whole object), when too few of its interior pixels have a valid
+   depth, when its fitted centre lies outside the sensor's depth range, when the fit leaves
+   large residuals, or when the blob is much larger than the target's known size at the
+   fitted range (something else of that colour).
+3. Geometry. The blob mask is eroded (edge pixels mix foreground and background depth on
+   real sensors), the valid interior depths are back-projected with the intrinsics
+   (``backproject``), and the target's centre is fitted to these surface points by
+   Gauss-Newton least squares with the radius known (``fit_center``): a sphere of
+   ``radius_m`` for a ball, a vertical cylinder of the body radius (0.177 m) for a robot's
+   band (a circle in the ground plane). Outliers (beyond 3 robust sigmas of the residual)
+   are dropped and the fit repeated. The fit uses only surface points, so a partially
+   occluded ball still gives its true centre (the occluder is another colour and is never
+   in the mask); the visible surface being nearer than the centre is accounted for exactly.
+4. Output: ``range_m`` is the horizontal (ground-plane) distance from the camera/robot
+   centre to the target's centre (the vertical offset between camera and ball height is
+   removed: the SEIF measurement model is planar), ``bearing_rad`` its azimuth in the robot
+   frame (CCW positive, 0 straight ahead).
+
+Camera conventions: fx = fy = (W/2)/tan(hfov/2), cx = W/2, cy = H/2, pixel column i has its
+centre at u = i + 0.5; a robot-frame point (forward x, left y, up z relative to the camera)
+projects to u = cx - fx*y/x, v = cy - fy*z/x. ``depth`` is Z-depth (along the optical axis)
+in metres, 0.0 where invalid.
+
+Measured error (tests/test_detect.py::test_error_statistics, pybullet ER_TINY_RENDERER,
+160x120, hfov 57 deg, depth noise sigma 0.005 m * z^2 / 4 m^2, seed 2026, 240 balls of radius
+0.10 m at uniformly drawn ranges 0.8-4.5 m and bearings across the field of view, both sides):
+
+    range   error: bias -0.0001 m, sigma 0.0038 m, max |error| 0.015 m
+    bearing error: bias +0.0000 rad, sigma 0.0010 rad, max |error| 0.004 rad
+
+The error grows with range (depth noise grows as z^2, the ball covers fewer pixels): for
+ranges beyond 3.5 m, range sigma 0.0062 m and bearing sigma 0.0012 rad. Recommended
+measurement noise Q for the SEIF (kept well above the detector's own error, to cover
+odometry-to-image timing and frames taken while turning): range_sigma_m = 0.05,
+bearing_sigma_rad = 0.02 (the defaults in fleetlib.config.SlamCfg).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Iterable, Sequence
+
+import cv2
+import numpy as np
+
+from fleetlib import msgs
+from fleetlib.errors import AgentError
+
+ROBOT_BODY_RADIUS_M = 0.177
+MIN_TARGET_SATURATION = 0.35
+MIN_HUE_SEPARATION_DEG = 6.0
+
+
+class DetectError(AgentError, ValueError):
+    """Bad input to the detector (image shapes, unsupported or ambiguous target colours)."""
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    min_pixels: int = 12               # smaller blobs are rejected (too far or too occluded)
+    border_margin_px: int = 1          # blobs whose bounding box comes this close to the border are clipped
+    depth_min_m: float = 0.5           # the sensor's depth range (CameraCfg.depth_min_m / depth_max_m)
+    depth_max_m: float = 5.0
+    hue_tol_deg: float = 15.0          # max hue distance of a pixel to its target's hue
+    saturation_ratio: float = 0.5      # pixel saturation >= ratio * target saturation
+    min_saturation: float = 0.25       # pixels below are achromatic (walls, ground, sky)
+    min_value: float = 0.08            # pixels darker than this have no reliable hue
+    erode_px: int = 1                  # erosion radius of the blob mask before ranging
+    min_depth_pixels: int = 4          # valid interior depths needed for a fit
+    min_valid_fraction: float = 0.5    # ... and as a fraction of the interior pixels
+    max_fit_rms_m: float = 0.05        # reject fits whose RMS surface residual exceeds this
+    max_size_ratio: float = 1.6        # reject blobs this much larger than the target at its range
+    fit_iterations: int = 8
+
+    @classmethod
+    def from_camera(cls, camera: object, **overrides: object) -> "DetectorConfig":
+        """A config with the depth range of a camera config (``fleetlib.config.CameraCfg``)."""
+        kw: dict[str, object] = {"depth_min_m": float(camera.depth_min_m),  # type: ignore[attr-defined]
+                                 "depth_max_m": float(camera.depth_max_m)}  # type: ignore[attr-defined]
+        kw.update(overrides)
+        return cls(**kw)  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class Target:
+    """Something to look for: a landmark ball (``id``) or a robot's band (``robot``)."""
+
+    color: tuple[float, float, float]  # RGB in [0, 1]
+    id: int | None = None
+    robot: str | None = None
+    radius_m: float = 0.10             # ball radius, or the robot body radius for a band
+    shape: str = "sphere"              # "sphere" (ball) | "cylinder" (vertical, a robot's band)
+
+    @staticmethod
+    def landmark(id: int, color: Sequence[float], radius_m: float = 0.10) -> "Target":
+        return Target(color=_rgb3(color), id=int(id), radius_m=float(radius_m), shape="sphere")
+
+    @staticmethod
+    def robot_band(name: str, color: Sequence[float],
+                   body_radius_m: float = ROBOT_BODY_RADIUS_M) -> "Target":
+        return Target(color=_rgb3(color), robot=str(name), radius_m=float(body_radius_m),
+                      shape="cylinder")
+
+    @property
+    def key(self) -> str:
+        return f"robot:{self.robot}" if self.robot is not None else f"id:{self.id}"
+
+
+@dataclass(frozen=True)
+class Detection:
+    range_m: float                     # horizontal distance, camera/robot centre -> target centre
+    bearing_rad: float                 # azimuth in the robot frame, CCW positive
+    pixels: int                        # blob size (before erosion)
+    id: int | None = None
+    robot: str | None = None
+    u: float = 0.0                     # blob centroid (pixel coordinates, u right, v down)
+    v: float = 0.0
+    depth_pixels: int = 0              # interior pixels used by the fit
+    fit_rms_m: float = 0.0             # RMS residual of the surface points to the fitted shape
+    center_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # fitted centre, robot frame (x fwd, y left, z up)
+
+    def to_msg(self) -> msgs.Detection:
+        return msgs.Detection(range=float(self.range_m), bearing=float(self.bearing_rad),
+                              id=self.id, robot=self.robot, pixels=int(self.pixels))
+
+
+@dataclass(frozen=True)
+class Rejection:
+    key: str                           # Target.key
+    reason: str                        # "too_small" | "clipped" | "no_depth" | "bad_fit" | "out_of_range" | "too_large"
+    pixels: int
+
+
+@dataclass
+class DetectResult:
+    detections: list[Detection] = field(default_factory=list)
+    rejections: list[Rejection] = field(default_factory=list)
+
+
+# --------------------------------------------------------------------------------------
+# helpers (pure)
+# --------------------------------------------------------------------------------------
+def _rgb3(color: Sequence[float]) -> tuple[float, float, float]:
+    c = tuple(float(x) for x in color)
+    if len(c) != 3 or not all(0.0 <= x <= 1.0 for x in c):
+        raise DetectError(f"colour must be 3 values in [0, 1], got {list(color)}")
+    return c  # type: ignore[return-value]
+
+
+def rgb_to_hsv(rgb: np.ndarray) -> np.ndarray:
+    """HSV of uint8 RGB (..., 3): hue in degrees [0, 360), saturation and value in [0, 1]."""
+    a = np.asarray(rgb)
+    flat = a.reshape(-1, 1, 3).astype(np.float32) / 255.0
+    return cv2.cvtColor(flat, cv2.COLOR_RGB2HSV).reshape(a.shape)
+
+
+def color_hsv(color: Sequence[float]) -> tuple[float, float, float]:
+    """HSV of one RGB colour in [0, 1]: (hue deg, saturation, value)."""
+    c = np.asarray(_rgb3(color), dtype=np.float32).reshape(1, 1, 3)
+    h, s, v = cv2.cvtColor(c, cv2.COLOR_RGB2HSV).reshape(3)
+    return float(h) % 360.0, float(s), float(v)
+
+
+def hue_distance_deg(h1: np.ndarray | float, h2: np.ndarray | float) -> np.ndarray:
+    """Circular distance between hues in degrees, in [0, 180] (359 and 1 are 2 apart)."""
+    d = np.abs(np.asarray(h1, dtype=np.float64) - np.asarray(h2, dtype=np.float64)) % 360.0
+    return np.minimum(d, 360.0 - d)
+
+
+def backproject(u: np.ndarray, v: np.ndarray, z: np.ndarray,
+                fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    """Pixel coordinates (u, v) with Z-depth z -> (N, 3) robot-frame points (x fwd, y left, z up).
+
+    Inverse of u = cx - fx*y/x, v = cy - fy*z/x with x = z-depth.
+    """
+    z = np.asarray(z, dtype=np.float64)
+    x = z
+    y = -(np.asarray(u, dtype=np.float64) - cx) * z / fx
+    up = -(np.asarray(v, dtype=np.float64) - cy) * z / fy
+    return np.stack([x, y, up], axis=-1)
+
+
+def pixel_bearing(u: float, fx: float, cx: float) -> float:
+    """Bearing (CCW positive) of the ray through image column coordinate u."""
+    return math.atan2(-(u - cx), fx)
+
+
+def fit_center(points: np.ndarray, radius: float, c0: np.ndarray,
+               iterations: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Centre c of a sphere/circle of known radius through surface points (Gauss-Newton).
+
+    Minimises sum_i (|p_i - c| - radius)^2 over c (any dimension); returns (c, residuals).
+    """
+    P = np.asarray(points, dtype=np.float64)
+    c = np.asarray(c0, dtype=np.float64).copy()
+    for _ in range(iterations):
+        d = P - c
+        n = np.linalg.norm(d, axis=1)
+        n = np.maximum(n, 1e-9)
+        res = n - radius                      # r_i = |p_i - c| - radius
+        J = -d / n[:, None]                   # dr_i/dc = -(p_i - c)/|p_i - c|
+        JTJ = J.T @ J + 1e-9 * np.eye(len(c))
+        step = np.linalg.solve(JTJ, -J.T @ res)
+        c = c + step
+        if float(np.linalg.norm(step)) < 1e-7:
+            break
+    res = np.linalg.norm(P - c, axis=1) - radius
+    return c, res
+
+
+def _hue_tolerances(hues: list[float], cfg: DetectorConfig) -> list[float]:
+    tols = []
+    for i, h in enumerate(hues):
+        gaps = [float(hue_distance_deg(h, g)) for j, g in enumerate(hues) if j != i]
+        gap = min(gaps) if gaps else 360.0
+        tols.append(min(cfg.hue_tol_deg, 0.5 * gap))
+    return tols
+
+
+def check_targets(targets: Iterable[Target]) -> None:
+    """Raise ``DetectError`` for targets this detector cannot tell apart by colour."""
+    ts = list(targets)
+    keys = [t.key for t in ts]
+    if len(set(keys)) != len(keys):
+        raise DetectError(f"duplicate targets: {sorted(k for k in keys if keys.count(k) > 1)}")
+    hsv = [color_hsv(t.color) for t in ts]
+    for t, (_, s, v) in zip(ts, hsv):
+        if s < MIN_TARGET_SATURATION or v < 0.2:
+            raise DetectError(f"{t.key}: colour {list(t.color)} is achromatic (saturation {s:.2f}, "
+                              f"value {v:.2f}); only saturated colours can be detected")
+        if t.shape not in ("sphere", "cylinder") or not t.radius_m > 0:
+            raise DetectError(f"{t.key}: bad shape {t.shape!r} or radius {t.radius_m}")
+    for i in range(len(ts)):
+        for j in range(i + 1, len(ts)):
+            if float(hue_distance_deg(hsv[i][0], hsv[j][0])) < MIN_HUE_SEPARATION_DEG:
+                raise DetectError(f"{ts[i].key} and {ts[j].key} have the same hue "
+                                  f"({hsv[i][0]:.0f} and {hsv[j][0]:.0f} deg)")
+
+
+def segment(rgb: np.ndarray, targets: Sequence[Target], cfg: DetectorConfig) -> np.ndarray:
+    """Per-pixel label: index into ``targets`` of the colour it matches, or -1."""
+    hsv = rgb_to_hsv(rgb)
+    H, S, V = hsv[..., 0], hsv[..., 1], hsv[..., 2]
+    labels = np.full(H.shape, -1, dtype=np.int32)
+    if not targets:
+        return labels
+    t_hsv = [color_hsv(t.color) for t in targets]
+    hues = [h for h, _, _ in t_hsv]
+    tols = np.asarray(_hue_tolerances(hues, cfg))
+    chroma = (S >= cfg.min_saturation) & (V >= cfg.min_value)
+    if not chroma.any():
+        return labels
+    hp, sp = H[chroma], S[chroma]
+    dist = hue_distance_deg(hp[None, :], np.asarray(hues)[:, None])      # (n_targets, n_pixels)
+    best = np.argmin(dist, axis=0)
+    ok = dist[best, np.arange(best.size)] <= tols[best]
+    ok &= sp >= cfg.saturation_ratio * np.asarray([s for _, s, _ in t_hsv])[best]
+    lab = np.where(ok, best, -1).astype(np.int32)
+    labels[chroma] = lab
+    return labels
+
+
+# --------------------------------------------------------------------------------------
+# the detector
+# --------------------------------------------------------------------------------------
+def detect(rgb: np.ndarray, depth: np.ndarray, fx: float, fy: float, cx: float, cy: float,
+           targets: Sequence[Target], cfg: DetectorConfig = DetectorConfig()) -> list[Detection]:
+    """Detections of ``targets`` in one RGB-D frame (see the module docstring)."""
+    return detect_all(rgb, depth, fx, fy, cx, cy, targets, cfg).detections
+
+
+def detect_all(rgb: np.ndarray, depth: np.ndarray, fx: float, fy: float, cx: float, cy: float,
+               targets: Sequence[Target], cfg: DetectorConfig = DetectorConfig()) -> DetectResult:
+    """Like ``detect``, and also says why each seen-but-rejected blob was rejected."""
+    rgb = np.asarray(rgb)
+    depth = np.asarray(depth)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise DetectError(f"rgb must be uint8 (H, W, 3), got {rgb.dtype} {rgb.shape}")
+    if depth.shape != rgb.shape[:2]:
+        raise DetectError(f"depth shape {depth.shape} does not match rgb {rgb.shape[:2]}")
+    if not all(math.isfinite(q) for q in (fx, fy, cx, cy)) or fx <= 0 or fy <= 0:
+        raise DetectError(f"bad intrinsics fx={fx} fy={fy} cx={cx} cy={cy}")
+    targets = list(targets)
+    check_targets(targets)
+    out = DetectResult()
+    labels = segment(rgb, targets, cfg)
+    h, w = labels.shape
+    z_all = np.nan_to_num(depth.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * cfg.erode_px + 1, 2 * cfg.erode_px + 1))
+    for k, t in enumerate(targets):
+        mask = (labels == k).astype(np.uint8)
+        if not mask.any():
+            continue
+        n, comp, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        if n <= 1:
+            continue
+        j = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+        x0, y0, bw, bh, area = (int(q) for q in stats[j])
+        area = int(area)
+        det = _measure(t, comp == j, area, (x0, y0, bw, bh), cents[j], z_all, (h, w),
+                       fx, fy, cx, cy, kernel, cfg)
+        if isinstance(det, str):
+            out.rejections.append(Rejection(t.key, det, area))
+        else:
+            out.detections.append(det)
+    return out
+
+
+def _measure(t: Target, blob: np.ndarray, area: int, bbox: tuple[int, int, int, int],
+             centroid: np.ndarray, z_all: np.ndarray, shape: tuple[int, int],
+             fx: float, fy: float, cx: float, cy: float, kernel: np.ndarray,
+             cfg: DetectorConfig) -> Detection | str:
+    """One blob -> a Detection, or the reason it was rejected."""
+    h, w = shape
+    x0, y0, bw, bh = bbox
+    if area < cfg.min_pixels:
+        return "too_small"
+    m = cfg.border_margin_px
+    if x0 < m or y0 < m or x0 + bw > w - m or y0 + bh > h - m:
+        return "clipped"
+    interior = cv2.erode(blob.astype(np.uint8), kernel).astype(bool) if cfg.erode_px > 0 else blob
+    if int(interior.sum()) < cfg.min_depth_pixels:
+        interior = blob                       # too thin to erode (a far ball): use every pixel
+    n_interior = int(interior.sum())
+    z = z_all[interior]
+    valid = (z >= cfg.depth_min_m) & (z <= cfg.depth_max_m)
+    n_valid = int(valid.sum())
+    if n_valid < cfg.min_depth_pixels or n_valid < cfg.min_valid_fraction * n_interior:
+        return "no_depth"
+    rows, cols = np.nonzero(interior)
+    pts = backproject(cols[valid] + 0.5, rows[valid] + 0.5, z[valid], fx, fy, cx, cy)
+    r = t.radius_m
+    if t.shape == "cylinder":
+        pts = pts[:, :2]                      # a vertical cylinder: a circle in the ground plane
+    # Initial guess: the mean viewing ray, at the median surface distance plus the radius.
+    dirs = pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    ray = dirs.mean(axis=0)
+    ray /= np.linalg.norm(ray)
+    c0 = ray * (float(np.median(np.linalg.norm(pts, axis=1))) + r)
+    c, res = fit_center(pts, r, c0, cfg.fit_iterations)
+    # Drop outliers (beyond 3 robust sigmas, at least 1 cm) and refit.
+    mad = 1.4826 * float(np.median(np.abs(res - np.median(res))))
+    keep = np.abs(res) <= max(3.0 * mad, 0.01)
+    if int(keep.sum()) >= cfg.min_depth_pixels and not keep.all():
+        c, res = fit_center(pts[keep], r, c, cfg.fit_iterations)
+    rms = float(np.sqrt(np.mean(res * res)))
+    if not np.all(np.isfinite(c)) or rms > cfg.max_fit_rms_m:
+        return "bad_fit"
+    dist = float(np.linalg.norm(c))
+    # The fitted centre must lie behind the visible surface.
+    if not dist > float(np.median(np.linalg.norm(pts, axis=1))):
+        return "bad_fit"
+    if not (cfg.depth_min_m <= dist - r <= cfg.depth_max_m):
+        return "out_of_range"
+    # Size check: the blob must not be much larger than the target at this range.
+    if t.shape == "sphere":
+        ang = math.asin(min(r / dist, 1.0))
+        expected = math.pi * (fx * math.tan(ang)) ** 2
+        if area > cfg.max_size_ratio * expected + 4.0:
+            return "too_large"
+    else:
+        expected_w = 2.0 * fx * math.tan(math.asin(min(r / dist, 1.0)))
+        if bw > cfg.max_size_ratio * expected_w + 2.0:
+            return "too_large"
+    range_m = float(math.hypot(c[0], c[1]))
+    bearing = float(math.atan2(c[1], c[0]))
+    cz = float(c[2]) if c.shape[0] == 3 else 0.0
+    return Detection(range_m=range_m, bearing_rad=bearing, pixels=area, id=t.id, robot=t.robot,
+                     u=float(centroid[0]), v=float(centroid[1]), depth_pixels=int(len(res)),
+                     fit_rms_m=rms, center_m=(float(c[0]), float(c[1]), cz))
+
+
+def targets_from_fleet(fleet: object, self_name: str | None = None) -> list[Target]:
+    """Targets for one robot from a fleet config (``fleetlib.config.FleetCfg``): every landmark,
+    and every other robot with a ``marker_color``."""
+    out = [Target.landmark(lm.id, lm.color, lm.radius_m)  # type: ignore[attr-defined]
+           for lm in fleet.world.landmarks]  # type: ignore[attr-defined]
+    for rb in fleet.robots:  # type: ignore[attr-defined]
+        if rb.name != self_name and rb.marker_color is not None:
+            out.append(Target.robot_band(rb.name, rb.marker_color))
+    return out

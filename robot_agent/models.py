@@ -1,0 +1,153 @@
+"""Motion and measurement models with their Jacobians (pure; no I/O).
+
+Follows Thrun, Burgard & Fox, *Probabilistic Robotics* (2005):
+- velocity motion model, Table 5.3 / the EKF-SLAM prediction of Table 10.1, with
+  Jacobian ``G_x = d g / d x`` (the EKF sign; erratum E1 of shared/reference/seif.md is
+  avoided by using this Jacobian everywhere) and ``V = d g / d u`` for control-space noise;
+- range-bearing measurement model, Table 10.1 lines 12-16 (erratum E2: the Jacobian H
+  here is the EKF one, checked by central differences in tests/test_models.py).
+
+Notation: **R is motion noise, Q is measurement noise** (the book's, the reverse of
+filterpy). The robot state is ``x = (x, y, theta)``; a landmark is ``m = (m_x, m_y)``.
+Signatures are used as known correspondences (the landmark id), not estimated.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from fleetlib.se2 import wrap_angle
+
+# |omega| below this is treated as straight-line motion (no 1e-10 hack on omega).
+OMEGA_EPS = 1e-9
+
+
+def motion(pose: np.ndarray, u: tuple[float, float], dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Velocity motion model g(u, x).
+
+    Returns ``(delta, G_x, V)``: the pose increment (theta not wrapped), the Jacobian of
+    g with respect to the pose (3x3) and with respect to the control (v, w) (3x2).
+    """
+    v, w = float(u[0]), float(u[1])
+    th = float(pose[2])
+    if abs(w) < OMEGA_EPS:
+        c, s = math.cos(th), math.sin(th)
+        # straight-line limit of Table 5.3
+        delta = np.array([v * dt * c, v * dt * s, w * dt])
+        G_x = np.array([[1.0, 0.0, -v * dt * s], [0.0, 1.0, v * dt * c], [0.0, 0.0, 1.0]])
+        V = np.array([[dt * c, -0.5 * v * dt * dt * s], [dt * s, 0.5 * v * dt * dt * c], [0.0, dt]])
+        return delta, G_x, V
+    r = v / w
+    th2 = th + w * dt
+    s1, c1, s2, c2 = math.sin(th), math.cos(th), math.sin(th2), math.cos(th2)
+    # Table 10.1 line 3 (Table 12.2 line 3): the increment delta
+    delta = np.array([-r * s1 + r * s2, r * c1 - r * c2, w * dt])
+    # Table 10.1 line 4: G_x = I + F_x^T [[0,0,-r c1 + r c2],[0,0,-r s1 + r s2],[0,0,0]] F_x
+    G_x = np.array([[1.0, 0.0, -r * c1 + r * c2], [0.0, 1.0, -r * s1 + r * s2], [0.0, 0.0, 1.0]])
+    # V = d g / d (v, w), PR Table 7.2 line 7
+    V = np.array(
+        [
+            [(-s1 + s2) / w, v * (s1 - s2) / (w * w) + v * c2 * dt / w],
+            [(c1 - c2) / w, -v * (c1 - c2) / (w * w) + v * s2 * dt / w],
+            [0.0, dt],
+        ]
+    )
+    return delta, G_x, V
+
+
+def motion_noise(V: np.ndarray, u: tuple[float, float], alphas, floor: tuple[float, float] = (1e-4, 1e-4)) -> np.ndarray:
+    """R = V M V^T with M = diag(a1 v^2 + a2 w^2, a3 v^2 + a4 w^2) (PR Table 7.2 lines 8-9).
+
+    ``floor`` adds a minimum control variance so that R never vanishes for a robot at rest
+    (wheel slip, timing jitter), and a tiny heading term keeps R positive definite.
+    """
+    v, w = float(u[0]), float(u[1])
+    a1, a2, a3, a4 = (float(a) for a in alphas)
+    M = np.diag([a1 * v * v + a2 * w * w + floor[0] ** 2, a3 * v * v + a4 * w * w + floor[1] ** 2])
+    R = V @ M @ V.T
+    return 0.5 * (R + R.T) + np.diag([1e-10, 1e-10, 1e-10])
+
+
+def observe(pose: np.ndarray, m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Range-bearing measurement h(x, m) (PR Table 10.1 lines 12-16).
+
+    Returns ``(z_hat, H_x, H_m)``: the predicted (range, bearing) with the bearing wrapped,
+    and the 2x3 and 2x2 Jacobian blocks (erratum E2: the EKF Jacobian).
+    """
+    dx = float(m[0]) - float(pose[0])
+    dy = float(m[1]) - float(pose[1])
+    q = dx * dx + dy * dy
+    if q < 1e-12:
+        raise ValueError("landmark coincides with the robot position: bearing undefined")
+    sq = math.sqrt(q)
+    # Table 10.1 line 14: z_hat = (sqrt(q), atan2(dy, dx) - theta)
+    z_hat = np.array([sq, wrap_angle(math.atan2(dy, dx) - float(pose[2]))])
+    # Table 10.1 line 16: H = (1/q) [[-sq dx, -sq dy, 0, sq dx, sq dy], [dy, -dx, -q, -dy, dx]]
+    H_x = np.array([[-dx / sq, -dy / sq, 0.0], [dy / q, -dx / q, -1.0]])
+    H_m = np.array([[dx / sq, dy / sq], [-dy / q, dx / q]])
+    return z_hat, H_x, H_m
+
+
+def inverse_observe(pose: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Landmark position from a (range, bearing) measurement (PR Table 10.1 line 9)."""
+    r, phi = float(z[0]), float(z[1])
+    a = phi + float(pose[2])
+    return np.array([float(pose[0]) + r * math.cos(a), float(pose[1]) + r * math.sin(a)])
+
+
+def check_control(u, dt) -> tuple[float, float, float]:
+    """Validate a control (v, w) and time step; raise ValueError with a clear reason."""
+    try:
+        arr = np.asarray(u, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"control must be two numbers (v m/s, w rad/s), got {u!r}") from None
+    if arr.shape != (2,):
+        raise ValueError(f"control must have shape (2,), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"control must be finite, got {arr.tolist()}")
+    dt = float(dt)
+    if not math.isfinite(dt) or dt < 0.0:
+        raise ValueError(f"time step must be finite and >= 0, got {dt}")
+    return float(arr[0]), float(arr[1]), dt
+
+
+def check_measurements(z) -> list[tuple[int, float, float]]:
+    """Validate measurements [(id, range, bearing), ...]; raise ValueError with a clear reason."""
+    out: list[tuple[int, float, float]] = []
+    seen: set[int] = set()
+    for k, item in enumerate(z):
+        try:
+            j, r, phi = item
+        except (TypeError, ValueError):
+            raise ValueError(f"measurement {k} must be (id, range, bearing), got {item!r}") from None
+        if isinstance(j, bool) or not isinstance(j, (int, np.integer)):
+            raise ValueError(f"measurement {k}: landmark id must be an int, got {type(j).__name__} {j!r}")
+        try:
+            r, phi = float(r), float(phi)
+        except (TypeError, ValueError):
+            raise ValueError(f"measurement {k}: range and bearing must be numbers") from None
+        if not (math.isfinite(r) and math.isfinite(phi)):
+            raise ValueError(f"measurement {k}: range and bearing must be finite, got ({r}, {phi})")
+        if r <= 0.0:
+            raise ValueError(f"measurement {k}: range must be > 0, got {r}")
+        if int(j) in seen:
+            raise ValueError(f"measurement {k}: landmark {int(j)} measured twice in one update")
+        seen.add(int(j))
+        out.append((int(j), r, phi))
+    return out
+
+
+def check_noise(M: np.ndarray, n: int, what: str) -> np.ndarray:
+    """Validate a covariance matrix: shape (n, n), finite, symmetric positive definite."""
+    M = np.asarray(M, dtype=float)
+    if M.shape != (n, n):
+        raise ValueError(f"{what} must have shape ({n}, {n}), got {M.shape}")
+    if not np.all(np.isfinite(M)):
+        raise ValueError(f"{what} must be finite")
+    if not np.allclose(M, M.T, rtol=1e-9, atol=1e-12):
+        raise ValueError(f"{what} must be symmetric")
+    if np.linalg.eigvalsh(M).min() <= 0.0:
+        raise ValueError(f"{what} must be positive definite (it is singular or indefinite)")
+    return M

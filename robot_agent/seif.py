@@ -1,0 +1,592 @@
+"""Sparse Extended Information Filter for landmark SLAM with known correspondences.
+
+Thrun, Burgard & Fox, *Probabilistic Robotics* (2005), chapter 12, with the corrections
+of shared/reference/seif.md:
+
+- Table 12.2 ``SEIF_motion_update`` with Psi_x = G_x^-1 - I computed from the EKF
+  Jacobian (erratum E1: the printed Delta has the wrong sign); kappa in the Woodbury form
+  Phi F_x^T R (I + Phi_xx R)^-1 F_x Phi, which equals the book's
+  Phi F_x^T (R^-1 + F_x Phi F_x^T)^-1 F_x Phi and stays valid for a singular R = V M V^T;
+  Omega symmetrised every step; xi follows the heading wrap.
+- Table 12.3 ``SEIF_measurement_update`` with the EKF Jacobian H (E2) and
+  xi += H^T Q^-1 (z - z_hat + H mu) (E3: "+ H mu"); all of a step's measurements are
+  linearised at the same mu; an unseen landmark starts with zero information.
+- Table 12.4 ``SEIF_sparsification`` (E4: xi~ = xi + (Omega~ - Omega) mu; E5: Omega^0 is
+  Omega restricted to {x, m+, m0}); robot links of the least recently observed active
+  landmarks are removed so that at most ``max_active`` stay active.
+- Table 12.5 ``SEIF_update_state_estimate`` (amortized recovery): block Gauss-Seidel on
+  Omega mu = xi (E6: the objective is 1/2 mu^T Omega mu - xi^T mu). Strategies: "block"
+  (exact conditional solve of {x} + active landmarks given the rest, plus a few passive
+  landmarks round robin), "gauss_seidel" (the book's per-variable sweeps), "cg" (warm
+  started conjugate gradient on the whole map; O(N) per step), "exact" (sparse solve).
+
+Deviation on purpose: the recovery step runs after the measurement update and before
+sparsification (Table 12.1 runs it between motion and measurement). Every step still
+does one recovery; this order makes sparsification use a mean that includes the new
+measurements (sparsification is only mean preserving when mu = Omega^-1 xi) and keeps
+the published estimate current. The measurement update linearises at
+mu_bar = mu + F_x^T delta, the motion-updated mean, as in the book.
+
+Notation: **R is motion noise, Q is measurement noise**. The state is
+y = (x, y, theta, m_1x, m_1y, ..., m_Nx, m_Ny); Omega = Sigma^-1, xi = Omega mu.
+
+Storage is genuinely sparse and O(N): the robot block, the robot-landmark links of the
+(at most max_active + observed) active landmarks, the landmark diagonal blocks in one
+(N, 2, 2) array, and every landmark-landmark link as one 2x2 block in a pool with an
+adjacency table. One step touches only the robot, the active landmarks, the landmarks
+observed and, for recovery, their neighbours: its cost does not grow with N.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Iterable, Sequence
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from fleetlib.se2 import wrap_angle
+
+from . import models
+
+RECOVERY_STRATEGIES = ("block", "gauss_seidel", "cg", "exact")
+
+
+@dataclass(frozen=True)
+class SEIFConfig:
+    """Tuning of the filter. ``max_active=None`` disables sparsification."""
+
+    max_active: int | None = 6
+    recovery: str = "block"
+    sweeps: int = 1                # Gauss-Seidel sweeps (gauss_seidel) or CG iterations (cg)
+    passive_per_step: int = 2      # passive landmarks refreshed per step, round robin
+    exact_every: int = 0           # also run an exact sparse solve every N steps (0: never)
+    motion_alphas: tuple[float, float, float, float] = (0.1, 0.02, 0.05, 0.1)
+    motion_floor: tuple[float, float] = (1e-3, 1e-3)
+
+    def __post_init__(self) -> None:
+        if self.max_active is not None and (not isinstance(self.max_active, int) or self.max_active < 1):
+            raise ValueError(f"max_active must be a positive int or None, got {self.max_active!r}")
+        if self.recovery not in RECOVERY_STRATEGIES:
+            raise ValueError(f"recovery must be one of {RECOVERY_STRATEGIES}, got {self.recovery!r}")
+        if self.sweeps < 1 or self.passive_per_step < 0 or self.exact_every < 0:
+            raise ValueError("sweeps must be >= 1, passive_per_step and exact_every >= 0")
+        if len(self.motion_alphas) != 4 or any((not math.isfinite(a)) or a < 0 for a in self.motion_alphas):
+            raise ValueError("motion_alphas must be four finite numbers >= 0")
+
+
+class SEIF:
+    """SEIF SLAM with known correspondences (see the module docstring for the tables)."""
+
+    def __init__(
+        self,
+        pose0: Sequence[float] = (0.0, 0.0, 0.0),
+        pose_cov0: np.ndarray | None = None,
+        Q: np.ndarray | None = None,
+        config: SEIFConfig | None = None,
+        R: np.ndarray | None = None,
+        capacity: int = 16,
+    ) -> None:
+        """Start at ``pose0`` with covariance ``pose_cov0`` (default: tiny, i.e. the frame's origin).
+
+        ``Q`` is the 2x2 range-bearing measurement noise. Motion noise is R = V M V^T from
+        ``config.motion_alphas`` unless a fixed 3x3 ``R`` is given.
+        """
+        self.config = config or SEIFConfig()
+        pose0 = np.asarray(pose0, dtype=float)
+        if pose0.shape != (3,) or not np.all(np.isfinite(pose0)):
+            raise ValueError(f"pose0 must be three finite numbers, got {pose0!r}")
+        P0 = np.diag([1e-6, 1e-6, 1e-6]) if pose_cov0 is None else models.check_noise(pose_cov0, 3, "pose_cov0")
+        self.Q = models.check_noise(np.diag([0.05**2, 0.02**2]) if Q is None else Q, 2, "Q")
+        self._Qinv = np.linalg.inv(self.Q)
+        self.R_fixed = None if R is None else models.check_noise(R, 3, "R")
+        mu_x = pose0.copy()
+        mu_x[2] = wrap_angle(mu_x[2])
+        # robot block
+        self._Oxx = np.linalg.inv(P0)
+        self._Oxx = 0.5 * (self._Oxx + self._Oxx.T)
+        self._mu_x = mu_x
+        self._xi_x = self._Oxx @ mu_x
+        # landmarks (slot order = order of first observation)
+        cap = max(int(capacity), 4)
+        self._ids = np.zeros(cap, dtype=np.int64)
+        self._slot: dict[int, int] = {}
+        self._n = 0
+        self._diag = np.zeros((cap, 2, 2))
+        self._xi_m = np.zeros((cap, 2))
+        self._mu_m = np.zeros((cap, 2))
+        self._seen = np.zeros(cap, dtype=np.int64)  # step of the last observation
+        # robot-landmark links: slot -> 3x2 block Omega[x, m_slot] (the active set)
+        self._Oxm: dict[int, np.ndarray] = {}
+        # landmark-landmark links: 2x2 blocks Omega[i, j] with i < j in a pool; adjacency table
+        self._pool = np.zeros((4 * cap, 2, 2))
+        self._npool = 0
+        self._free: list[int] = []
+        self._D = 8
+        self._adj = np.full((cap, self._D), -1, dtype=np.int32)   # neighbour slot
+        self._adjb = np.full((cap, self._D), -1, dtype=np.int32)  # pool index of the block
+        self._deg = np.zeros(cap, dtype=np.int32)
+        self.step_count = 0
+        self._rr = 0  # round-robin cursor over passive landmarks
+        self.last_motion = (0.0, 0.0, 0.0)
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def n_landmarks(self) -> int:
+        return self._n
+
+    @property
+    def ids(self) -> list[int]:
+        return [int(i) for i in self._ids[: self._n]]
+
+    @property
+    def active_ids(self) -> list[int]:
+        return sorted(int(self._ids[s]) for s in self._Oxm)
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self._mu_x.copy()
+
+    def has(self, landmark_id: int) -> bool:
+        return int(landmark_id) in self._slot
+
+    def mean(self) -> np.ndarray:
+        """The current (approximate) mean mu, full state vector (3 + 2N)."""
+        return np.concatenate([self._mu_x, self._mu_m[: self._n].ravel()])
+
+    def landmark_mean(self, landmark_id: int) -> np.ndarray:
+        return self._mu_m[self._slot[int(landmark_id)]].copy()
+
+    def information(self) -> tuple[sp.csr_matrix, np.ndarray]:
+        """(Omega, xi) over the full state, Omega as a scipy.sparse CSR matrix."""
+        return self._assemble(), np.concatenate([self._xi_x, self._xi_m[: self._n].ravel()])
+
+    def exact_mean(self) -> np.ndarray:
+        """mu = Omega^-1 xi by a sparse LU solve (SuperLU with COLAMD ordering)."""
+        Omega, xi = self.information()
+        return spla.splu(Omega.tocsc()).solve(xi)
+
+    def covariance(self) -> np.ndarray:
+        """Dense Sigma = Omega^-1 (for tests and small maps)."""
+        return np.linalg.inv(self._assemble().toarray())
+
+    def marginals(self, landmark_ids: Iterable[int] | None = None) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+        """Marginal covariances of the robot (3x3) and of the given (default: all) landmarks (2x2).
+
+        Sparse solves with the needed unit columns; cost grows with the map, so callers
+        run it at the map publishing rate, not per step.
+        """
+        ids = self.ids if landmark_ids is None else [int(i) for i in landmark_ids]
+        Omega, _ = self.information()
+        lu = spla.splu(Omega.tocsc())
+        n = Omega.shape[0]
+        cols = [0, 1, 2]
+        for i in ids:
+            s = self._slot[i]
+            cols += [3 + 2 * s, 4 + 2 * s]
+        E = np.zeros((n, len(cols)))
+        E[cols, np.arange(len(cols))] = 1.0
+        X = lu.solve(E)
+        Sxx = X[[0, 1, 2]][:, [0, 1, 2]]
+        out = {}
+        for k, i in enumerate(ids):
+            r = [cols[3 + 2 * k], cols[4 + 2 * k]]
+            c = [3 + 2 * k, 4 + 2 * k]
+            out[i] = 0.5 * (X[np.ix_(r, c)] + X[np.ix_(r, c)].T)
+        return 0.5 * (Sxx + Sxx.T), out
+
+    def nnz_blocks(self) -> int:
+        """Number of stored nonzero blocks (robot, robot links, diagonals, landmark links)."""
+        return 1 + len(self._Oxm) + self._n + (self._npool - len(self._free))
+
+    def state_bytes(self) -> int:
+        """Bytes held by the filter's arrays (what grows with the map)."""
+        arrays = [self._ids, self._diag, self._xi_m, self._mu_m, self._seen, self._pool, self._adj, self._adjb, self._deg]
+        return int(sum(a.nbytes for a in arrays) + len(self._Oxm) * (24 + 48) + len(self._slot) * 100)
+
+    # ----------------------------------------------------------- public updates
+    def step(self, u: Sequence[float], dt: float, z: Sequence[tuple[int, float, float]] = ()) -> None:
+        """One filter cycle (Table 12.1): motion, measurement, state recovery, sparsification."""
+        z = models.check_measurements(z)
+        models.check_control(u, dt)
+        self.motion_update(u, dt)
+        self.measurement_update(z)
+        self.recover()
+        self.sparsify()
+        self.step_count += 1
+
+    def motion_update(self, u: Sequence[float], dt: float) -> None:
+        """Table 12.2 (corrected): constant time, touches only {x} and the active landmarks."""
+        v, w, dt = models.check_control(u, dt)
+        if dt == 0.0:
+            return
+        L = self._local_slots(self._active_slots())
+        Om, xi, mu = self._gather(L)
+        delta, G_x, V = models.motion(self._mu_x, (v, w), dt)
+        R = self.R_fixed if self.R_fixed is not None else models.motion_noise(
+            V, (v, w), self.config.motion_alphas, self.config.motion_floor
+        )
+        n = Om.shape[0]
+        # Table 12.2 lines 5-6: Psi = F_x^T [(I + Delta)^-1 - I] F_x = F_x^T (G_x^-1 - I) F_x (E1)
+        Psi = np.zeros((n, n))
+        Psi[:3, :3] = np.linalg.inv(G_x) - np.eye(3)
+        # line 7: lambda = Psi^T Omega + Omega Psi + Psi^T Omega Psi
+        OmPsi = Om @ Psi
+        lam = OmPsi.T + OmPsi + Psi.T @ OmPsi
+        # line 8: Phi = Omega + lambda
+        Phi = Om + lam
+        # line 9: kappa = Phi F_x^T (R^-1 + F_x Phi F_x^T)^-1 F_x Phi, Woodbury form for singular R
+        Phi_x = Phi[:, :3]
+        kappa = Phi_x @ (R @ np.linalg.solve(np.eye(3) + Phi[:3, :3] @ R, Phi_x.T))
+        # line 10: Omega_bar = Phi - kappa (symmetrised, seif.md section 2)
+        Om_bar = Phi - kappa
+        Om_bar = 0.5 * (Om_bar + Om_bar.T)
+        # line 11: xi_bar = xi + (lambda - kappa) mu + Omega_bar F_x^T delta
+        xi_bar = xi + (lam - kappa) @ mu + Om_bar[:, :3] @ delta
+        # line 12: mu_bar = mu + F_x^T delta; wrapping theta moves xi along Omega_bar[:, theta]
+        mu_x = self._mu_x + delta
+        th = wrap_angle(mu_x[2])
+        xi_bar += Om_bar[:, 2] * (th - mu_x[2])
+        mu_x[2] = th
+        self._scatter(L, Om_bar, xi_bar)
+        self._mu_x = mu_x
+        self.last_motion = (v, w, dt)
+
+    def measurement_update(self, z: Sequence[tuple[int, float, float]]) -> None:
+        """Table 12.3 (corrected): range-bearing measurements of known landmarks, batch-linearised."""
+        z = models.check_measurements(z)
+        if not z:
+            return
+        # new landmarks: initialised from the inverse model, zero information (section 3)
+        new_mu: dict[int, np.ndarray] = {}
+        for j, r, phi in z:
+            if j not in self._slot:
+                new_mu[j] = models.inverse_observe(self._mu_x, (r, phi))
+        for j, m in new_mu.items():
+            self._add_landmark(j, m)
+        obs_slots = [self._slot[j] for j, _, _ in z]
+        L = self._local_slots(sorted(set(self._active_slots()) | set(obs_slots)))
+        Om, xi, mu = self._gather(L)
+        pos = {s: 3 + 2 * k for k, s in enumerate(L[1:])}
+        Qinv = self._Qinv
+        for (j, r, phi), s in zip(z, obs_slots):
+            a = pos[s]
+            m = mu[a : a + 2]
+            z_hat, H_x, H_m = models.observe(mu[:3], m)
+            # innovation, bearing wrapped to [-pi, pi)
+            nu = np.array([r - z_hat[0], wrap_angle(phi - z_hat[1])])
+            H = np.hstack([H_x, H_m])  # 2x5 over (x, m_j)
+            idx = np.r_[0:3, a : a + 2]
+            # Table 12.3 line 15: xi += H^T Q^-1 (z - z_hat + H mu)   (E3: "+ H mu")
+            xi[idx] += H.T @ Qinv @ (nu + H @ mu[idx])
+            # line 16: Omega += H^T Q^-1 H
+            Om[np.ix_(idx, idx)] += H.T @ Qinv @ H
+        Om = 0.5 * (Om + Om.T)
+        self._scatter(L, Om, xi)
+        for s in obs_slots:
+            self._seen[s] = self.step_count + 1  # observed now: the most recent
+            a = pos[s]
+            self._Oxm[s] = Om[:3, a : a + 2].copy()  # observed landmarks become active
+
+    def sparsify(self) -> None:
+        """Table 12.4 (corrected): keep at most ``max_active`` landmarks linked to the robot."""
+        k = self.config.max_active
+        active = self._active_slots()
+        if k is None or len(active) <= k:
+            return
+        # deactivate the least recently observed (ties: lower slot first)
+        order = sorted(active, key=lambda s: (self._seen[s], s))
+        m0 = order[: len(active) - k]
+        mp = order[len(active) - k :]
+        L = [-1] + mp + m0
+        Om, xi, mu = self._gather(L)
+        n = Om.shape[0]
+        ix = np.arange(3)
+        i0 = np.arange(3 + 2 * len(mp), n)
+        ix0 = np.r_[ix, i0]
+
+        def schur(A: np.ndarray, S: np.ndarray) -> np.ndarray:
+            # M_S(A) = A[:, S] A[S, S]^-1 A[S, :]
+            return A[:, S] @ np.linalg.solve(A[np.ix_(S, S)], A[S, :])
+
+        # Omega^0 = Omega restricted to {x, m+, m0} (E5): the local block itself
+        # Omega~ = Omega - M_{m0}(Omega^0) + M_{x,m0}(Omega^0) - M_x(Omega)
+        Om_t = Om - schur(Om, i0) + schur(Om, ix0) - schur(Om, ix)
+        Om_t[np.ix_(ix, i0)] = 0.0  # exactly zero in exact arithmetic (seif.md section 4)
+        Om_t[np.ix_(i0, ix)] = 0.0
+        Om_t = 0.5 * (Om_t + Om_t.T)
+        # xi~ = xi + (Omega~ - Omega) mu   (E4)
+        xi_t = xi + (Om_t - Om) @ mu
+        self._scatter(L, Om_t, xi_t)
+        for s in m0:
+            self._Oxm.pop(s, None)
+
+    def recover(self) -> None:
+        """Table 12.5, amortized state recovery, with the configured strategy."""
+        cfg = self.config
+        if cfg.recovery == "exact" or (cfg.exact_every and (self.step_count + 1) % cfg.exact_every == 0):
+            self._set_mean(self.exact_mean())
+            return
+        if self._n == 0:
+            self._recover_robot()
+            return
+        active = self._active_slots()
+        if cfg.recovery == "block":
+            self._recover_block(active)
+            self._recover_passive(active, cfg.passive_per_step)
+        elif cfg.recovery == "gauss_seidel":
+            for _ in range(cfg.sweeps):
+                for s in active:
+                    self._recover_landmark(s)
+                self._recover_passive(active, cfg.passive_per_step)
+                self._recover_robot()
+        elif cfg.recovery == "cg":
+            Omega, xi = self.information()
+            x, _ = spla.cg(Omega, xi, x0=self.mean(), maxiter=cfg.sweeps, rtol=1e-12)
+            self._set_mean(x)
+
+    # ------------------------------------------------------------- recovery parts
+    def _set_mean(self, mu: np.ndarray) -> None:
+        self._mu_x = np.array(mu[:3], dtype=float)
+        self._mu_m[: self._n] = np.asarray(mu[3:], dtype=float).reshape(-1, 2)
+
+    def _row_times_mu(self, s: int, exclude: set[int] | None = None) -> np.ndarray:
+        """sum_{j != s, j not in exclude} Omega[s, j] mu_j over landmark neighbours j."""
+        d = self._deg[s]
+        if d == 0:
+            return np.zeros(2)
+        nb = self._adj[s, :d]
+        blk = self._pool[self._adjb[s, :d]]
+        # blocks are stored as Omega[min, max]; transpose where s is the larger slot
+        flip = nb < s
+        if flip.any():
+            blk = blk.copy()
+            blk[flip] = np.transpose(blk[flip], (0, 2, 1))
+        if exclude:
+            keep = np.array([int(j) not in exclude for j in nb])
+            if not keep.any():
+                return np.zeros(2)
+            nb, blk = nb[keep], blk[keep]
+        return np.einsum("kab,kb->a", blk, self._mu_m[nb])
+
+    def _recover_landmark(self, s: int) -> None:
+        # mu_i = Omega_ii^-1 (xi_i - sum_{j != i} Omega_ij mu_j)   (Table 12.5 line 4, E6)
+        r = self._row_times_mu(s)
+        link = self._Oxm.get(s)
+        if link is not None:
+            r = r + link.T @ self._mu_x
+        self._mu_m[s] = np.linalg.solve(self._diag[s], self._xi_m[s] - r)
+
+    def _recover_robot(self) -> None:
+        r = np.zeros(3)
+        for s, link in self._Oxm.items():
+            r += link @ self._mu_m[s]
+        self._mu_x = np.linalg.solve(self._Oxx, self._xi_x - r)
+
+    def _recover_passive(self, active: list[int], count: int) -> None:
+        if count <= 0 or self._n == 0:
+            return
+        act = set(active)
+        done = 0
+        for _ in range(self._n):
+            if done >= count:
+                break
+            s = self._rr % self._n
+            self._rr += 1
+            if s in act:
+                continue
+            self._recover_landmark(s)
+            done += 1
+
+    def _recover_block(self, active: list[int]) -> None:
+        """Exact solve of {x} + active given the other landmarks at their current estimates."""
+        L = self._local_slots(active)
+        Om, xi, _ = self._gather(L)
+        inside = set(active)
+        rhs = xi.copy()
+        for k, s in enumerate(active):
+            a = 3 + 2 * k
+            rhs[a : a + 2] -= self._row_times_mu(s, exclude=inside)
+        try:
+            mu_B = np.linalg.solve(Om, rhs)
+        except np.linalg.LinAlgError:
+            return
+        self._mu_x = mu_B[:3].copy()
+        for k, s in enumerate(active):
+            self._mu_m[s] = mu_B[3 + 2 * k : 5 + 2 * k]
+
+    # ------------------------------------------------------------ sparse storage
+    def _active_slots(self) -> list[int]:
+        return sorted(self._Oxm)
+
+    @staticmethod
+    def _local_slots(slots: Iterable[int]) -> list[int]:
+        return [-1] + [int(s) for s in slots]
+
+    def _add_landmark(self, landmark_id: int, m: np.ndarray) -> None:
+        if self._n == len(self._ids):
+            self._grow_landmarks()
+        s = self._n
+        self._n += 1
+        self._ids[s] = landmark_id
+        self._slot[int(landmark_id)] = s
+        self._diag[s] = 0.0
+        self._xi_m[s] = 0.0
+        self._mu_m[s] = m
+        self._seen[s] = 0
+        self._deg[s] = 0
+
+    def _grow_landmarks(self) -> None:
+        cap = len(self._ids) * 2
+
+        def grow(a, fill=0):
+            b = np.full((cap,) + a.shape[1:], fill, dtype=a.dtype)
+            b[: len(a)] = a
+            return b
+
+        self._ids, self._diag, self._xi_m = grow(self._ids), grow(self._diag), grow(self._xi_m)
+        self._mu_m, self._seen, self._deg = grow(self._mu_m), grow(self._seen), grow(self._deg)
+        self._adj, self._adjb = grow(self._adj, -1), grow(self._adjb, -1)
+
+    def _find_block(self, i: int, j: int) -> int:
+        d = self._deg[i]
+        if d == 0:
+            return -1
+        hit = np.nonzero(self._adj[i, :d] == j)[0]
+        return int(self._adjb[i, hit[0]]) if len(hit) else -1
+
+    def _new_block(self, i: int, j: int) -> int:
+        if self._free:
+            b = self._free.pop()
+        else:
+            if self._npool == len(self._pool):
+                pool = np.zeros((2 * len(self._pool), 2, 2))
+                pool[: self._npool] = self._pool
+                self._pool = pool
+            b = self._npool
+            self._npool += 1
+        for a, c in ((i, j), (j, i)):
+            if self._deg[a] == self._D:
+                self._D *= 2
+                for name in ("_adj", "_adjb"):
+                    old = getattr(self, name)
+                    new = np.full((old.shape[0], self._D), -1, dtype=np.int32)
+                    new[:, : old.shape[1]] = old
+                    setattr(self, name, new)
+            self._adj[a, self._deg[a]] = c
+            self._adjb[a, self._deg[a]] = b
+            self._deg[a] += 1
+        return b
+
+    def _gather(self, L: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Dense (Omega, xi, mu) restricted to the variables L ([-1] is the robot, then slots)."""
+        slots = L[1:]
+        n = 3 + 2 * len(slots)
+        Om = np.zeros((n, n))
+        xi = np.empty(n)
+        mu = np.empty(n)
+        Om[:3, :3] = self._Oxx
+        xi[:3] = self._xi_x
+        mu[:3] = self._mu_x
+        if not slots:
+            return Om, xi, mu
+        sl = np.asarray(slots, dtype=np.int64)
+        xi[3:] = self._xi_m[sl].ravel()
+        mu[3:] = self._mu_m[sl].ravel()
+        pos = {s: k for k, s in enumerate(slots)}
+        found: dict[tuple[int, int], int] = {}
+        self._gathered = (tuple(L), found)
+        for k, s in enumerate(slots):
+            a = 3 + 2 * k
+            Om[a : a + 2, a : a + 2] = self._diag[s]
+            link = self._Oxm.get(s)
+            if link is not None:
+                Om[:3, a : a + 2] = link
+                Om[a : a + 2, :3] = link.T
+            d = self._deg[s]
+            if d:
+                for nb, b in zip(self._adj[s, :d].tolist(), self._adjb[s, :d].tolist()):
+                    kk = pos.get(nb)
+                    if kk is None or nb < s:
+                        continue
+                    c = 3 + 2 * kk
+                    B = self._pool[b]
+                    Om[a : a + 2, c : c + 2] = B
+                    Om[c : c + 2, a : a + 2] = B.T
+                    found[(s, nb)] = b
+        return Om, xi, mu
+
+    def _scatter(self, L: list[int], Om: np.ndarray, xi: np.ndarray) -> None:
+        """Write a local dense (Omega, xi) back over the variables L."""
+        slots = L[1:]
+        gL, found = getattr(self, "_gathered", ((), {}))
+        known = found if gL == tuple(L) else None
+        self._gathered = ((), {})
+        self._Oxx = Om[:3, :3].copy()
+        self._xi_x = xi[:3].copy()
+        for k, s in enumerate(slots):
+            a = 3 + 2 * k
+            self._diag[s] = Om[a : a + 2, a : a + 2]
+            self._xi_m[s] = xi[a : a + 2]
+            link = Om[:3, a : a + 2]
+            if s in self._Oxm:
+                self._Oxm[s] = link.copy()
+            for kk in range(k + 1, len(slots)):
+                t = slots[kk]
+                c = 3 + 2 * kk
+                B = Om[a : a + 2, c : c + 2]
+                i, j = (s, t) if s < t else (t, s)
+                Bij = B if s < t else B.T
+                b = known.get((i, j), -1) if known is not None else self._find_block(i, j)
+                if b < 0:
+                    if not Bij.any():
+                        continue
+                    b = self._new_block(i, j)
+                self._pool[b] = Bij
+
+    def _assemble(self) -> sp.csr_matrix:
+        n = 3 + 2 * self._n
+        rows: list[np.ndarray] = []
+        cols: list[np.ndarray] = []
+        vals: list[np.ndarray] = []
+        r3, c3 = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
+        rows.append(r3.ravel())
+        cols.append(c3.ravel())
+        vals.append(self._Oxx.ravel())
+        r2, c2 = np.meshgrid(np.arange(2), np.arange(2), indexing="ij")
+        r2, c2 = r2.ravel(), c2.ravel()
+        if self._n:
+            base = 3 + 2 * np.arange(self._n)
+            rows.append((base[:, None] + r2[None, :]).ravel())
+            cols.append((base[:, None] + c2[None, :]).ravel())
+            vals.append(self._diag[: self._n].reshape(-1, 4).ravel())
+        rx, cx = np.meshgrid(np.arange(3), np.arange(2), indexing="ij")
+        for s, link in self._Oxm.items():
+            a = 3 + 2 * s
+            rows += [rx.ravel(), (a + cx).ravel()]
+            cols += [(a + cx).ravel(), rx.ravel()]
+            vals += [link.ravel(), link.ravel()]
+        # each landmark link once, from the smaller slot's adjacency row
+        if self._n:
+            for s in range(self._n):
+                d = self._deg[s]
+                if not d:
+                    continue
+                nb = self._adj[s, :d]
+                bb = self._adjb[s, :d]
+                keep = nb > s
+                if not keep.any():
+                    continue
+                nb, bb = nb[keep], bb[keep]
+                blk = self._pool[bb]  # (k, 2, 2) = Omega[s, nb]
+                a = 3 + 2 * s
+                c = 3 + 2 * nb.astype(np.int64)
+                rows += [(a + r2)[None, :].repeat(len(nb), 0).ravel(), (c[:, None] + c2[None, :]).ravel()]
+                cols += [(c[:, None] + c2[None, :]).ravel(), (a + r2)[None, :].repeat(len(nb), 0).ravel()]
+                vals += [blk.reshape(-1, 4).ravel(), blk.reshape(-1, 4).ravel()]
+        M = sp.coo_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)
+        ).tocsr()
+        return M
