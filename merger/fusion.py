@@ -1,0 +1,230 @@
+"""Information-form map fusion: Probabilistic Robotics section 12.11 / seed Figure C.1, corrected.
+
+Pure core (numpy/scipy, no I/O). Book symbols: ``Omega`` information matrix, ``xi``
+information vector, ``mu`` mean, ``A`` the block rotation, ``Delta`` the book's shift
+(R is motion noise and Q measurement noise in the book; neither appears here).
+
+Corrections applied (shared/reference/seif.md section 7):
+* E8, conventions. ``T_self_peer = (x, y, alpha)`` maps a peer point as
+  ``p_self = R(alpha) p_peer + t`` (rotate, then translate: Kabsch). With
+  ``Tvec = (t, alpha, t, t, ...)``: ``mu' = A mu + Tvec``, ``Omega' = A Omega A^T``,
+  ``xi' = A xi + Omega' Tvec``. The book's form ``xi' = A (xi + Omega Delta)`` with
+  ``Delta = A^T Tvec`` is the same (``transform_posterior_book``, tested). The seed's
+  printed line 5, ``A (xi - Omega^{j->k} Delta)``, and its A with ``+sin`` above the
+  diagonal (a rotation by -alpha) are not used. The same alpha rotates positions and is
+  added to the heading.
+* E9, exact collapse. Instead of ``Omega + F^T inf F`` (Figure C.1 lines 9-10), every
+  variable of every origin maps to one fused variable through a 0/1 matrix ``T_dup``:
+  ``Omega = T_dup^T blockdiag(Omega^i) T_dup``, ``xi = T_dup^T xi_stack``, i.e. the seed's
+  equations 2.3 and 2.4 (add the duplicate's rows, columns and entries, drop it).
+* Both robots' poses are kept as variables (not marginalised), so the fused map carries
+  every peer's pose and covariance.
+* One exact sparse solve for ``mu`` (``splu``); marginal covariances by sparse solves on the
+  needed columns only.
+
+No double counting: the fused map is always rebuilt from the robots' own local posteriors,
+one per origin (a repeated origin raises MergeError), so re-fusing is idempotent. Peers are
+stacked in robot-name order and new landmarks in id order, so the result does not depend
+on the order of ``peers`` (bitwise). Fusing with no peers returns the own posterior
+unchanged (same Omega and xi, same variable order).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from fleetlib import msgs
+from fleetlib.errors import MergeError
+from fleetlib.se2 import wrap_angle
+
+from .posterior import LocalPosterior, Solver, check_frame
+
+MAX_ABS_TRANSLATION_M = 1.0e6
+
+
+def rotation_blocks(n: int, alpha: float) -> sp.csr_matrix:
+    """A = blockdiag([R_alpha 0; 0 1], R_alpha, R_alpha, ...) for a state of size n = 3 + 2N."""
+    c, s = math.cos(alpha), math.sin(alpha)
+    N = (n - 3) // 2
+    rows, cols, vals = [0, 0, 1, 1, 2], [0, 1, 0, 1, 2], [c, -s, s, c, 1.0]
+    for k in range(N):
+        i = 3 + 2 * k
+        rows += [i, i, i + 1, i + 1]
+        cols += [i, i + 1, i, i + 1]
+        vals += [c, -s, s, c]
+    return sp.csr_matrix((vals, (rows, cols)), shape=(n, n))
+
+
+def shift_vector(n: int, T) -> np.ndarray:
+    """Tvec = (t_x, t_y, alpha, t_x, t_y, t_x, t_y, ...) (seif.md E8)."""
+    v = np.empty(n)
+    v[0:3] = (float(T[0]), float(T[1]), float(T[2]))
+    v[3::2] = float(T[0])
+    v[4::2] = float(T[1])
+    return v
+
+
+def transform_mean(mu: np.ndarray, T) -> np.ndarray:
+    """mu' = A mu + Tvec (heading not wrapped)."""
+    n = mu.shape[0]
+    return rotation_blocks(n, float(T[2])) @ mu + shift_vector(n, T)
+
+
+def transform_posterior(post: LocalPosterior, T_self_peer) -> tuple[sp.csr_matrix, np.ndarray]:
+    """(Omega', xi') of ``post`` expressed in the frame where ``post.frame`` has pose T_self_peer."""
+    return transform_information(post.Omega, post.xi, T_self_peer)
+
+
+def transform_information(Omega: sp.spmatrix, xi: np.ndarray, T) -> tuple[sp.csr_matrix, np.ndarray]:
+    n = Omega.shape[0]
+    A = rotation_blocks(n, float(T[2]))
+    # Omega^{j->k} = A Omega^j A^T   (Figure C.1 line 4; seif.md section 7)
+    Omega_t = sp.csr_matrix(A @ Omega @ A.T)
+    # xi^{j->k} = A xi^j + Omega^{j->k} Tvec   (seif.md E8, Kabsch form of Figure C.1 line 5)
+    xi_t = A @ xi + Omega_t @ shift_vector(n, T)
+    return Omega_t, xi_t
+
+
+def transform_posterior_book(post: LocalPosterior, T_self_peer) -> tuple[sp.csr_matrix, np.ndarray]:
+    """The book's form: Delta = A^T Tvec, xi' = A (xi + Omega Delta). Same result (tested)."""
+    n = post.n
+    A = rotation_blocks(n, float(T_self_peer[2]))
+    # Delta = A^T Tvec   (seif.md E8)
+    Delta = A.T @ shift_vector(n, T_self_peer)
+    # Omega^{j->k} = A Omega^j A^T
+    Omega_t = sp.csr_matrix(A @ post.Omega @ A.T)
+    # xi^{j->k} = A (xi^j + Omega^j Delta)   (book 12.11, translate then rotate)
+    xi_t = A @ (post.xi + post.Omega @ Delta)
+    return Omega_t, xi_t
+
+
+@dataclass(frozen=True, eq=False)
+class FusedMap:
+    """A fused map in the own frame; every origin's pose kept as a variable."""
+
+    robot: str
+    frame: str
+    pose: np.ndarray                                   # own pose (x, y, theta), theta wrapped
+    pose_cov: np.ndarray                               # 3x3
+    peer_poses: dict[str, tuple[np.ndarray, np.ndarray]]
+    landmarks: dict[int, tuple[np.ndarray, np.ndarray]]
+    merged_with: tuple[str, ...]
+    T_self_peer: dict[str, np.ndarray]
+    Omega: sp.csr_matrix
+    xi: np.ndarray
+    mu: np.ndarray                                     # exact Omega^-1 xi (headings unwrapped)
+    slices: dict[tuple, slice] = field(default_factory=dict)  # ("robot", name) / ("landmark", id)
+    versions: dict[str, int] = field(default_factory=dict)    # version of each origin used
+
+    @property
+    def n(self) -> int:
+        return self.Omega.shape[0]
+
+
+def _check_transform(name: str, T) -> np.ndarray:
+    T = np.asarray(T, dtype=float).reshape(-1)
+    if T.shape != (3,) or not np.all(np.isfinite(T)):
+        raise MergeError(f"T_self_peer for {name!r}: need 3 finite numbers, got {T.tolist()}")
+    if np.hypot(T[0], T[1]) > MAX_ABS_TRANSLATION_M:
+        raise MergeError(f"T_self_peer for {name!r}: absurd translation {np.hypot(T[0], T[1]):.3g} m")
+    return T
+
+
+def fuse(self_post: LocalPosterior, peers=(), *, marginals: bool = True) -> FusedMap:
+    """Fuse the own posterior with peers' posteriors, each given with its T_self_peer.
+
+    ``peers``: iterable of ``(LocalPosterior, T_self_peer)``. Raises MergeError for a
+    repeated origin, a peer named like self, a wrong frame or an absurd transform.
+    """
+    check_frame(self_post.robot, self_post.frame)
+    peer_list: list[tuple[LocalPosterior, np.ndarray]] = []
+    seen = {self_post.robot}
+    for post, T in peers:
+        if post.robot in seen:
+            raise MergeError(f"origin {post.robot!r} given twice: each origin is counted exactly once")
+        seen.add(post.robot)
+        check_frame(post.robot, post.frame)
+        peer_list.append((post, _check_transform(post.robot, T)))
+    peer_list.sort(key=lambda pt: pt[0].robot)  # order-independent (commutative) stacking
+
+    # Layout: own pose, own landmarks (own order), peer poses (name order), new landmarks (id order).
+    slices: dict[tuple, slice] = {("robot", self_post.robot): slice(0, 3)}
+    for k, j in enumerate(self_post.ids):
+        slices[("landmark", int(j))] = slice(3 + 2 * k, 5 + 2 * k)
+    n = self_post.n
+    for post, _T in peer_list:
+        slices[("robot", post.robot)] = slice(n, n + 3)
+        n += 3
+    new_ids = sorted({int(j) for post, _ in peer_list for j in post.ids} - {int(j) for j in self_post.ids})
+    for j in new_ids:
+        slices[("landmark", j)] = slice(n, n + 2)
+        n += 2
+
+    def selector(post: LocalPosterior) -> sp.csr_matrix:
+        """M (n_i x n): row r of the origin's state -> its fused variable (a block of T_dup)."""
+        target = [slices[("robot", post.robot)].start + r for r in range(3)]
+        for j in post.ids:
+            s = slices[("landmark", int(j))].start
+            target += [s, s + 1]
+        return sp.csr_matrix((np.ones(post.n), (np.arange(post.n), np.array(target))), shape=(post.n, n))
+
+    # Omega = T_dup^T blockdiag(Omega^k, Omega^{j->k}, ...) T_dup = sum_i M_i^T Omega^i M_i
+    # xi    = T_dup^T (xi^k; xi^{j->k}; ...)                    = sum_i M_i^T xi^i
+    # (seif.md E9; seed equations 2.3 and 2.4; exact limit of Figure C.1 lines 9-10)
+    if not peer_list:
+        Omega = sp.csr_matrix(self_post.Omega, copy=True)
+        xi = self_post.xi.copy()
+    else:
+        M = selector(self_post)
+        Omega = M.T @ self_post.Omega @ M
+        xi = M.T @ self_post.xi
+        for post, T in peer_list:
+            Omega_t, xi_t = transform_posterior(post, T)
+            M = selector(post)
+            Omega = Omega + M.T @ Omega_t @ M
+            xi = xi + M.T @ xi_t
+        Omega = sp.csr_matrix(Omega)
+        Omega = sp.csr_matrix(0.5 * (Omega + Omega.T))  # exact symmetry after rounding
+
+    solver = Solver(Omega)
+    # mu = Omega^-1 xi   (one exact sparse solve, seif.md section 7)
+    mu = solver.mean(xi)
+    keys = list(slices)
+    if marginals:
+        covs = solver.marginals([slices[k].start for k in keys], [slices[k].stop - slices[k].start for k in keys])
+    else:
+        covs = [np.full((slices[k].stop - slices[k].start,) * 2, np.nan) for k in keys]
+    cov_of = dict(zip(keys, covs))
+
+    def pose_of(name):
+        s = slices[("robot", name)]
+        p = mu[s].copy()
+        p[2] = wrap_angle(p[2])
+        return p, cov_of[("robot", name)]
+
+    pose, pose_cov = pose_of(self_post.robot)
+    landmarks = {k[1]: (mu[slices[k]].copy(), cov_of[k]) for k in keys if k[0] == "landmark"}
+    names = tuple(post.robot for post, _ in peer_list)
+    versions = {self_post.robot: int(self_post.version)}
+    versions.update({post.robot: int(post.version) for post, _ in peer_list})
+    return FusedMap(robot=self_post.robot, frame=self_post.frame, pose=pose, pose_cov=pose_cov,
+                    peer_poses={nm: pose_of(nm) for nm in names}, landmarks=landmarks, merged_with=names,
+                    T_self_peer={post.robot: T.copy() for post, T in peer_list}, Omega=Omega, xi=xi, mu=mu,
+                    slices=slices, versions=versions)
+
+
+def to_merged_msg(fused: FusedMap, stamp: float = 0.0, bytes_exchanged: int = 0) -> msgs.Merged:
+    """The ``robot/<name>/merged`` payload of a fused map."""
+    return msgs.Merged(
+        stamp=float(stamp), frame=fused.frame, pose=[float(v) for v in fused.pose],
+        pose_cov=fused.pose_cov.tolist(),
+        landmarks=[msgs.LandmarkEstimate(id=int(j), mean=m.tolist(), cov=C.tolist())
+                   for j, (m, C) in sorted(fused.landmarks.items())],
+        merged_with=list(fused.merged_with),
+        T_self_peer={nm: [float(v) for v in T] for nm, T in fused.T_self_peer.items()},
+        peer_poses={nm: [float(v) for v in p] for nm, (p, _C) in fused.peer_poses.items()},
+        bytes_exchanged=int(bytes_exchanged))
