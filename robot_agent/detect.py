@@ -88,6 +88,8 @@ class DetectorConfig:
     max_fit_rms_m: float = 0.05        # reject fits whose RMS surface residual exceeds this
     max_size_ratio: float = 1.6        # reject blobs this much larger than the target at its range
     fit_iterations: int = 8
+    occlusion_ring_px: int = 2         # pixels around a blob searched for a nearer occluder ...
+    occlusion_margin_m: float = 0.05   # ... nearer than the blob's near surface by this much
 
     @classmethod
     def from_camera(cls, camera: object, **overrides: object) -> "DetectorConfig":
@@ -135,6 +137,7 @@ class Detection:
     depth_pixels: int = 0              # interior pixels used by the fit
     fit_rms_m: float = 0.0             # RMS residual of the surface points to the fitted shape
     center_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # fitted centre, robot frame (x fwd, y left, z up)
+    occluded: bool = False             # something nearer borders the blob (ranged from the visible surface only)
 
     def to_msg(self) -> msgs.Detection:
         return msgs.Detection(range=float(self.range_m), bearing=float(self.bearing_rad),
@@ -223,6 +226,62 @@ def fit_center(points: np.ndarray, radius: float, c0: np.ndarray,
             break
     res = np.linalg.norm(P - c, axis=1) - radius
     return c, res
+
+
+def fit_distance_on_ray(points: np.ndarray, radius: float, a: np.ndarray, s0: float,
+                        iterations: int = 8) -> tuple[float, np.ndarray]:
+    """Distance s of a sphere's centre c = s * a along the known unit direction a (Gauss-Newton).
+
+    Minimises sum_i (|p_i - s a| - radius)^2 over s; returns (s, residuals).
+    """
+    P = np.asarray(points, dtype=np.float64)
+    a = np.asarray(a, dtype=np.float64)
+    s = float(s0)
+    for _ in range(iterations):
+        d = P - s * a
+        n = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+        res = n - radius                      # r_i = |p_i - s a| - radius
+        J = -(d @ a) / n                      # dr_i/ds = -(p_i - s a) . a / |p_i - s a|
+        step = -float(J @ res) / max(float(J @ J), 1e-12)
+        s += step
+        if abs(step) < 1e-7:
+            break
+    return s, np.linalg.norm(P - s * a, axis=1) - radius
+
+
+def silhouette_axis(u: np.ndarray, v: np.ndarray, fx: float, fy: float, cx: float,
+                    cy: float) -> np.ndarray:
+    """Unit direction (robot frame) of the axis of the viewing cone through pixels (u, v).
+
+    A sphere's silhouette is a circular cone about the ray to its centre, so the mean of its
+    pixels' unit rays, each weighted by the pixel's solid angle (proportional to cos^3 of its
+    angle to the optical axis), points at the centre (sub-pixel, no perspective bias).
+    """
+    rays = backproject(u, v, np.ones(np.shape(u)), fx, fy, cx, cy)     # (1, y, z) per pixel
+    norm = np.linalg.norm(rays, axis=1)
+    w = 1.0 / norm ** 3                       # solid angle of a pixel ~ cos^3(theta)
+    m = (rays / norm[:, None] * w[:, None]).sum(axis=0)
+    return m / np.linalg.norm(m)
+
+
+def _inliers(res: np.ndarray) -> np.ndarray:
+    """Residuals within 3 robust sigmas (and at least 1 cm) of their median."""
+    med = float(np.median(res))
+    mad = 1.4826 * float(np.median(np.abs(res - med)))
+    return np.abs(res - med) <= max(3.0 * mad, 0.01)
+
+
+def _is_occluded(blob: np.ndarray, z_all: np.ndarray, z_blob: np.ndarray,
+                 cfg: DetectorConfig) -> bool:
+    """True when a pixel just outside the blob is nearer than the blob: something hides part of it."""
+    k = 2 * cfg.occlusion_ring_px + 1
+    ring = cv2.dilate(blob.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool) & ~blob
+    zr = z_all[ring]
+    zr = zr[(zr >= cfg.depth_min_m) & (zr <= cfg.depth_max_m)]
+    if zr.size == 0:
+        return False
+    near = float(np.percentile(z_blob, 10)) - cfg.occlusion_margin_m
+    return bool((zr < near).any())
 
 
 def _hue_tolerances(hues: list[float], cfg: DetectorConfig) -> list[float]:
@@ -347,25 +406,38 @@ def _measure(t: Target, blob: np.ndarray, area: int, bbox: tuple[int, int, int, 
     rows, cols = np.nonzero(interior)
     pts = backproject(cols[valid] + 0.5, rows[valid] + 0.5, z[valid], fx, fy, cx, cy)
     r = t.radius_m
+    occluded = _is_occluded(blob, z_all, z[valid], cfg)
     if t.shape == "cylinder":
         pts = pts[:, :2]                      # a vertical cylinder: a circle in the ground plane
-    # Initial guess: the mean viewing ray, at the median surface distance plus the radius.
-    dirs = pts / np.linalg.norm(pts, axis=1, keepdims=True)
-    ray = dirs.mean(axis=0)
-    ray /= np.linalg.norm(ray)
-    c0 = ray * (float(np.median(np.linalg.norm(pts, axis=1))) + r)
-    c, res = fit_center(pts, r, c0, cfg.fit_iterations)
-    # Drop outliers (beyond 3 robust sigmas, at least 1 cm) and refit.
-    mad = 1.4826 * float(np.median(np.abs(res - np.median(res))))
-    keep = np.abs(res) <= max(3.0 * mad, 0.01)
-    if int(keep.sum()) >= cfg.min_depth_pixels and not keep.all():
-        c, res = fit_center(pts[keep], r, c, cfg.fit_iterations)
+    surface = np.linalg.norm(pts, axis=1)
+    if t.shape == "sphere" and not occluded:
+        # Whole silhouette visible: its cone's axis is the direction to the centre; fit only
+        # the distance along it (one well-conditioned unknown).
+        rows_all, cols_all = np.nonzero(blob)
+        a = silhouette_axis(cols_all + 0.5, rows_all + 0.5, fx, fy, cx, cy)
+        s0 = float(np.median(surface)) + r
+        s_fit, res = fit_distance_on_ray(pts, r, a, s0, cfg.fit_iterations)
+        keep = _inliers(res)
+        if int(keep.sum()) >= cfg.min_depth_pixels and not keep.all():
+            s_fit, res = fit_distance_on_ray(pts[keep], r, a, s_fit, cfg.fit_iterations)
+        c = a * s_fit
+    else:
+        # Partly hidden (or a band): fit the whole centre to the visible surface points.
+        # Initial guess: the mean viewing ray, at the median surface distance plus the radius.
+        dirs = pts / surface[:, None]
+        ray = dirs.mean(axis=0)
+        ray /= np.linalg.norm(ray)
+        c0 = ray * (float(np.median(surface)) + r)
+        c, res = fit_center(pts, r, c0, cfg.fit_iterations)
+        keep = _inliers(res)
+        if int(keep.sum()) >= cfg.min_depth_pixels and not keep.all():
+            c, res = fit_center(pts[keep], r, c, cfg.fit_iterations)
     rms = float(np.sqrt(np.mean(res * res)))
     if not np.all(np.isfinite(c)) or rms > cfg.max_fit_rms_m:
         return "bad_fit"
     dist = float(np.linalg.norm(c))
     # The fitted centre must lie behind the visible surface.
-    if not dist > float(np.median(np.linalg.norm(pts, axis=1))):
+    if not dist > float(np.median(surface)):
         return "bad_fit"
     if not (cfg.depth_min_m <= dist - r <= cfg.depth_max_m):
         return "out_of_range"
@@ -384,7 +456,7 @@ def _measure(t: Target, blob: np.ndarray, area: int, bbox: tuple[int, int, int, 
     cz = float(c[2]) if c.shape[0] == 3 else 0.0
     return Detection(range_m=range_m, bearing_rad=bearing, pixels=area, id=t.id, robot=t.robot,
                      u=float(centroid[0]), v=float(centroid[1]), depth_pixels=int(len(res)),
-                     fit_rms_m=rms, center_m=(float(c[0]), float(c[1]), cz))
+                     fit_rms_m=rms, center_m=(float(c[0]), float(c[1]), cz), occluded=occluded)
 
 
 def targets_from_fleet(fleet: object, self_name: str | None = None) -> list[Target]:

@@ -1,0 +1,153 @@
+"""Test helper: render RGB-D images of tiny pybullet scenes with the project's camera conventions.
+
+Used by tests/test_detect.py to check the detector on images rendered by the same renderer
+the simulator uses (pybullet's ER_TINY_RENDERER), not on hand-painted arrays.
+
+Camera conventions (identical to the simulator's): a pinhole camera at the robot centre,
+``mount_height_m`` above the ground, optical axis along the robot heading, horizontal field
+of view ``hfov_deg``; fx = fy = (width / 2) / tan(hfov / 2), cx = width / 2, cy = height / 2,
+pixel column i has its centre at u = i + 0.5. ``rgb`` is uint8 (H, W, 3), top row first;
+``depth`` is float32 (H, W) Z-depth in metres, 0.0 outside [depth_min_m, depth_max_m], with
+seeded Gaussian noise of sigma ``depth_noise_m * z**2 / 4`` (the fleet file's depth model).
+
+Each ``Scene`` owns its own pybullet DIRECT client (disconnect with ``close()``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+
+GREY = (0.5, 0.5, 0.5)
+BROWN = (0.35, 0.25, 0.2)
+GROUND = (0.75, 0.75, 0.72)
+ROBOT_BODY_RADIUS_M = 0.177
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+
+def intrinsics(width: int = 160, height: int = 120, hfov_deg: float = 57.0) -> Intrinsics:
+    """The project's pinhole intrinsics for an image of ``width`` x ``height``."""
+    fx = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
+    return Intrinsics(width, height, fx, fx, width / 2.0, height / 2.0)
+
+
+class Scene:
+    """A tiny pybullet world: ground plane, balls on bars, boxes, robot bodies with a band."""
+
+    def __init__(self) -> None:
+        self.client = p.connect(p.DIRECT)
+        ground_vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[20, 20, 0.005],
+                                         rgbaColor=[*GROUND, 1], physicsClientId=self.client)
+        p.createMultiBody(0, -1, ground_vis, basePosition=[0, 0, -0.005],
+                          physicsClientId=self.client)
+
+    def close(self) -> None:
+        p.disconnect(self.client)
+
+    def __enter__(self) -> "Scene":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- bodies -----------------------------------------------------------------------
+    def _body(self, vis: int, pos: tuple[float, float, float]) -> int:
+        return p.createMultiBody(0, -1, vis, basePosition=list(pos), physicsClientId=self.client)
+
+    def add_ball(self, xy: tuple[float, float], color: tuple[float, float, float],
+                 radius_m: float = 0.10, height_m: float = 0.30) -> list[int]:
+        """A coloured sphere centred at (x, y, height_m) on a thin grey bar; returns body ids."""
+        c = self.client
+        ball = p.createVisualShape(p.GEOM_SPHERE, radius=radius_m, rgbaColor=[*color, 1],
+                                   physicsClientId=c)
+        bar_len = max(height_m - radius_m, 0.01)
+        bar = p.createVisualShape(p.GEOM_CYLINDER, radius=0.01, length=bar_len,
+                                  rgbaColor=[*GREY, 1], physicsClientId=c)
+        return [self._body(ball, (xy[0], xy[1], height_m)),
+                self._body(bar, (xy[0], xy[1], bar_len / 2.0))]
+
+    def add_box(self, center: tuple[float, float], size: tuple[float, float],
+                color: tuple[float, float, float] = GREY, height_m: float = 0.6) -> int:
+        """An axis-aligned box standing on the ground (a wall segment or an obstacle)."""
+        vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[size[0] / 2, size[1] / 2, height_m / 2],
+                                  rgbaColor=[*color, 1], physicsClientId=self.client)
+        return self._body(vis, (center[0], center[1], height_m / 2.0))
+
+    def add_robot(self, xy: tuple[float, float], marker_color: tuple[float, float, float],
+                  band_height_m: float = 0.30, band_width_m: float = 0.08) -> list[int]:
+        """A dark cylinder body (radius 0.177 m, 0.4 m tall) with a coloured band at camera height.
+
+        The band is a section of the body itself (same radius, no z-fighting): dark below,
+        coloured from band_height_m -/+ band_width_m / 2, dark above up to 0.4 m.
+        """
+        c = self.client
+        r = ROBOT_BODY_RADIUS_M
+        lo, hi = band_height_m - band_width_m / 2.0, band_height_m + band_width_m / 2.0
+        ids = []
+        for z0, z1, color in ((0.0, lo, (0.2, 0.2, 0.2)), (lo, hi, marker_color),
+                              (hi, 0.40, (0.2, 0.2, 0.2))):
+            vis = p.createVisualShape(p.GEOM_CYLINDER, radius=r, length=z1 - z0,
+                                      rgbaColor=[*color, 1], physicsClientId=c)
+            ids.append(self._body(vis, (xy[0], xy[1], (z0 + z1) / 2.0)))
+        return ids
+
+    def move(self, body: int, xyz: tuple[float, float, float]) -> None:
+        p.resetBasePositionAndOrientation(body, list(xyz), [0, 0, 0, 1],
+                                          physicsClientId=self.client)
+
+    def remove(self, bodies: int | list[int]) -> None:
+        for b in [bodies] if isinstance(bodies, int) else bodies:
+            p.removeBody(b, physicsClientId=self.client)
+
+    # -- camera -----------------------------------------------------------------------
+    def render(self, pose: tuple[float, float, float] = (0.0, 0.0, 0.0), *, width: int = 160,
+               height: int = 120, hfov_deg: float = 57.0, mount_height_m: float = 0.30,
+               depth_min_m: float = 0.5, depth_max_m: float = 5.0, depth_noise_m: float = 0.005,
+               rng: np.random.Generator | None = None, pixel_center_fix: bool = True,
+               ) -> tuple[np.ndarray, np.ndarray, Intrinsics]:
+        """Render (rgb uint8 HxWx3, z-depth float32 HxW, intrinsics) from robot pose (x, y, theta)."""
+        K = intrinsics(width, height, hfov_deg)
+        x, y, th = pose
+        eye = [x, y, mount_height_m]
+        target = [x + math.cos(th), y + math.sin(th), mount_height_m]
+        view = p.computeViewMatrix(eye, target, [0, 0, 1], physicsClientId=self.client)
+        vfov_deg = math.degrees(2.0 * math.atan((height / 2.0) / K.fy))
+        near, far = 0.05, 20.0
+        proj = list(p.computeProjectionMatrixFOV(vfov_deg, width / height, near, far,
+                                                 physicsClientId=self.client))
+        # TinyRenderer samples column i at u = i and row j at v = j + 1 (measured: a ball on
+        # the optical axis is centred on column 80 and row 59, where the convention wants
+        # 79.5 and 59.5): shift the image half a pixel left and down so centres are at i + 0.5.
+        if pixel_center_fix:
+            proj[8] += 1.0 / width     # x_ndc = -P00 x / z - P02  (column-major index 8 = P02)
+            proj[9] += 1.0 / height    # y_ndc = -P11 y / z - P12  (index 9 = P12; v grows down)
+        _, _, rgba, zbuf, _ = p.getCameraImage(width, height, view, proj,
+                                               renderer=p.ER_TINY_RENDERER,
+                                               physicsClientId=self.client)
+        rgba = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)
+        zbuf = np.asarray(zbuf, dtype=np.float64).reshape(height, width)
+        # OpenGL depth buffer in [0, 1] -> linear z-depth along the optical axis.
+        z = far * near / (far - (far - near) * zbuf)
+        if rng is not None and depth_noise_m > 0:
+            z = z + rng.normal(0.0, 1.0, z.shape) * depth_noise_m * z * z / 4.0
+        z[(z < depth_min_m) | (z > depth_max_m)] = 0.0
+        return np.ascontiguousarray(rgba[:, :, :3]), z.astype(np.float32), K
+
+
+def robot_frame(pose: tuple[float, float, float], xy: tuple[float, float]) -> tuple[float, float]:
+    """True (range_m, bearing_rad) in the plane from a robot at ``pose`` to world point ``xy``."""
+    dx, dy = xy[0] - pose[0], xy[1] - pose[1]
+    bearing = math.atan2(dy, dx) - pose[2]
+    return math.hypot(dx, dy), math.atan2(math.sin(bearing), math.cos(bearing))
