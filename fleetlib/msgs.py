@@ -140,6 +140,19 @@ class Clock(Msg, kw_only=True):
     step: int = 0
 
 
+class SimStatus(Msg, kw_only=True):
+    """The simulator's health (``sim/status``, ~1 Hz): drop counters, lockstep stalls."""
+
+    SCHEMA = "SimStatus/1"
+    real_time_factor: float = 0.0
+    dropped: dict[str, int] = {}       # key expression -> malformed/hostile messages dropped
+    robots: list[str] = []
+    lockstep: bool = False
+    stalls: int = 0                    # lockstep waits that hit the stall timeout
+    alive: list[str] = []              # robots with a live agent (liveliness token)
+    step: int = 0
+
+
 class Truth(Msg, kw_only=True):
     SCHEMA = "Truth/1"
     pose: list[float]

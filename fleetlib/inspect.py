@@ -1,0 +1,262 @@
+"""Inspection tools (the seed's ``rostopic list/echo/pub`` view): keys, echo, drive.
+
+``fleet keys [--seconds S]``     live key expressions with message rate (Hz) and mean size
+``fleet echo KEYEXPR [--count N]`` decoded messages, big byte fields as ``<N bytes>``
+``fleet drive NAME V W [--seconds S]`` cmd_vel at 10 Hz for S seconds, then a stop
+
+Each opens one Zenoh session (fleetlib.bus) that connects to ``--connect`` (default:
+the first ``network.listen`` of ./fleet.toml when that file exists, else
+tcp/127.0.0.1:7447) and listens on ``--listen`` (default tcp/127.0.0.1:0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from collections import defaultdict
+
+from . import keys, msgs
+from .bus import NetConfig, open_session, payload_bytes
+from .errors import ConfigError, MessageError
+
+log = logging.getLogger(__name__)
+
+FALLBACK_CONNECT = "tcp/127.0.0.1:7447"
+BYTES_SHOWN = 32             # byte fields longer than this print as <N bytes>
+
+
+def default_connect() -> list[str]:
+    """The sim's endpoint: ./fleet.toml's network.listen, else tcp/127.0.0.1:7447."""
+    if os.path.exists("fleet.toml"):
+        try:
+            from .config import load
+
+            listen = [ep for ep in load("fleet.toml").network.listen if not ep.endswith(":0")]
+            if listen:
+                return listen[:1]
+        except ConfigError as e:
+            log.warning("./fleet.toml is invalid (%s); connecting to %s", str(e).splitlines()[0], FALLBACK_CONNECT)
+    return [FALLBACK_CONNECT]
+
+
+def _net_args(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--connect", action="append", metavar="ENDPOINT", help="endpoint to connect to (default: the sim's)")
+    ap.add_argument("--listen", action="append", metavar="ENDPOINT", help="where this tool listens (default tcp/127.0.0.1:0)")
+
+
+def _open(args) -> object:
+    net = NetConfig(
+        mode="peer",
+        listen=tuple(args.listen) if args.listen else ("tcp/127.0.0.1:0",),
+        connect=tuple(args.connect) if args.connect else tuple(default_connect()),
+    )
+    return open_session(net)
+
+
+def _parse(ap: argparse.ArgumentParser, argv):
+    try:
+        return ap.parse_args(argv), 0
+    except SystemExit as e:
+        return None, (2 if e.code else 0)
+
+
+class _Interrupt:
+    """SIGINT/SIGTERM set an event; the command exits 130/143."""
+
+    def __init__(self):
+        self.event = threading.Event()
+        self.signum = 0
+        self._old = {}
+
+    def __enter__(self):
+        for s in (signal.SIGINT, signal.SIGTERM):
+            self._old[s] = signal.signal(s, self._handle)
+        return self
+
+    def _handle(self, signum, _frame):
+        self.signum = signum
+        self.event.set()
+
+    def __exit__(self, *exc):
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        return False
+
+    def status(self, ok: int = 0) -> int:
+        return 128 + self.signum if self.signum else ok
+
+
+def summarize(obj, limit: int = BYTES_SHOWN):
+    """Replace big byte strings by '<N bytes>' (recursively) for printing."""
+    if isinstance(obj, (bytes, bytearray, memoryview)):
+        return f"<{len(obj)} bytes>" if len(obj) > limit else bytes(obj).hex()
+    if isinstance(obj, dict):
+        return {str(k): summarize(v, limit) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [summarize(v, limit) for v in obj]
+    return obj
+
+
+# -- fleet keys -----------------------------------------------------------------------------
+def keys_main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="fleet keys", description="List live key expressions with rate and size.")
+    ap.add_argument("--seconds", type=float, default=3.0, help="how long to listen (default 3)")
+    ap.add_argument("--json", action="store_true", help="one JSON object instead of a table")
+    _net_args(ap)
+    args, rc = _parse(ap, argv)
+    if args is None:
+        return rc
+    stats: dict[str, list] = defaultdict(lambda: [0, 0, None, None])   # count, bytes, first, last
+    lock = threading.Lock()
+
+    def on_sample(sample) -> None:
+        now = time.monotonic()
+        n = len(payload_bytes(sample))
+        with lock:
+            s = stats[str(sample.key_expr)]
+            s[0] += 1
+            s[1] += n
+            s[2] = now if s[2] is None else s[2]
+            s[3] = now
+
+    with _Interrupt() as intr:
+        session = _open(args)
+        try:
+            sub = session.declare_subscriber(keys.EVERYTHING, on_sample)
+            t0 = time.monotonic()
+            intr.event.wait(max(args.seconds, 0.0))
+            elapsed = time.monotonic() - t0
+            tokens = []
+            try:
+                for reply in session.liveliness().get(keys.EVERYTHING, timeout=1.0):
+                    if reply.ok is not None:
+                        tokens.append(str(reply.ok.key_expr))
+            except Exception as e:  # noqa: BLE001 - liveliness listing is best effort
+                log.debug("liveliness query failed: %s", e)
+            sub.undeclare()
+        finally:
+            session.close()
+        with lock:
+            rows = []
+            for key in sorted(stats):
+                count, nbytes, first, last = stats[key]
+                span = (last - first) if count > 1 else 0.0
+                rate = (count - 1) / span if span > 0 else count / max(elapsed, 1e-9)
+                rows.append({"key": key, "rate_hz": rate, "mean_bytes": nbytes / count, "messages": count})
+        tokens = sorted(set(tokens))
+        if args.json:
+            print(json.dumps({"keys": rows, "liveliness": tokens, "seconds": elapsed}))
+        else:
+            _print_table(rows, tokens, elapsed)
+        return intr.status(0)
+
+
+def _print_table(rows, tokens, elapsed: float) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"live key expressions ({elapsed:.1f} s)")
+    table.add_column("key expression")
+    table.add_column("rate Hz", justify="right")
+    table.add_column("mean size B", justify="right")
+    table.add_column("messages", justify="right")
+    for r in rows:
+        table.add_row(r["key"], f"{r['rate_hz']:.1f}", f"{r['mean_bytes']:.0f}", str(r["messages"]))
+    for t in tokens:
+        table.add_row(t, "token", "", "")
+    Console(width=max(100, 0)).print(table)
+
+
+# -- fleet echo -----------------------------------------------------------------------------
+def echo_main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="fleet echo", description="Print decoded messages of a key expression.")
+    ap.add_argument("keyexpr", help="key expression, e.g. robot/turtlebot1/odom or 'robot/*/odom'")
+    ap.add_argument("--count", type=int, default=0, help="stop after N messages (default: until interrupted)")
+    ap.add_argument("--seconds", type=float, default=0.0, help="stop after S seconds (default: no limit)")
+    _net_args(ap)
+    args, rc = _parse(ap, argv)
+    if args is None:
+        return rc
+    done = threading.Event()
+    lock = threading.Lock()
+    printed = [0]
+
+    def on_sample(sample) -> None:
+        data = payload_bytes(sample)
+        try:
+            obj = summarize(msgs.decode_any(data))
+        except MessageError as e:
+            obj = {"undecodable": f"<{len(data)} bytes>", "error": str(e)}
+        with lock:
+            if done.is_set():
+                return
+            print(f"{sample.key_expr}: {json.dumps(obj, default=str)}", flush=True)
+            printed[0] += 1
+            if args.count and printed[0] >= args.count:
+                done.set()
+
+    with _Interrupt() as intr:
+        session = _open(args)
+        try:
+            sub = session.declare_subscriber(args.keyexpr, on_sample)
+            deadline = time.monotonic() + args.seconds if args.seconds > 0 else None
+            while not done.is_set() and not intr.event.is_set():
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+                done.wait(0.1)
+            done.set()
+            sub.undeclare()
+        finally:
+            session.close()
+        if args.count and printed[0] < args.count and not intr.signum:
+            return 1
+        return intr.status(0)
+
+
+# -- fleet drive ----------------------------------------------------------------------------
+def drive_main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="fleet drive", description="Drive one robot: cmd_vel at 10 Hz, then a stop.")
+    ap.add_argument("name", help="robot name")
+    ap.add_argument("v", type=float, help="linear velocity m/s")
+    ap.add_argument("w", type=float, help="angular velocity rad/s")
+    ap.add_argument("--seconds", type=float, default=2.0, help="how long to drive (default 2)")
+    ap.add_argument("--rate", type=float, default=10.0, help="command rate Hz (default 10)")
+    ap.add_argument("--wait", type=float, default=5.0, help="seconds to wait for the simulator's subscriber")
+    _net_args(ap)
+    args, rc = _parse(ap, argv)
+    if args is None:
+        return rc
+    if not keys.is_valid_chunk(args.name):
+        print(f"fleet drive: {args.name!r} is not a valid robot name", file=sys.stderr)
+        return 2
+    with _Interrupt() as intr:
+        session = _open(args)
+        try:
+            pub = session.declare_publisher(keys.cmd_vel(args.name))
+            deadline = time.monotonic() + args.wait
+            while not pub.matching_status.matching and time.monotonic() < deadline and not intr.event.is_set():
+                time.sleep(0.02)
+            if not pub.matching_status.matching:
+                print(f"fleet drive: nobody subscribes to {keys.cmd_vel(args.name)}; is the simulator running?",
+                      file=sys.stderr)
+                return intr.status(1)
+            period = 1.0 / max(args.rate, 0.1)
+            end = time.monotonic() + args.seconds
+            nxt = time.monotonic()
+            while time.monotonic() < end and not intr.event.is_set():
+                pub.put(msgs.encode(msgs.CmdVel(linear=args.v, angular=args.w)))
+                nxt += period
+                intr.event.wait(max(nxt - time.monotonic(), 0.0))
+            for _ in range(3):
+                pub.put(msgs.encode(msgs.CmdVel(linear=0.0, angular=0.0)))
+                time.sleep(0.02)
+            pub.undeclare()
+        finally:
+            session.close()
+        return intr.status(0)

@@ -1,0 +1,103 @@
+"""An aligned RGB-D camera per robot, rendered with pybullet's tiny renderer (no GUI).
+
+Conventions (robot_agent's perception relies on them exactly):
+- a pinhole camera at the robot centre (x, y of the base) at height
+  ``sensors.camera.mount_height_m``, optical axis along the robot heading, horizontal
+  field of view ``hfov_deg``;
+- fx = fy = (width / 2) / tan(hfov / 2), cx = width / 2, cy = height / 2; pixel column i
+  has its centre at u = i + 0.5 (u right, v down, row 0 is the top);
+- a point at robot-frame (forward x_r, left y_r, up z_r relative to the camera height)
+  projects to u = cx + fx * (-y_r / x_r), v = cy + fy * (-z_r / x_r);
+- ``rgb`` is rgb8, row-major, top row first; ``depth`` is float32 Z-depth in metres
+  (distance along the optical axis), 0.0 where the return lies outside
+  [depth_min_m, depth_max_m]; valid depths carry Gaussian noise of sigma
+  depth_noise_m * z^2 / (4 m^2) (Kinect-like growth with range).
+- The near plane (0.2 m) lies beyond the robot's own body (radius 0.177 m), so a
+  camera never sees its own robot.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from fleetlib.config import CameraCfg
+
+NEAR_M = 0.20
+LIGHT_DIRECTION = (0.4, 0.3, 1.0)
+
+
+def intrinsics(cam: CameraCfg) -> tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) of the pinhole model above."""
+    fx = (cam.width / 2.0) / math.tan(math.radians(cam.hfov_deg) / 2.0)
+    return fx, fx, cam.width / 2.0, cam.height / 2.0
+
+
+def project(cam: CameraCfg, x_r: float, y_r: float, z_r: float) -> tuple[float, float] | None:
+    """Pixel (u, v) of a robot-frame point (z_r relative to the camera height), or None behind."""
+    if x_r <= 0:
+        return None
+    fx, fy, cx, cy = intrinsics(cam)
+    return cx + fx * (-y_r / x_r), cy + fy * (-z_r / x_r)
+
+
+def far_m(cam: CameraCfg) -> float:
+    """Far clipping plane: well beyond the depth range so colour shows distant walls."""
+    return max(3.0 * cam.depth_max_m, 20.0)
+
+
+def projection_matrix(p, client, cam: CameraCfg):
+    """OpenGL projection for the intrinsics above (square pixels)."""
+    vfov_deg = 2.0 * math.degrees(math.atan(math.tan(math.radians(cam.hfov_deg) / 2.0) * cam.height / cam.width))
+    return p.computeProjectionMatrixFOV(vfov_deg, cam.width / cam.height, NEAR_M, far_m(cam), physicsClientId=client)
+
+
+def view_matrix(p, client, x: float, y: float, yaw: float, height_m: float):
+    eye = [x, y, height_m]
+    target = [x + math.cos(yaw), y + math.sin(yaw), height_m]
+    return p.computeViewMatrix(eye, target, [0.0, 0.0, 1.0], physicsClientId=client)
+
+
+def linearize_depth(buf: np.ndarray, near: float, far: float) -> np.ndarray:
+    """OpenGL depth buffer in [0, 1] -> Z-depth in metres."""
+    # z = far * near / (far - (far - near) * d)
+    return (far * near) / (far - (far - near) * buf)
+
+
+def finish_depth(z: np.ndarray, cam: CameraCfg, rng: np.random.Generator) -> np.ndarray:
+    """Mark out-of-range returns invalid (0.0) and add range-dependent noise to the rest."""
+    z = z.astype(np.float32, copy=False)
+    valid = (z >= cam.depth_min_m) & (z <= cam.depth_max_m)
+    if cam.depth_noise_m > 0:
+        sigma = cam.depth_noise_m * (z * z) / 4.0
+        z = z + (sigma * rng.standard_normal(z.shape)).astype(np.float32)
+    return np.where(valid, z, np.float32(0.0)).astype(np.float32)
+
+
+class RgbdCamera:
+    """Renders one robot's RGB-D frame in a pybullet client."""
+
+    def __init__(self, p, client, cam: CameraCfg):
+        self.p = p
+        self.client = client
+        self.cam = cam
+        self.proj = projection_matrix(p, client, cam)
+        self.far = far_m(cam)
+        self.fx, self.fy, self.cx, self.cy = intrinsics(cam)
+
+    def render(self, x: float, y: float, yaw: float, rng: np.random.Generator) -> tuple[bytes, np.ndarray]:
+        """(rgb8 bytes, float32 depth HxW) seen from a robot at (x, y, yaw)."""
+        p, cam = self.p, self.cam
+        view = view_matrix(p, self.client, x, y, yaw, cam.mount_height_m)
+        _, _, rgba, dbuf, _ = p.getCameraImage(
+            cam.width, cam.height, view, self.proj,
+            lightDirection=LIGHT_DIRECTION, shadow=0,
+            lightAmbientCoeff=0.7, lightDiffuseCoeff=0.4, lightSpecularCoeff=0.0,
+            renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK,
+            physicsClientId=self.client,
+        )
+        rgba = np.asarray(rgba, dtype=np.uint8).reshape(cam.height, cam.width, 4)
+        rgb = np.ascontiguousarray(rgba[:, :, :3]).tobytes()
+        z = linearize_depth(np.asarray(dbuf, dtype=np.float32).reshape(cam.height, cam.width), NEAR_M, self.far)
+        return rgb, finish_depth(z, cam, rng)

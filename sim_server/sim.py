@@ -1,0 +1,222 @@
+"""The simulator core: pybullet world stepping, drive, odometry and cameras (no Zenoh).
+
+pybullet runs in DIRECT mode with its own client and a fixed time step of
+1 / sim.physics_hz. Every random draw comes from one seeded numpy Generator tree
+(``np.random.SeedSequence(sim.seed)``: one child stream per robot for odometry,
+one per robot for depth noise), so a run with the same seed and the same commands
+is identical. All times are simulated seconds; the safety timeout too, so a run
+paused by lockstep never times out its robots.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fleetlib.config import FleetCfg
+from fleetlib.errors import SimError
+from fleetlib.se2 import wrap_angle
+
+from . import world as world_mod
+from .camera import RgbdCamera
+from .robot import KOBUKI, ROBOT_HEIGHT_M, DriveLimits, WheelOdometry, integrate, limit_twist, twist_between
+
+_EPS_S = 1e-9
+
+
+@dataclass
+class OdomSample:
+    name: str
+    stamp: float
+    pose: np.ndarray
+    twist: tuple[float, float]
+    seq: int
+
+
+@dataclass
+class TruthSample:
+    name: str
+    stamp: float
+    pose: np.ndarray
+
+
+@dataclass
+class CameraFrame:
+    name: str
+    stamp: float
+    rgb: bytes
+    depth: np.ndarray
+    frame: int
+    odom_pose: np.ndarray
+
+
+@dataclass
+class StepOutput:
+    odom: list[OdomSample] = field(default_factory=list)
+    truth: list[TruthSample] = field(default_factory=list)
+    frames: list[CameraFrame] = field(default_factory=list)
+
+
+@dataclass
+class RobotState:
+    name: str
+    body: int
+    start: np.ndarray                       # T_world_odom: the start pose
+    odometry: WheelOdometry
+    depth_rng: np.random.Generator
+    cmd: tuple[float, float] = (0.0, 0.0)
+    cmd_stamp: float = -math.inf
+    v: float = 0.0                          # the motors' current body twist
+    w: float = 0.0
+    last_odom_truth: np.ndarray | None = None
+    last_odom_t: float = 0.0
+    seq: int = 0
+    frame: int = 0
+
+
+def _yaw_of(q) -> float:
+    x, y, z, w = q
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+class Simulator:
+    """One pybullet world with every robot of a fleet file."""
+
+    def __init__(self, cfg: FleetCfg, *, cameras: bool = True, limits: DriveLimits = KOBUKI):
+        import pybullet as p
+
+        self.p = p
+        self.cfg = cfg
+        self.limits = limits
+        self.dt_s = 1.0 / cfg.sim.physics_hz
+        self.client = p.connect(p.DIRECT)
+        if self.client < 0:
+            raise SimError("pybullet could not connect in DIRECT mode")
+        try:
+            p.resetSimulation(physicsClientId=self.client)
+            p.setTimeStep(self.dt_s, physicsClientId=self.client)
+            p.setGravity(0, 0, 0, physicsClientId=self.client)
+            self.scene = world_mod.build_world(p, self.client, cfg)
+        except Exception:
+            p.disconnect(self.client)
+            raise
+        self.z0 = 0.5 * ROBOT_HEIGHT_M + world_mod.FLOAT_M
+        self.t = 0.0
+        self.steps = 0
+        seeds = np.random.SeedSequence(cfg.sim.seed).spawn(2 * max(len(cfg.robots), 1))
+        self.robots: dict[str, RobotState] = {}
+        for i, r in enumerate(cfg.robots):
+            self.robots[r.name] = RobotState(
+                name=r.name,
+                body=self.scene.robots[r.name],
+                start=np.array(r.pose, dtype=float),
+                odometry=WheelOdometry(cfg.sensors.odometry.alphas, np.random.default_rng(seeds[2 * i])),
+                depth_rng=np.random.default_rng(seeds[2 * i + 1]),
+            )
+        for st in self.robots.values():
+            st.last_odom_truth = self.truth(st.name)
+        cam = cfg.sensors.camera
+        self.cameras_on = bool(cameras and cam.enabled and cam.rate_hz > 0)
+        self.camera = RgbdCamera(p, self.client, cam) if self.cameras_on else None
+        self.odom_period_s = 1.0 / cfg.sensors.odometry.rate_hz
+        self.cam_period_s = 1.0 / cam.rate_hz if self.cameras_on else math.inf
+        self.next_odom_t = self.odom_period_s
+        self.next_cam_t = 0.0 if self.cameras_on else math.inf   # a first frame at t = 0
+
+    # -- inputs ---------------------------------------------------------------------------
+    def command(self, name: str, linear_mps: float, angular_rps: float) -> None:
+        """A cmd_vel for robot ``name``, received now (simulated time)."""
+        st = self.robots[name]
+        st.cmd = (float(linear_mps), float(angular_rps))
+        st.cmd_stamp = self.t
+
+    # -- state ----------------------------------------------------------------------------
+    def truth(self, name: str) -> np.ndarray:
+        pos, q = self.p.getBasePositionAndOrientation(self.robots[name].body, physicsClientId=self.client)
+        return np.array([pos[0], pos[1], _yaw_of(q)])
+
+    def next_frame_time(self) -> float:
+        return self.next_cam_t
+
+    # -- stepping -------------------------------------------------------------------------
+    def _drive(self) -> None:
+        p, c = self.p, self.client
+        timeout = self.cfg.sim.cmd_timeout_s
+        for st in self.robots.values():
+            fresh = (self.t - st.cmd_stamp) <= timeout + _EPS_S
+            v_cmd, w_cmd = st.cmd if fresh else (0.0, 0.0)
+            st.v, st.w = limit_twist(v_cmd, w_cmd, st.v, st.w, self.dt_s, self.limits)
+            _, q = p.getBasePositionAndOrientation(st.body, physicsClientId=c)
+            yaw = _yaw_of(q)
+            p.resetBaseVelocity(
+                st.body, [st.v * math.cos(yaw), st.v * math.sin(yaw), 0.0], [0.0, 0.0, st.w], physicsClientId=c
+            )
+
+    def _settle(self) -> None:
+        """Keep the bases planar: contacts may tilt or lift a body; put it back."""
+        p, c = self.p, self.client
+        for st in self.robots.values():
+            pos, q = p.getBasePositionAndOrientation(st.body, physicsClientId=c)
+            if abs(pos[2] - self.z0) > 1e-6 or abs(q[0]) > 1e-9 or abs(q[1]) > 1e-9:
+                yaw = _yaw_of(q)
+                p.resetBasePositionAndOrientation(
+                    st.body, [pos[0], pos[1], self.z0], (0.0, 0.0, math.sin(0.5 * yaw), math.cos(0.5 * yaw)),
+                    physicsClientId=c,
+                )
+
+    def _odom_pose_now(self, st: RobotState, truth: np.ndarray) -> np.ndarray:
+        """Odometry pose at this instant: last sample plus the (noise-free) motion since."""
+        if self.t - st.last_odom_t < _EPS_S:
+            return st.odometry.pose.copy()
+        v, w = twist_between(st.last_odom_truth, truth, self.t - st.last_odom_t)
+        return integrate(st.odometry.pose, v, w, self.t - st.last_odom_t)
+
+    def step(self) -> StepOutput:
+        """Advance one physics step; return the sensor samples due at the new time."""
+        out = StepOutput()
+        if self.steps == 0 and self.t == 0.0 and self.next_cam_t == 0.0:
+            self._render_all(out)
+        self._drive()
+        self.p.stepSimulation(physicsClientId=self.client)
+        self._settle()
+        self.steps += 1
+        self.t = self.steps * self.dt_s
+        if self.t >= self.next_odom_t - _EPS_S:
+            self.next_odom_t += self.odom_period_s
+            for st in self.robots.values():
+                truth = self.truth(st.name)
+                dt = self.t - st.last_odom_t
+                v, w = twist_between(st.last_odom_truth, truth, dt)
+                pose, twist = st.odometry.step(v, w, dt)
+                st.last_odom_truth, st.last_odom_t = truth, self.t
+                st.seq += 1
+                out.odom.append(OdomSample(st.name, self.t, pose.copy(), twist, st.seq))
+                out.truth.append(TruthSample(st.name, self.t, truth))
+        if self.t >= self.next_cam_t - _EPS_S:
+            self._render_all(out)
+        return out
+
+    def _render_all(self, out: StepOutput) -> None:
+        self.next_cam_t += self.cam_period_s
+        for st in self.robots.values():
+            truth = self.truth(st.name)
+            rgb, depth = self.camera.render(truth[0], truth[1], truth[2], st.depth_rng)
+            st.frame += 1
+            out.frames.append(CameraFrame(st.name, self.t, rgb, depth, st.frame, self._odom_pose_now(st, truth)))
+
+    def close(self) -> None:
+        if self.client >= 0:
+            try:
+                self.p.disconnect(physicsClientId=self.client)
+            except self.p.error:
+                pass
+            self.client = -1
+
+
+def odom_frame_truth(start: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """The true pose expressed in the odometry frame (T_start^-1 * T_world_robot)."""
+    dx, dy = truth[0] - start[0], truth[1] - start[1]
+    c, s = math.cos(start[2]), math.sin(start[2])
+    return np.array([c * dx + s * dy, -s * dx + c * dy, wrap_angle(truth[2] - start[2])])
