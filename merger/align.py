@@ -231,27 +231,27 @@ def _eval(cs: list[_Constraint], T):
     return out, chi2
 
 
-def _normal(out):
-    H = np.zeros((3, 3))
-    g = np.zeros(3)
-    for r, S, J in out:
-        Si = np.linalg.inv(S)
-        # H = sum J^T S^-1 J,  g = sum J^T S^-1 r   (Gauss-Newton normal equations, 8.2)
-        H += J.T @ Si @ J
-        g += J.T @ Si @ r
-    return 0.5 * (H + H.T), g
+def _refine(cs: list[_Constraint], T0, max_iter: int = 100) -> np.ndarray:
+    """Gauss-Newton (Levenberg-Marquardt damped) on sum r^T S^-1 r over T = (x, y, alpha).
 
-
-def _refine(cs: list[_Constraint], T0, max_iter: int = 50) -> np.ndarray:
-    """Levenberg-Marquardt on sum r^T S^-1 r over T = (x, y, alpha), S recomputed each step."""
+    S is recomputed at each linearisation point and held fixed within the step (8.2), so the
+    iteration converges to the fixed point J^T S(T)^-1 r(T) = 0 from any nearby start.
+    """
     T = np.array(T0, dtype=float)
-    out, chi2 = _eval(cs, T)
-    cost = chi2.sum()
-    lam = 1e-6
+    lam = 1e-9
     for _ in range(max_iter):
-        H, g = _normal(out)
-        improved = False
-        for _ in range(20):
+        out = [c.residual(T) for c in cs]
+        Sinv = [np.linalg.inv(S) for _r, S, _J in out]
+        H = np.zeros((3, 3))
+        g = np.zeros(3)
+        cost = 0.0
+        for (r, _S, J), Si in zip(out, Sinv):
+            # H = sum J^T S^-1 J,  g = sum J^T S^-1 r   (Gauss-Newton normal equations, 8.2)
+            H += J.T @ Si @ J
+            g += J.T @ Si @ r
+            cost += float(r @ Si @ r)
+        accepted = False
+        for _ in range(30):
             try:
                 # (H + lam diag(H)) dT = -g
                 dT = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), -g)
@@ -260,16 +260,15 @@ def _refine(cs: list[_Constraint], T0, max_iter: int = 50) -> np.ndarray:
                 continue
             Tn = T + dT
             Tn[2] = wrap_angle(Tn[2])
-            out_n, chi2_n = _eval(cs, Tn)
-            if chi2_n.sum() <= cost:
-                T, out, chi2 = Tn, out_n, chi2_n
-                step_small = np.max(np.abs(dT)) < 1e-12 * (1.0 + np.max(np.abs(T[:2])))
-                improved = cost - chi2_n.sum() > 1e-15 * (1.0 + cost) and not step_small
-                cost = chi2_n.sum()
+            rn = [c.residual(Tn)[0] for c in cs]
+            cost_n = sum(float(r @ Si @ r) for r, Si in zip(rn, Sinv))
+            if cost_n <= cost:
+                T = Tn
+                accepted = True
                 lam = max(lam / 10.0, 1e-12)
                 break
             lam *= 10.0
-        if not improved:
+        if not accepted or np.max(np.abs(dT)) < 1e-14 * (1.0 + np.max(np.abs(T[:2]))):
             break
     return T
 
