@@ -19,14 +19,22 @@ What it does, per target (a landmark ball or another robot's coloured band):
    large residuals, or when the blob is much larger than the target's known size at the
    fitted range (something else of that colour).
 3. Geometry. The blob mask is eroded (edge pixels mix foreground and background depth on
-   real sensors), the valid interior depths are back-projected with the intrinsics
-   (``backproject``), and the target's centre is fitted to these surface points by
-   Gauss-Newton least squares with the radius known (``fit_center``): a sphere of
-   ``radius_m`` for a ball, a vertical cylinder of the body radius (0.177 m) for a robot's
-   band (a circle in the ground plane). Outliers (beyond 3 robust sigmas of the residual)
-   are dropped and the fit repeated. The fit uses only surface points, so a partially
-   occluded ball still gives its true centre (the occluder is another colour and is never
-   in the mask); the visible surface being nearer than the centre is accounted for exactly.
+   real sensors) and the valid interior depths are back-projected with the intrinsics
+   (``backproject``). The target's centre is then fitted with its radius known:
+   - a ball whose outline borders nothing nearer (not occluded): the silhouette of a sphere
+     is a circular cone about the ray to its centre, so the direction is the solid-angle
+     weighted mean of the blob's pixel rays (``silhouette_axis``, sub-pixel), and only the
+     distance along it is fitted to the surface points (``fit_distance_on_ray``);
+   - a partly occluded ball (a nearer depth just outside the blob, or a silhouette that
+     disagrees with the depth-only centre: an occluder nearer than depth_min_m has no depth):
+     the centre is fitted to the visible surface points and to the free part of the outline
+     (rays tangent to the sphere) by weighted Gauss-Newton (``fit_center_with_silhouette``);
+     if the fitted centre is still uncertain (> ``max_center_sigma_m``) the blob is
+     rejected ("occluded") rather than given a wrong range;
+   - a robot's band: a circle of the body radius (0.177 m) in the ground plane through the
+     band's points (``fit_center``, 2-D).
+   Outliers (beyond 3 robust sigmas of the residual) are dropped and the fit repeated. The
+   visible surface being nearer than the centre is thus accounted for exactly.
 4. Output: ``range_m`` is the horizontal (ground-plane) distance from the camera/robot
    centre to the target's centre (the vertical offset between camera and ball height is
    removed: the SEIF measurement model is planar), ``bearing_rad`` its azimuth in the robot
@@ -37,18 +45,24 @@ centre at u = i + 0.5; a robot-frame point (forward x, left y, up z relative to 
 projects to u = cx - fx*y/x, v = cy - fy*z/x. ``depth`` is Z-depth (along the optical axis)
 in metres, 0.0 where invalid.
 
-Measured error (tests/test_detect.py::test_error_statistics, pybullet ER_TINY_RENDERER,
-160x120, hfov 57 deg, depth noise sigma 0.005 m * z^2 / 4 m^2, seed 2026, 240 balls of radius
-0.10 m at uniformly drawn ranges 0.8-4.5 m and bearings across the field of view, both sides):
+Measured error (tests/test_detect.py, on images rendered by pybullet's ER_TINY_RENDERER at
+160x120, hfov 57 deg, depth noise sigma 0.005 m * z^2 / 4 m^2, all seeded):
 
-    range   error: bias -0.0001 m, sigma 0.0038 m, max |error| 0.015 m
-    bearing error: bias +0.0000 rad, sigma 0.0010 rad, max |error| 0.004 rad
+    balls (radius 0.10 m), 240 in 60 frames, ranges 0.8-4.5 m, bearings across the FOV:
+      range   bias +0.0046 m, sigma 0.0031 m, max |error| 0.017 m
+      bearing bias -0.0000 rad, sigma 0.0005 rad, max |error| 0.0018 rad
+      beyond 3.5 m: range sigma 0.005 m, bearing sigma 0.0007 rad
+    balls partly hidden by a board (80 random layouts, some boards nearer than depth_min):
+      every detection within 0.017 m and 0.008 rad; the rest rejected
+    robot bands (body radius 0.177 m), 80 positions 0.8-4.5 m:
+      range   bias +0.0020 m, sigma 0.0025 m, max |error| 0.008 m
+      bearing bias -0.0001 rad, sigma 0.0013 rad, max |error| 0.0064 rad
 
-The error grows with range (depth noise grows as z^2, the ball covers fewer pixels): for
-ranges beyond 3.5 m, range sigma 0.0062 m and bearing sigma 0.0012 rad. Recommended
-measurement noise Q for the SEIF (kept well above the detector's own error, to cover
-odometry-to-image timing and frames taken while turning): range_sigma_m = 0.05,
-bearing_sigma_rad = 0.02 (the defaults in fleetlib.config.SlamCfg).
+The +5 mm range bias is the renderer's: pybullet tessellates a sphere so that its surface
+lies about 5 % of the radius inside the true sphere (measured: +2.4 mm for r = 0.05 m,
++16 mm for r = 0.3 m at 2 m). Recommended SEIF measurement noise Q (covers the worst case
+above with margin, and the renderer bias): range_sigma_m = 0.02, bearing_sigma_rad = 0.01;
+the schema defaults (0.05 m, 0.02 rad) are safe but pessimistic.
 """
 
 from __future__ import annotations
@@ -90,12 +104,17 @@ class DetectorConfig:
     fit_iterations: int = 8
     occlusion_ring_px: int = 2         # pixels around a blob searched for a nearer occluder ...
     occlusion_margin_m: float = 0.05   # ... nearer than the blob's near surface by this much
+    depth_noise_m: float = 0.005       # per-pixel depth sigma at 2 m (scaled by z^2 / 4 m^2), as CameraCfg
+    depth_floor_m: float = 0.003       # ... never below this (renderer and quantisation error)
+    edge_sigma_px: float = 0.5         # silhouette position sigma (pixel quantisation)
+    max_center_sigma_m: float = 0.03   # occluded balls whose fitted centre is this uncertain are rejected
 
     @classmethod
     def from_camera(cls, camera: object, **overrides: object) -> "DetectorConfig":
         """A config with the depth range of a camera config (``fleetlib.config.CameraCfg``)."""
         kw: dict[str, object] = {"depth_min_m": float(camera.depth_min_m),  # type: ignore[attr-defined]
-                                 "depth_max_m": float(camera.depth_max_m)}  # type: ignore[attr-defined]
+                                 "depth_max_m": float(camera.depth_max_m),  # type: ignore[attr-defined]
+                                 "depth_noise_m": float(camera.depth_noise_m)}  # type: ignore[attr-defined]
         kw.update(overrides)
         return cls(**kw)  # type: ignore[arg-type]
 
@@ -264,6 +283,85 @@ def silhouette_axis(u: np.ndarray, v: np.ndarray, fx: float, fy: float, cx: floa
     return m / np.linalg.norm(m)
 
 
+def fit_center_with_silhouette(points: np.ndarray, sigma_d: np.ndarray, edge_rays: np.ndarray,
+                               sigma_edge_rad: float, radius: float, c0: np.ndarray,
+                               iterations: int = 16) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centre c of a sphere of known radius from surface points and silhouette rays.
+
+    Weighted Gauss-Newton on two kinds of residual:
+      surface point p_i:  (|p_i - c| - radius) / sigma_d_i
+      silhouette ray e_j (unit, tangent to the sphere):  (|c - (c.e_j) e_j| - radius) / (|c| sigma_edge_rad)
+    Returns (c, surface residuals in metres, 3x3 covariance of c).
+    """
+    P = np.asarray(points, dtype=np.float64)
+    E = np.asarray(edge_rays, dtype=np.float64).reshape(-1, 3)
+    wd = 1.0 / np.asarray(sigma_d, dtype=np.float64)
+    c = np.asarray(c0, dtype=np.float64).copy()
+    A = np.eye(3)
+    for _ in range(iterations):
+        d = P - c
+        n = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+        r_d = (n - radius) * wd
+        J_d = -d / n[:, None] * wd[:, None]            # d|p - c|/dc = -(p - c)/|p - c|
+        q = c[None, :] - (E @ c)[:, None] * E           # perpendicular from each ray to c
+        dq = np.maximum(np.linalg.norm(q, axis=1), 1e-9)
+        we = 1.0 / (max(float(np.linalg.norm(c)), 1e-6) * sigma_edge_rad)
+        r_e = (dq - radius) * we
+        J_e = q / dq[:, None] * we                      # d|q|/dc = q/|q| (q is normal to e)
+        J = np.vstack([J_d, J_e])
+        res = np.concatenate([r_d, r_e])
+        A = J.T @ J + 1e-12 * np.eye(3)
+        step = np.linalg.solve(A, -J.T @ res)
+        c = c + step
+        if float(np.linalg.norm(step)) < 1e-7:
+            break
+    try:
+        cov = np.linalg.inv(A)
+    except np.linalg.LinAlgError:
+        cov = np.full((3, 3), np.inf)
+    return c, np.linalg.norm(P - c, axis=1) - radius, cov
+
+
+def _free_edge_rays(blob: np.ndarray, z_all: np.ndarray, z_blob: np.ndarray, fx: float, fy: float,
+                    cx: float, cy: float, cfg: DetectorConfig,
+                    invalid_occludes: bool = False) -> np.ndarray:
+    """Unit rays through the blob's outline where it borders something farther (not an occluder).
+
+    With ``invalid_occludes``, neighbours without a valid depth (too near or too far) count as
+    possible occluders too.
+
+    Each ray passes through the midpoint between a blob pixel and its outside 4-neighbour, so
+    it lies on the silhouette to within half a pixel.
+    """
+    h, w = blob.shape
+    near = float(np.percentile(z_blob, 10)) - cfg.occlusion_margin_m
+    us, vs = [], []
+    rows, cols = np.nonzero(blob)
+    for dr, dc in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        r2, c2 = rows + dr, cols + dc
+        inside = (r2 >= 0) & (r2 < h) & (c2 >= 0) & (c2 < w)
+        r2, c2, r1, c1 = r2[inside], c2[inside], rows[inside], cols[inside]
+        out = ~blob[r2, c2]
+        zn = z_all[r2[out], c2[out]]
+        occluder = _occludes(zn, near, cfg, invalid_occludes)
+        # Pixels 2 away as well: an occluder behind a one-pixel gap still hides the edge.
+        r3, c3 = np.clip(r2[out] + dr, 0, h - 1), np.clip(c2[out] + dc, 0, w - 1)
+        z3 = z_all[r3, c3]
+        occluder |= _occludes(z3, near, cfg, invalid_occludes)
+        free = ~occluder
+        us.append((c1[out][free] + c2[out][free]) / 2.0 + 0.5)
+        vs.append((r1[out][free] + r2[out][free]) / 2.0 + 0.5)
+    u = np.concatenate(us)
+    v = np.concatenate(vs)
+    rays = backproject(u, v, np.ones(u.shape), fx, fy, cx, cy)
+    return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+
+def _occludes(z: np.ndarray, near: float, cfg: DetectorConfig, invalid_occludes: bool) -> np.ndarray:
+    valid = (z >= cfg.depth_min_m) & (z <= cfg.depth_max_m)
+    return (valid & (z < near)) | (~valid if invalid_occludes else False)
+
+
 def _inliers(res: np.ndarray) -> np.ndarray:
     """Residuals within 3 robust sigmas (and at least 1 cm) of their median."""
     med = float(np.median(res))
@@ -410,6 +508,7 @@ def _measure(t: Target, blob: np.ndarray, area: int, bbox: tuple[int, int, int, 
     if t.shape == "cylinder":
         pts = pts[:, :2]                      # a vertical cylinder: a circle in the ground plane
     surface = np.linalg.norm(pts, axis=1)
+    strict_edges = False
     if t.shape == "sphere" and not occluded:
         # Whole silhouette visible: its cone's axis is the direction to the centre; fit only
         # the distance along it (one well-conditioned unknown).
@@ -421,8 +520,35 @@ def _measure(t: Target, blob: np.ndarray, area: int, bbox: tuple[int, int, int, 
         if int(keep.sum()) >= cfg.min_depth_pixels and not keep.all():
             s_fit, res = fit_distance_on_ray(pts[keep], r, a, s_fit, cfg.fit_iterations)
         c = a * s_fit
-    else:
-        # Partly hidden (or a band): fit the whole centre to the visible surface points.
+        # Cross-check with the centre from depth alone: an occluder nearer than depth_min_m
+        # has no depth and is not seen by _is_occluded, but it shifts the silhouette.
+        sigma_d = np.maximum(cfg.depth_noise_m * pts[:, 0] ** 2 / 4.0, cfg.depth_floor_m)
+        c_d, _, cov_d = fit_center_with_silhouette(pts, sigma_d, np.zeros((0, 3)), 1.0, r, c,
+                                                   2 * cfg.fit_iterations)
+        gap = float(np.hypot(*(c_d[:2] - c[:2])))
+        if np.all(np.isfinite(cov_d)) and gap > 3.0 * math.sqrt(max(cov_d[0, 0] + cov_d[1, 1], 0.0)) + 0.01:
+            occluded = strict_edges = True
+    if t.shape == "sphere" and occluded:
+        # Partly hidden: fit the centre to the visible surface points (depth) and to the free
+        # part of the silhouette (its rays are tangent to the ball), each by its own noise.
+        edges = _free_edge_rays(blob, z_all, z[valid], fx, fy, cx, cy, cfg, strict_edges)
+        dirs = pts / surface[:, None]
+        ray = dirs.mean(axis=0)
+        ray /= np.linalg.norm(ray)
+        c0 = ray * (float(np.median(surface)) + r)
+        sigma_d = np.maximum(cfg.depth_noise_m * pts[:, 0] ** 2 / 4.0, cfg.depth_floor_m)
+        c, res, cov = fit_center_with_silhouette(pts, sigma_d, edges, cfg.edge_sigma_px / fx, r,
+                                                 c0, 2 * cfg.fit_iterations)
+        keep = _inliers(res)
+        if int(keep.sum()) >= cfg.min_depth_pixels and not keep.all():
+            c, res, cov = fit_center_with_silhouette(pts[keep], sigma_d[keep], edges,
+                                                     cfg.edge_sigma_px / fx, r, c,
+                                                     2 * cfg.fit_iterations)
+        # Too little of the ball left to pin its centre down: reject rather than guess.
+        if not np.all(np.isfinite(cov)) or math.sqrt(max(cov[0, 0] + cov[1, 1], 0.0)) > cfg.max_center_sigma_m:
+            return "occluded"
+    elif t.shape == "cylinder":
+        # A robot's band: a circle of the body radius in the ground plane through its points.
         # Initial guess: the mean viewing ray, at the median surface distance plus the radius.
         dirs = pts / surface[:, None]
         ray = dirs.mean(axis=0)

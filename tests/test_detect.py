@@ -29,9 +29,10 @@ PURPLE = (0.5, 0.0, 1.0)
 LANDMARKS = [Target.landmark(i, c) for i, c in COLORS.items()]
 ALL_TARGETS = LANDMARKS + [Target.robot_band("tb2", ORANGE), Target.robot_band("tb3", PURPLE)]
 
-# Stated bounds per detection (measured worst case over 240 configurations, x ~2 margin).
-RANGE_TOL_M = 0.05
-BEARING_TOL_RAD = 0.02
+# Stated bounds per detection: the measured worst cases (0.017 m and 0.008 rad, over the
+# seeded runs below, occluded balls and robot bands included) with a margin of ~2.
+RANGE_TOL_M = 0.04
+BEARING_TOL_RAD = 0.012
 
 
 @pytest.fixture
@@ -246,10 +247,12 @@ def test_error_statistics():
     assert e.shape == (240, 4)
     assert not np.isnan(e).any(), "every unoccluded, unclipped ball in range is detected"
     dr, db = e[:, 2], e[:, 3]
-    # Measured: range bias +0.003 m, sigma 0.006 m, max 0.03 m; bearing bias 0.000 rad,
-    # sigma 0.003 rad, max 0.012 rad.
-    assert abs(dr.mean()) < 0.01 and dr.std() < 0.012 and np.abs(dr).max() < RANGE_TOL_M
-    assert abs(db.mean()) < 0.002 and db.std() < 0.006 and np.abs(db).max() < BEARING_TOL_RAD
+    # Measured (seed 2026): range bias +0.0046 m, sigma 0.0031 m, max 0.017 m; bearing bias
+    # -0.00001 rad, sigma 0.0005 rad, max 0.0017 rad. Bounds leave a margin of 2 to 3.
+    assert abs(dr.mean()) < 0.01 and dr.std() < 0.008 and np.abs(dr).max() < RANGE_TOL_M
+    assert abs(db.mean()) < 0.001 and db.std() < 0.0015 and np.abs(db).max() < 0.005
+    far = e[:, 0] > 3.5                          # the error grows with range
+    assert dr[far].std() < 0.012 and db[far].std() < 0.002
 
 
 def test_two_balls_of_different_colours_both_detected(scene):
@@ -282,6 +285,32 @@ def test_partially_occluded_ball_is_ranged_correctly_or_rejected(scene, cover_m)
     if cover_m <= 0.12:                          # up to ~60 % hidden: still detected
         assert [d.id for d in res.detections] == [1], (cover_m, res.rejections)
         assert res.detections[0].pixels < 140    # really occluded (~170 px unoccluded)
+
+
+def test_random_occluders_never_give_a_wrong_range():
+    """A board (some nearer than depth_min_m, so without depth) hides part of a ball at random."""
+    rng = np.random.default_rng(7)
+    detected = 0
+    with ru.Scene() as s:
+        ball = s.add_ball((100.0, 100.0), COLORS[1])
+        board = s.add_box((100.0, 90.0), (0.05, 0.3), ru.GREY, height_m=0.8)
+        for _ in range(80):
+            r = rng.uniform(1.0, 4.5)
+            b = rng.uniform(-1, 1) * _max_bearing(r)
+            x, y = _polar(r, b)
+            s.move(ball[0], (x, y, 0.30))
+            s.move(ball[1], (x, y, 0.10))
+            f = rng.uniform(0.2, 0.8)                 # the board at f * r: 0.2 * 1 m is too near to range
+            off = rng.uniform(-1.2, 1.2) * math.asin(0.10 / r)
+            bo = b + off + math.copysign(0.15 / (f * r), off)
+            bx, by = _polar(f * r, bo)
+            s.move(board, (bx, by, 0.40))
+            res = _run(s, targets=LANDMARKS, rng=rng)
+            for d in res.detections:
+                detected += 1
+                assert abs(d.range_m - r) < RANGE_TOL_M, (r, b, f, off, d)
+                assert abs(d.bearing_rad - b) < BEARING_TOL_RAD, (r, b, f, off, d)
+    assert detected >= 60
 
 
 def test_ball_clipped_by_the_image_border_is_rejected(scene):
@@ -325,6 +354,28 @@ def test_robot_band_detected_with_name_and_range_to_centre(scene, xy):
     assert abs(d.range_m - true_r) < RANGE_TOL_M, d
     assert abs(d.bearing_rad - true_b) < BEARING_TOL_RAD, d
     assert d.to_msg().robot == "tb2" and d.to_msg().id is None
+
+
+def test_robot_band_error_statistics():
+    """Measured (seed 5, 80 positions 0.8-4.5 m): range bias +0.0020 m, sigma 0.0025 m, max
+    0.008 m; bearing bias -0.0001 rad, sigma 0.0013 rad, max 0.0064 rad."""
+    rng = np.random.default_rng(5)
+    errs = []
+    with ru.Scene() as s:
+        parts = s.add_robot((100.0, 100.0), ORANGE)
+        for _ in range(80):
+            r = rng.uniform(0.8, 4.5)
+            b = rng.uniform(-1, 1) * _max_bearing(r, radius=0.177)
+            x, y = _polar(r, b)
+            for body, z in zip(parts, (0.13, 0.30, 0.37)):
+                s.move(body, (x, y, z))
+            got = [d for d in _run(s, rng=rng).detections if d.robot == "tb2"]
+            assert len(got) == 1, (r, b)
+            errs.append((got[0].range_m - r, got[0].bearing_rad - b))
+    e = np.asarray(errs)
+    assert abs(e[:, 0].mean()) < 0.006 and e[:, 0].std() < 0.006
+    assert abs(e[:, 1].mean()) < 0.001 and e[:, 1].std() < 0.003
+    assert np.abs(e[:, 0]).max() < RANGE_TOL_M and np.abs(e[:, 1]).max() < BEARING_TOL_RAD
 
 
 def test_grey_wall_and_brown_box_give_no_detections(scene):
