@@ -136,7 +136,8 @@ class FleetCfg(_Cfg):
 ROBOT_RADIUS_M = 0.177                  # Kobuki base radius (TurtleBot2); diameter 0.354 m
 DEFAULT_HALF_EXTENT_M = 5.0             # world bounds without walls or explicit bounds: +-5 m
 LANDMARK_COLOR_MIN_DIST = 0.1           # two landmark colours closer than this (RGB) are duplicates
-MARKER_COLOR_MIN_DIST = 0.3             # marker vs landmark / marker vs marker, see color_distance
+MARKER_COLOR_MIN_DIST = 0.3             # marker vs landmark / marker vs marker, see marker_distance
+MARKER_PREFERRED_DIST = 0.45            # default markers stay pure hues while this far from the rest
 
 BEHAVIORS = ("waypoints", "spin", "wander", "teleop")
 INITIAL_POSES = ("known", "unknown")
@@ -488,6 +489,7 @@ def _marker_candidates() -> np.ndarray:
 
 _CANDIDATES = _marker_candidates()
 _CANDIDATES_CHROMA = _CANDIDATES / _CANDIDATES.max(axis=1, keepdims=True)
+_SATURATED = _CANDIDATES.min(axis=1) == 0.0
 
 
 def _marker_dists(colors: Iterable[Sequence[float]]) -> np.ndarray:
@@ -521,8 +523,11 @@ def robot_marker_colors(cfg: FleetCfg) -> list[tuple[float, float, float]]:
     for c in fixed:
         if c is None:
             # Greedy maximin: the candidate farthest from every landmark colour and every
-            # marker chosen so far; ties go to the earlier (more vivid) candidate.
-            i = int(np.argmax(best))
+            # marker chosen so far; ties go to the earlier candidate. Fully saturated colours
+            # (a pure hue, which any detector separates) are preferred while one of them is at
+            # least MARKER_PREFERRED_DIST away; else any vivid colour, paler ones included.
+            sat = np.where(_SATURATED, best, -np.inf)
+            i = int(np.argmax(sat)) if sat.max() >= MARKER_PREFERRED_DIST else int(np.argmax(best))
             c = tuple(float(x) for x in _CANDIDATES[i])
             best = np.minimum(best, _marker_dists([c]))
         out.append(c)
