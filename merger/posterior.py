@@ -54,7 +54,7 @@ class LocalPosterior:
     mu: np.ndarray
     version: int = 0
     stamp: float = 0.0
-    _index: dict = field(default_factory=dict, repr=False, compare=False)
+    _index: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "ids", np.asarray(self.ids, dtype=np.int64).reshape(-1))

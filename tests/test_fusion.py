@@ -102,7 +102,6 @@ class LinearIF:
             self._add(key, 2)
         th = th_own + self.starts[r][2]
         H = np.zeros((2, len(self.xi)))
-        H[:, self.sl(("robot", r))][:, :2] = 0.0
         sx, sm = self.sl(("robot", r)), self.sl(key)
         H[:, sx.start:sx.start + 2] = -rot(th).T          # z = R^T (m - x)
         H[:, sm] = rot(th).T
@@ -414,3 +413,28 @@ def test_chain_covariance_propagation_matches_numeric():
     back, Cb = G.invert_with_cov(Ti, Ci)
     np.testing.assert_allclose(back, T1, atol=1e-12)
     np.testing.assert_allclose(Cb, C1, atol=1e-12)
+
+
+def test_finite_infinity_is_only_an_approximation(two_robot):
+    """Figure C.1's Omega + F^T C F with a large finite C approaches, but misses, the exact collapse."""
+    locals_, central, T_true, *_ = two_robot
+    k, j = locals_["k"], locals_["j"]
+    exact = F.fuse(k, [(j, T_true["j"])])
+    Om_j, xi_j = F.transform_posterior(j, T_true["j"])
+    Om = sp.block_diag([k.Omega, Om_j]).toarray()
+    xi = np.concatenate([k.xi, xi_j])
+    common = [i for i in k.ids if j.has(i)]
+    errs = []
+    for C in (1e2, 1e4, 1e6):
+        Oc = Om.copy()
+        for i in common:
+            a, b = k.landmark_index(i), k.n + j.landmark_index(i)
+            for d in range(2):
+                Fr = np.zeros(len(xi))
+                Fr[a + d], Fr[b + d] = 1.0, -1.0
+                Oc += C * np.abs(Om).max() * np.outer(Fr, Fr)   # Omega + F^T inf F, inf ~ C max|Omega|
+        mu = np.linalg.solve(Oc, xi)
+        errs.append(max(np.abs(mu[k.landmark_index(i):k.landmark_index(i) + 2] - exact.landmarks[int(i)][0]).max()
+                        for i in k.ids))
+    assert errs[0] > errs[1] > 1e-12  # converges towards the exact collapse, never reaching it exactly
+    compare_to_central(exact, central)
