@@ -14,6 +14,12 @@ Conventions (robot_agent's perception relies on them exactly):
   depth_noise_m * z^2 / (4 m^2) (Kinect-like growth with range).
 - The near plane (0.2 m) lies beyond the robot's own body (radius 0.177 m), so a
   camera never sees its own robot.
+
+The floor (the plane z = 0) is not a pybullet body: the tiny renderer spends most
+of a frame shading it (about 240 ns per covered pixel). It is composited exactly
+instead: every pixel below the horizon whose ray hit nothing gets the floor's
+colour (as the tiny renderer shades it, probed once in a scratch client) and its
+analytic Z-depth, z = h * fy / (v - cy) for a camera at height h.
 """
 
 from __future__ import annotations
@@ -62,42 +68,88 @@ def view_matrix(p, client, x: float, y: float, yaw: float, height_m: float):
 def linearize_depth(buf: np.ndarray, near: float, far: float) -> np.ndarray:
     """OpenGL depth buffer in [0, 1] -> Z-depth in metres."""
     # z = far * near / (far - (far - near) * d)
-    return (far * near) / (far - (far - near) * buf)
+    return np.float32(far * near) / (np.float32(far) - np.float32(far - near) * buf)
 
 
 def finish_depth(z: np.ndarray, cam: CameraCfg, rng: np.random.Generator) -> np.ndarray:
-    """Mark out-of-range returns invalid (0.0) and add range-dependent noise to the rest."""
-    z = z.astype(np.float32, copy=False)
+    """Mark out-of-range returns invalid (0.0) and add range-dependent noise to the rest.
+
+    Noise sigma = depth_noise_m * z^2 / (4 m^2), drawn only for the valid pixels.
+    """
+    z = np.array(z, dtype=np.float32)
     valid = (z >= cam.depth_min_m) & (z <= cam.depth_max_m)
-    if cam.depth_noise_m > 0:
-        sigma = cam.depth_noise_m * (z * z) / 4.0
-        z = z + (sigma * rng.standard_normal(z.shape)).astype(np.float32)
-    return np.where(valid, z, np.float32(0.0)).astype(np.float32)
+    zv = z[valid]
+    if cam.depth_noise_m > 0 and zv.size:
+        n = rng.standard_normal(zv.size, dtype=np.float32)
+        n *= zv
+        n *= zv
+        n *= np.float32(cam.depth_noise_m / 4.0)
+        zv += n
+    out = np.zeros_like(z)
+    out[valid] = zv
+    return out
+
+
+_LIGHT = dict(
+    lightDirection=LIGHT_DIRECTION, shadow=0, lightAmbientCoeff=0.7, lightDiffuseCoeff=0.4, lightSpecularCoeff=0.0
+)
+
+
+def probe_floor_rgb(p, cam: CameraCfg, floor_rgba) -> np.ndarray:
+    """The floor's colour as the tiny renderer shades it (a flat plane shades uniformly)."""
+    c = p.connect(p.DIRECT)
+    try:
+        verts = [[-50.0, -50.0, 0.0], [50.0, -50.0, 0.0], [50.0, 50.0, 0.0], [-50.0, 50.0, 0.0]]
+        vis = p.createVisualShape(p.GEOM_MESH, vertices=verts, indices=[0, 1, 2, 0, 2, 3], rgbaColor=list(floor_rgba),
+                                  physicsClientId=c)
+        p.createMultiBody(0.0, -1, vis, [0, 0, 0], physicsClientId=c)
+        view = view_matrix(p, c, 0.0, 0.0, 0.0, cam.mount_height_m)
+        _, _, rgba, _, _ = p.getCameraImage(
+            cam.width, cam.height, view, projection_matrix(p, c, cam), renderer=p.ER_TINY_RENDERER,
+            flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=c, **_LIGHT,
+        )
+        rgba = np.asarray(rgba, dtype=np.uint8).reshape(cam.height, cam.width, 4)
+        return rgba[-1, cam.width // 2, :3].copy()
+    finally:
+        p.disconnect(physicsClientId=c)
 
 
 class RgbdCamera:
     """Renders one robot's RGB-D frame in a pybullet client."""
 
-    def __init__(self, p, client, cam: CameraCfg):
+    def __init__(self, p, client, cam: CameraCfg, floor_rgba=(0.78, 0.76, 0.70, 1.0)):
         self.p = p
         self.client = client
         self.cam = cam
         self.proj = projection_matrix(p, client, cam)
         self.far = far_m(cam)
         self.fx, self.fy, self.cx, self.cy = intrinsics(cam)
+        self.floor_rgb = probe_floor_rgb(p, cam, floor_rgba)
+        v = np.arange(cam.height, dtype=np.float64) + 0.5
+        below = v > self.cy
+        # floor Z-depth per row: z = h * fy / (v - cy)
+        floor_z = np.where(below, cam.mount_height_m * self.fy / np.where(below, v - self.cy, 1.0), np.inf)
+        self.floor_z = np.repeat(floor_z[:, None], cam.width, axis=1).astype(np.float32)
+        self.below = np.repeat(below[:, None], cam.width, axis=1)
 
     def render(self, x: float, y: float, yaw: float, rng: np.random.Generator) -> tuple[bytes, np.ndarray]:
-        """(rgb8 bytes, float32 depth HxW) seen from a robot at (x, y, yaw)."""
+        """(rgb8 bytes, float32 depth HxW, noisy, 0 = invalid) seen from a robot at (x, y, yaw)."""
+        rgb, z = self.render_clean(x, y, yaw)
+        return rgb, finish_depth(z, self.cam, rng)
+
+    def render_clean(self, x: float, y: float, yaw: float) -> tuple[bytes, np.ndarray]:
+        """(rgb8 bytes, noise-free float32 Z-depth HxW, not yet range-gated)."""
         p, cam = self.p, self.cam
         view = view_matrix(p, self.client, x, y, yaw, cam.mount_height_m)
         _, _, rgba, dbuf, _ = p.getCameraImage(
-            cam.width, cam.height, view, self.proj,
-            lightDirection=LIGHT_DIRECTION, shadow=0,
-            lightAmbientCoeff=0.7, lightDiffuseCoeff=0.4, lightSpecularCoeff=0.0,
-            renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK,
-            physicsClientId=self.client,
+            cam.width, cam.height, view, self.proj, renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK,
+            physicsClientId=self.client, **_LIGHT,
         )
-        rgba = np.asarray(rgba, dtype=np.uint8).reshape(cam.height, cam.width, 4)
-        rgb = np.ascontiguousarray(rgba[:, :, :3]).tobytes()
-        z = linearize_depth(np.asarray(dbuf, dtype=np.float32).reshape(cam.height, cam.width), NEAR_M, self.far)
-        return rgb, finish_depth(z, cam, rng)
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(cam.height, cam.width, 4)[:, :, :3].copy()
+        dbuf = np.asarray(dbuf, dtype=np.float32).reshape(cam.height, cam.width)
+        z = linearize_depth(dbuf, NEAR_M, self.far)
+        # the floor: rays below the horizon that hit nothing
+        miss = (dbuf >= 1.0) & self.below
+        rgb[miss] = self.floor_rgb
+        z[miss] = self.floor_z[miss]
+        return rgb.tobytes(), z

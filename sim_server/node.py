@@ -35,12 +35,16 @@ from fleetlib.errors import MessageError
 
 from .robot import KOBUKI, within_limits
 from .sim import Simulator, StepOutput
-from .world import marker_color
 
 log = logging.getLogger("sim_server")
 
 STATUS_PERIOD_S = 1.0        # wall seconds between sim/status and sim/world messages
 RTF_WINDOW_S = 1.0
+
+
+def auto_render_workers(n_robots: int) -> int:
+    """Render processes by default: up to 2 (one per core) once there are 4 robots or more."""
+    return min(2, os.cpu_count() or 1) if n_robots >= 4 else 0
 
 
 def world_msg(sim: Simulator, stamp: float) -> msgs.World:
@@ -52,7 +56,7 @@ def world_msg(sim: Simulator, stamp: float) -> msgs.World:
             for lm in cfg.world.landmarks
         ],
         robots=[
-            msgs.WorldRobot(name=r.name, pose=[float(v) for v in sim.truth(r.name)], marker_color=list(marker_color(cfg, r.name)))
+            msgs.WorldRobot(name=r.name, pose=[float(v) for v in sim.truth(r.name)], marker_color=list(sim.marker_colors[r.name]))
             for r in cfg.robots
         ],
         walls=[[list(w.from_[:2]), list(w.to[:2])] for w in cfg.world.walls],
@@ -283,6 +287,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--rtf", type=float, default=None, metavar="X", help="real-time factor (0 = as fast as possible)")
     ap.add_argument("--stall-timeout", type=float, default=5.0, metavar="S",
                     help="lockstep: wall seconds to wait for a frame_ack before proceeding (default 5)")
+    ap.add_argument("--render-workers", type=int, default=None, metavar="N",
+                    help="camera render processes (default: 2 with 4 robots or more, else 0 = in-process)")
     return ap
 
 
@@ -315,7 +321,8 @@ def main(argv: list[str] | None = None) -> int:
             node_ref["node"].stop()
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    sim = Simulator(cfg)
+    workers = auto_render_workers(len(cfg.robots)) if args.render_workers is None else max(args.render_workers, 0)
+    sim = Simulator(cfg, render_workers=workers)   # before the Zenoh session: the pool forks
     session = None
     try:
         session = open_session(net)

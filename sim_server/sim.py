@@ -20,7 +20,7 @@ from fleetlib.errors import SimError
 from fleetlib.se2 import wrap_angle
 
 from . import world as world_mod
-from .camera import RgbdCamera
+from .camera import RgbdCamera, finish_depth
 from .robot import KOBUKI, ROBOT_HEIGHT_M, DriveLimits, WheelOdometry, integrate, limit_twist, twist_between
 
 _EPS_S = 1e-9
@@ -84,7 +84,10 @@ def _yaw_of(q) -> float:
 class Simulator:
     """One pybullet world with every robot of a fleet file."""
 
-    def __init__(self, cfg: FleetCfg, *, cameras: bool = True, limits: DriveLimits = KOBUKI):
+    def __init__(
+        self, cfg: FleetCfg, *, cameras: bool = True, limits: DriveLimits = KOBUKI, render_workers: int = 0
+    ):
+        """``render_workers`` > 0 renders the cameras in that many processes (RenderPool)."""
         import pybullet as p
 
         self.p = p
@@ -103,6 +106,7 @@ class Simulator:
             p.disconnect(self.client)
             raise
         self.z0 = 0.5 * ROBOT_HEIGHT_M + world_mod.FLOAT_M
+        self.marker_colors = world_mod.marker_colors(cfg)
         self.t = 0.0
         self.steps = 0
         seeds = np.random.SeedSequence(cfg.sim.seed).spawn(2 * max(len(cfg.robots), 1))
@@ -119,7 +123,16 @@ class Simulator:
             st.last_odom_truth = self.truth(st.name)
         cam = cfg.sensors.camera
         self.cameras_on = bool(cameras and cam.enabled and cam.rate_hz > 0)
-        self.camera = RgbdCamera(p, self.client, cam) if self.cameras_on else None
+        self.camera = RgbdCamera(p, self.client, cam, world_mod.GROUND_RGBA) if self.cameras_on else None
+        self.pool = None
+        if self.cameras_on and render_workers > 0 and self.robots:
+            from .render_pool import RenderPool
+
+            try:
+                self.pool = RenderPool(cfg, render_workers)
+            except Exception:
+                p.disconnect(self.client)
+                raise
         self.odom_period_s = 1.0 / cfg.sensors.odometry.rate_hz
         self.cam_period_s = 1.0 / cam.rate_hz if self.cameras_on else math.inf
         self.next_odom_t = self.odom_period_s
@@ -200,13 +213,23 @@ class Simulator:
 
     def _render_all(self, out: StepOutput) -> None:
         self.next_cam_t += self.cam_period_s
-        for st in self.robots.values():
-            truth = self.truth(st.name)
-            rgb, depth = self.camera.render(truth[0], truth[1], truth[2], st.depth_rng)
+        truths = {name: self.truth(name) for name in self.robots}
+        names = list(self.robots)
+        if self.pool is not None:
+            poses = {n: (float(t[0]), float(t[1]), float(t[2])) for n, t in truths.items()}
+            clean = self.pool.render(poses, names)
+        else:
+            clean = [self.camera.render_clean(*truths[n]) for n in names]
+        for name, (rgb, z) in zip(names, clean):
+            st = self.robots[name]
+            depth = finish_depth(z, self.cfg.sensors.camera, st.depth_rng)
             st.frame += 1
-            out.frames.append(CameraFrame(st.name, self.t, rgb, depth, st.frame, self._odom_pose_now(st, truth)))
+            out.frames.append(CameraFrame(name, self.t, rgb, depth, st.frame, self._odom_pose_now(st, truths[name])))
 
     def close(self) -> None:
+        if self.pool is not None:
+            self.pool.close()
+            self.pool = None
         if self.client >= 0:
             try:
                 self.p.disconnect(physicsClientId=self.client)

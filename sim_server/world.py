@@ -2,8 +2,9 @@
 
 Every call passes the simulation's own ``client`` id (no global pybullet state).
 Static geometry has mass 0; robots are dynamic cylinders driven kinematically
-(sim_server.sim), with gravity off and the base floating 1 mm above a visual-only
-ground, so only walls, obstacles, landmark bars and other robots touch them.
+(sim_server.sim), with gravity off and the base floating 1 mm above the floor
+(z = 0, drawn by the cameras), so only walls, obstacles, landmark bars and other
+robots touch them.
 Shapes are primitives (boxes, cylinders, spheres): cheap to collide and to render.
 """
 
@@ -76,18 +77,21 @@ def _static_box(p, client, center, half, yaw, rgba) -> int:
     return p.createMultiBody(0.0, col, vis, center, _yaw_quat(yaw), physicsClientId=client)
 
 
-def build_static(p, client, cfg: FleetCfg) -> Scene:
-    """Ground, walls, obstacles and landmarks (ball on a bar)."""
+def build_static(p, client, cfg: FleetCfg, ground: bool = False) -> Scene:
+    """Walls, obstacles and landmarks (ball on a bar); a visual ground quad if asked.
+
+    The cameras composite the floor analytically (sim_server.camera), so by default
+    no ground body exists: nothing collides with it (robots float, gravity is off).
+    """
     scene = Scene()
-    xmin, ymin, xmax, ymax = default_bounds(cfg)
-    margin = 2.0
-    # A single quad (two triangles): the cheapest ground for the tiny renderer.
-    x0, y0, x1, y1 = xmin - margin, ymin - margin, xmax + margin, ymax + margin
-    verts = [[x0, y0, 0.0], [x1, y0, 0.0], [x1, y1, 0.0], [x0, y1, 0.0]]
-    vis = p.createVisualShape(
-        p.GEOM_MESH, vertices=verts, indices=[0, 1, 2, 0, 2, 3], rgbaColor=GROUND_RGBA, physicsClientId=client
-    )
-    scene.ground = p.createMultiBody(0.0, -1, vis, [0, 0, 0], physicsClientId=client)
+    if ground:
+        xmin, ymin, xmax, ymax = default_bounds(cfg)
+        x0, y0, x1, y1 = xmin - 2.0, ymin - 2.0, xmax + 2.0, ymax + 2.0
+        verts = [[x0, y0, 0.0], [x1, y0, 0.0], [x1, y1, 0.0], [x0, y1, 0.0]]
+        vis = p.createVisualShape(
+            p.GEOM_MESH, vertices=verts, indices=[0, 1, 2, 0, 2, 3], rgbaColor=GROUND_RGBA, physicsClientId=client
+        )
+        scene.ground = p.createMultiBody(0.0, -1, vis, [0, 0, 0], physicsClientId=client)
     for wall in cfg.world.walls:
         (ax, ay), (bx, by) = wall.from_[:2], wall.to[:2]
         length = math.hypot(bx - ax, by - ay)
@@ -140,10 +144,18 @@ def add_robot(p, client, pose, band_rgb, band_center_z_m: float, dynamic: bool =
     return body
 
 
+def marker_colors(cfg: FleetCfg) -> dict[str, tuple[float, float, float]]:
+    """Every robot's marker colour, computed once."""
+    from fleetlib.config import robot_marker_colors
+
+    return {r.name: tuple(float(c) for c in col) for r, col in zip(cfg.robots, robot_marker_colors(cfg))}
+
+
 def build_world(p, client, cfg: FleetCfg) -> Scene:
     """The whole scene: static geometry and every robot of the fleet."""
     scene = build_static(p, client, cfg)
     h = cfg.sensors.camera.mount_height_m
+    colors = marker_colors(cfg)
     for r in cfg.robots:
-        scene.robots[r.name] = add_robot(p, client, r.pose, marker_color(cfg, r.name), h)
+        scene.robots[r.name] = add_robot(p, client, r.pose, colors[r.name], h)
     return scene
