@@ -16,8 +16,9 @@ What it does, per target (a landmark ball or another robot's coloured band):
    when its bounding box comes within ``border_margin_px`` of the image border (clipped: the
    visible part is not the whole object), when too few of its interior pixels have a valid
    depth, when its fitted centre lies outside the sensor's depth range, when the fit leaves
-   large residuals, or when the blob is much larger than the target's known size at the
-   fitted range (something else of that colour).
+   large residuals, when it is too occluded to pin its centre down, or when the blob is much
+   larger than the target's known size at the fitted range (something else of that colour).
+   ``detect_all`` also returns these rejections with their reasons.
 3. Geometry. The blob mask is eroded (edge pixels mix foreground and background depth on
    real sensors) and the valid interior depths are back-projected with the intrinsics
    (``backproject``). The target's centre is then fitted with its radius known:
@@ -32,7 +33,8 @@ What it does, per target (a landmark ball or another robot's coloured band):
      if the fitted centre is still uncertain (> ``max_center_sigma_m``) the blob is
      rejected ("occluded") rather than given a wrong range;
    - a robot's band: a circle of the body radius (0.177 m) in the ground plane through the
-     band's points (``fit_center``, 2-D).
+     band's points (``fit_center``, 2-D); rejected ("occluded") when the visible arc spans
+     less than ``min_band_arc_deg`` of the circle.
    Outliers (beyond 3 robust sigmas of the residual) are dropped and the fit repeated. The
    visible surface being nearer than the centre is thus accounted for exactly.
 4. Output: ``range_m`` is the horizontal (ground-plane) distance from the camera/robot
@@ -52,8 +54,8 @@ Measured error (tests/test_detect.py, on images rendered by pybullet's ER_TINY_R
       range   bias +0.0046 m, sigma 0.0031 m, max |error| 0.017 m
       bearing bias -0.0000 rad, sigma 0.0005 rad, max |error| 0.0018 rad
       beyond 3.5 m: range sigma 0.005 m, bearing sigma 0.0007 rad
-    balls partly hidden by a board (80 random layouts, some boards nearer than depth_min):
-      every detection within 0.017 m and 0.008 rad; the rest rejected
+    balls and robot bands partly hidden by a board (80 random layouts each, some boards
+    nearer than depth_min_m): every detection within 0.017 m and 0.008 rad; the rest rejected
     robot bands (body radius 0.177 m), 80 positions 0.8-4.5 m:
       range   bias +0.0020 m, sigma 0.0025 m, max |error| 0.008 m
       bearing bias -0.0001 rad, sigma 0.0013 rad, max |error| 0.0064 rad
@@ -108,6 +110,7 @@ class DetectorConfig:
     depth_floor_m: float = 0.003       # ... never below this (renderer and quantisation error)
     edge_sigma_px: float = 0.5         # silhouette position sigma (pixel quantisation)
     max_center_sigma_m: float = 0.03   # occluded balls whose fitted centre is this uncertain are rejected
+    min_band_arc_deg: float = 90.0     # robot bands must show this much of their circle (180+ when whole)
 
     @classmethod
     def from_camera(cls, camera: object, **overrides: object) -> "DetectorConfig":
@@ -166,7 +169,7 @@ class Detection:
 @dataclass(frozen=True)
 class Rejection:
     key: str                           # Target.key
-    reason: str                        # "too_small" | "clipped" | "no_depth" | "bad_fit" | "out_of_range" | "too_large"
+    reason: str                        # "too_small" | "clipped" | "no_depth" | "occluded" | "bad_fit" | "out_of_range" | "too_large"
     pixels: int
 
 
@@ -558,6 +561,21 @@ def _measure(t: Target, blob: np.ndarray, area: int, bbox: tuple[int, int, int, 
         keep = _inliers(res)
         if int(keep.sum()) >= cfg.min_depth_pixels and not keep.all():
             c, res = fit_center(pts[keep], r, c, cfg.fit_iterations)
+            pts = pts[keep]
+        # A short visible arc (a band mostly hidden) leaves the centre uncertain: reject.
+        # The arc comes from the blob's outer columns (noise-free): a ray at angle delta from
+        # the centre's direction meets the circle at angle asin(D sin(delta) / R) + delta about
+        # the centre, measured from the direction back to the camera (+-90 deg + asin(R/D) at
+        # the silhouette).
+        dist_c = float(np.hypot(c[0], c[1]))
+        beta = math.atan2(c[1], c[0])
+        phis = []
+        for u_edge in (x0, x0 + bw):
+            delta = pixel_bearing(float(u_edge), fx, cx) - beta
+            sv = max(-1.0, min(1.0, dist_c * math.sin(delta) / r))
+            phis.append(math.asin(sv) + delta)
+        if math.degrees(phis[0] - phis[1]) < cfg.min_band_arc_deg:
+            return "occluded"
     rms = float(np.sqrt(np.mean(res * res)))
     if not np.all(np.isfinite(c)) or rms > cfg.max_fit_rms_m:
         return "bad_fit"

@@ -159,6 +159,12 @@ def test_detection_to_msg_roundtrips():
     assert back.detections[1].robot == "tb2" and back.detections[1].range == 1.5
 
 
+def test_config_from_camera():
+    from fleetlib.config import CameraCfg
+    cfg = DetectorConfig.from_camera(CameraCfg(depth_min_m=0.4, depth_max_m=4.0), min_pixels=20)
+    assert (cfg.depth_min_m, cfg.depth_max_m, cfg.depth_noise_m, cfg.min_pixels) == (0.4, 4.0, 0.005, 20)
+
+
 def test_targets_from_fleet():
     from fleetlib.config import FleetCfg, LandmarkCfg, RobotCfg, WorldCfg
     fleet = FleetCfg(
@@ -287,25 +293,31 @@ def test_partially_occluded_ball_is_ranged_correctly_or_rejected(scene, cover_m)
         assert res.detections[0].pixels < 140    # really occluded (~170 px unoccluded)
 
 
-def test_random_occluders_never_give_a_wrong_range():
-    """A board (some nearer than depth_min_m, so without depth) hides part of a ball at random."""
+@pytest.mark.parametrize("kind", ["ball", "band"])
+def test_random_occluders_never_give_a_wrong_range(kind):
+    """A board (some nearer than depth_min_m, so without depth) hides part of a ball or of a
+    robot's band at random: each detection is right, or the target is rejected."""
     rng = np.random.default_rng(7)
+    radius = 0.10 if kind == "ball" else ru.ROBOT_BODY_RADIUS_M
     detected = 0
     with ru.Scene() as s:
-        ball = s.add_ball((100.0, 100.0), COLORS[1])
+        if kind == "ball":
+            parts, heights = s.add_ball((100.0, 100.0), COLORS[1]), (0.30, 0.10)
+        else:
+            parts, heights = s.add_robot((100.0, 100.0), ORANGE), (0.13, 0.30, 0.37)
         board = s.add_box((100.0, 90.0), (0.05, 0.3), ru.GREY, height_m=0.8)
         for _ in range(80):
             r = rng.uniform(1.0, 4.5)
-            b = rng.uniform(-1, 1) * _max_bearing(r)
+            b = rng.uniform(-1, 1) * _max_bearing(r, radius=radius)
             x, y = _polar(r, b)
-            s.move(ball[0], (x, y, 0.30))
-            s.move(ball[1], (x, y, 0.10))
+            for body, z in zip(parts, heights):
+                s.move(body, (x, y, z))
             f = rng.uniform(0.2, 0.8)                 # the board at f * r: 0.2 * 1 m is too near to range
-            off = rng.uniform(-1.2, 1.2) * math.asin(0.10 / r)
+            off = rng.uniform(-1.2, 1.2) * math.asin(radius / r)
             bo = b + off + math.copysign(0.15 / (f * r), off)
             bx, by = _polar(f * r, bo)
             s.move(board, (bx, by, 0.40))
-            res = _run(s, targets=LANDMARKS, rng=rng)
+            res = _run(s, rng=rng)
             for d in res.detections:
                 detected += 1
                 assert abs(d.range_m - r) < RANGE_TOL_M, (r, b, f, off, d)
@@ -354,6 +366,23 @@ def test_robot_band_detected_with_name_and_range_to_centre(scene, xy):
     assert abs(d.range_m - true_r) < RANGE_TOL_M, d
     assert abs(d.bearing_rad - true_b) < BEARING_TOL_RAD, d
     assert d.to_msg().robot == "tb2" and d.to_msg().id is None
+
+
+@pytest.mark.parametrize("cover_m", [0.05, 0.10, 0.20, 0.30])
+def test_partly_hidden_robot_band_is_ranged_correctly_or_rejected(scene, cover_m):
+    # A robot 2 m ahead; a board at 1.2 m hides its right side up to cover_m past its edge.
+    r, f = 2.0, 0.6
+    scene.add_robot((r, 0.0), ORANGE)
+    edge_y = (-ru.ROBOT_BODY_RADIUS_M + cover_m) * f
+    scene.add_box((f * r, edge_y - 0.25), (0.05, 0.5), ru.GREY, height_m=0.8)
+    res = _run(scene)
+    for d in res.detections:
+        assert d.robot == "tb2"
+        assert abs(d.range_m - r) < RANGE_TOL_M and abs(d.bearing_rad) < BEARING_TOL_RAD, d
+    if cover_m <= 0.10:
+        assert [d.robot for d in res.detections] == ["tb2"], res.rejections
+    else:
+        assert [j.reason for j in res.rejections] == ["occluded"]
 
 
 def test_robot_band_error_statistics():
