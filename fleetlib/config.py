@@ -136,7 +136,8 @@ class FleetCfg(_Cfg):
 ROBOT_RADIUS_M = 0.177                  # Kobuki base radius (TurtleBot2); diameter 0.354 m
 DEFAULT_HALF_EXTENT_M = 5.0             # world bounds without walls or explicit bounds: +-5 m
 LANDMARK_COLOR_MIN_DIST = 0.1           # two landmark colours closer than this (RGB) are duplicates
-MARKER_COLOR_MIN_DIST = 0.3             # marker vs landmark / marker vs marker, see marker_distance
+MARKER_COLOR_MIN_DIST = 0.3             # marker vs landmark colour, see marker_distance
+MARKER_MARKER_MIN_DIST = 0.15           # marker vs marker (room for 20+ robots)
 MARKER_PREFERRED_DIST = 0.45            # default markers stay pure hues while this far from the rest
 
 BEHAVIORS = ("waypoints", "spin", "wander", "teleop")
@@ -517,19 +518,28 @@ def robot_marker_colors(cfg: FleetCfg) -> list[tuple[float, float, float]]:
     """Every robot's marker colour, in ``cfg.robots`` order (see ``robot_marker_color``)."""
     fixed = [(_vec(r.marker_color, 3) if r is not None and r.marker_color is not None else None)
              for r in cfg.robots]
-    taken = _landmark_colors(cfg) + [c for c in fixed if c is not None]
-    best = _marker_dists(taken)
+    d_lm = _marker_dists(_landmark_colors(cfg))          # per candidate: nearest landmark colour
+    d_mk = _marker_dists([c for c in fixed if c is not None])  # ... nearest marker so far
     out = []
     for c in fixed:
         if c is None:
-            # Greedy maximin: the candidate farthest from every landmark colour and every
-            # marker chosen so far; ties go to the earlier candidate. Fully saturated colours
-            # (a pure hue, which any detector separates) are preferred while one of them is at
-            # least MARKER_PREFERRED_DIST away; else any vivid colour, paler ones included.
-            sat = np.where(_SATURATED, best, -np.inf)
-            i = int(np.argmax(sat)) if sat.max() >= MARKER_PREFERRED_DIST else int(np.argmax(best))
+            # Greedy maximin over the candidates: the one farthest from every landmark colour
+            # and every marker chosen so far (ties: the earlier candidate), among those at least
+            # MARKER_COLOR_MIN_DIST from every landmark and MARKER_MARKER_MIN_DIST from every
+            # marker. Fully saturated colours (pure hues, which any detector separates) are
+            # preferred while one of them is MARKER_PREFERRED_DIST away. When no candidate is
+            # feasible, the least bad one (``fleet check`` then reports it).
+            score = np.minimum(d_lm, d_mk)
+            feasible = (d_lm >= MARKER_COLOR_MIN_DIST) & (d_mk >= MARKER_MARKER_MIN_DIST)
+            sat = np.where(_SATURATED & feasible, score, -np.inf)
+            if sat.max() >= MARKER_PREFERRED_DIST:
+                i = int(np.argmax(sat))
+            elif feasible.any():
+                i = int(np.argmax(np.where(feasible, score, -np.inf)))
+            else:
+                i = int(np.argmax(np.minimum(d_lm / MARKER_COLOR_MIN_DIST, d_mk / MARKER_MARKER_MIN_DIST)))
             c = tuple(float(x) for x in _CANDIDATES[i])
-            best = np.minimum(best, _marker_dists([c]))
+        d_mk = np.minimum(d_mk, _marker_dists([c]))
         out.append(c)
     return out
 
@@ -547,7 +557,8 @@ def robot_marker_color(cfg: FleetCfg, name: str) -> tuple[float, float, float]:
     """Robot ``name``'s marker colour: its ``marker_color``, else a default unique in the
     fleet and as far as possible (``marker_distance``) from every landmark colour and every
     other marker. Deterministic; ``fleet check`` reports when no default is at least
-    ``MARKER_COLOR_MIN_DIST`` away."""
+    ``MARKER_COLOR_MIN_DIST`` from the landmarks and ``MARKER_MARKER_MIN_DIST`` from the
+    other markers."""
     return robot_marker_colors(cfg)[robot_index(cfg, name)]
 
 
@@ -809,8 +820,9 @@ def check_landmarks(cfg: FleetCfg) -> list[PathProblem]:
 
 
 def check_marker_colors(cfg: FleetCfg) -> list[PathProblem]:
-    """Robot markers (explicit or default) unique in the fleet and clearly distinct from
-    every landmark colour (``marker_distance`` >= ``MARKER_COLOR_MIN_DIST``)."""
+    """Robot markers (explicit or default) clearly distinct from every landmark colour
+    (``marker_distance`` >= ``MARKER_COLOR_MIN_DIST``) and unique in the fleet
+    (>= ``MARKER_MARKER_MIN_DIST`` from every other marker)."""
     out: list[PathProblem] = []
     if any(r is None for r in cfg.robots):
         return out
@@ -830,9 +842,10 @@ def check_marker_colors(cfg: FleetCfg) -> list[PathProblem]:
                 break
         for j in range(i):
             cj = markers[j]
-            if cj is not None and marker_distance(c, cj) < MARKER_COLOR_MIN_DIST:
+            if cj is not None and marker_distance(c, cj) < MARKER_MARKER_MIN_DIST:
                 out.append((path, f"{how} {[round(x, 3) for x in c]} is too close to robots[{j}]'s marker "
-                            f"{[round(x, 3) for x in cj]} (distance {marker_distance(c, cj):.3f} < {MARKER_COLOR_MIN_DIST})"))
+                            f"{[round(x, 3) for x in cj]} (distance {marker_distance(c, cj):.3f} < "
+                            f"{MARKER_MARKER_MIN_DIST})"))
                 break
     return out
 
