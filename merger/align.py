@@ -12,8 +12,12 @@ Sources (shared/reference/seif.md):
 * 8.3 one common landmark fixes no rotation (Jacobian rank 2): returns None; robot-to-robot
   sightings (range, bearing), alone when mutual (relative heading pi + beta_kj - beta_jk) or
   with one landmark;
-* 8.4 RANSAC with 2-point minimal sets, chi-square gating chi2_2(0.99) = 9.21, refine on the
-  inliers and re-gate until the inlier set is stable.
+* 8.4 RANSAC with 2-point minimal sets (exhaustive up to ``max_hypotheses`` pairs, else a
+  seeded random sample), MSAC scoring, chi-square gating chi2_2(0.99) = 9.21, refine on the
+  inliers and re-gate until the inlier set is stable; a majority of consistent constraints
+  is required and two disjoint, equally supported hypotheses count as ambiguous (None).
+  Alternatively (``gating="pcm"``) PCM: the maximum clique of pairwise distance-consistent
+  landmark pairs (chi2_1(0.99) = 6.63) seeds the inlier set.
 
 Every constraint, landmark pair or sighting, also yields one point pair (its point in the
 peer frame and in the self frame): a sighting of the peer gives the peer's position in both
@@ -40,6 +44,7 @@ from fleetlib.se2 import rot, wrap_angle
 from . import posterior as _post
 
 CHI2_2_99 = 9.21          # chi-square, 2 dof, 99 % (seif.md 8.4)
+CHI2_1_99 = 6.63          # chi-square, 1 dof, 99 % (PCM, seif.md 8.4)
 SIGMA_ALPHA_MAX_RAD = 0.1  # rotation observability threshold (seif.md 8.3)
 COINCIDENT_M = 1e-6       # points closer than this are the same point
 J2 = np.array([[0.0, -1.0], [1.0, 0.0]])  # dR/dalpha = R J
@@ -312,7 +317,7 @@ def _constraints(pairs, sightings, self_robot, peer_robot) -> list[_Constraint]:
 def align(pairs: list[LandmarkPair] = (), sightings: list[Sighting] = (), *, self_robot: str = "self",
           peer_robot: str = "peer", gate_chi2: float = CHI2_2_99,
           sigma_alpha_max_rad: float = SIGMA_ALPHA_MAX_RAD, max_hypotheses: int = 400,
-          rng: np.random.Generator | None = None) -> Alignment | None:
+          rng: np.random.Generator | None = None, gating: str = "ransac") -> Alignment | None:
     """Estimate T_self_peer from common landmarks and robot-to-robot sightings.
 
     Returns None when the data cannot fix the transform (one landmark alone, a single
@@ -320,8 +325,11 @@ def align(pairs: list[LandmarkPair] = (), sightings: list[Sighting] = (), *, sel
     ``sigma_alpha_max_rad``, or no majority of mutually consistent constraints). Raises
     GeometryError for coincident points or duplicate landmark ids. With three or more
     constraints, outliers are gated (RANSAC over 2-point minimal sets, then chi-square
-    gating on the refined solution, iterated).
+    gating on the refined solution, iterated); ``gating="pcm"`` seeds the inlier set with the
+    maximum pairwise-consistent clique of the landmark pairs instead of RANSAC.
     """
+    if gating not in ("ransac", "pcm"):
+        raise ValueError(f"gating must be 'ransac' or 'pcm', not {gating!r}")
     cs = _constraints(list(pairs), list(sightings), self_robot, peer_robot)
     m = len(cs)
     if m < 2:
@@ -331,7 +339,10 @@ def align(pairs: list[LandmarkPair] = (), sightings: list[Sighting] = (), *, sel
         inl = [0, 1]
         T = _refine(cs, _procrustes(cs))
     else:
-        inl, T = _ransac(cs, gate_chi2, max_hypotheses, rng)
+        if gating == "pcm":
+            inl, T = _pcm_seed(cs, list(pairs), gate_chi2)
+        else:
+            inl, T = _ransac(cs, gate_chi2, max_hypotheses, rng)
         if inl is None:
             return None
         for _ in range(10):
@@ -360,6 +371,43 @@ def align(pairs: list[LandmarkPair] = (), sightings: list[Sighting] = (), *, sel
                      chi2={labels[i]: float(chi2[i]) for i in range(m)}, n_constraints=m)
 
 
+class _Batch:
+    """Vectorised chi2 of every constraint at many hypotheses (landmark pairs in numpy)."""
+
+    def __init__(self, cs: list[_Constraint]):
+        self.cs = cs
+        self.lm = [i for i, c in enumerate(cs) if isinstance(c, _LandmarkConstraint)]
+        self.other = [i for i, c in enumerate(cs) if not isinstance(c, _LandmarkConstraint)]
+        self.P = np.array([cs[i].p for i in self.lm]).reshape(-1, 2)
+        self.Qm = np.array([cs[i].q for i in self.lm]).reshape(-1, 2)
+        self.Sp = np.array([cs[i].Sp for i in self.lm]).reshape(-1, 2, 2)
+        self.Sq = np.array([cs[i].Sq for i in self.lm]).reshape(-1, 2, 2)
+
+    def chi2(self, T) -> np.ndarray:
+        out = np.empty(len(self.cs))
+        if self.lm:
+            R = rot(float(T[2]))
+            # r_a = q_a - R p_a - t,  S_a = Sigma_q,a + R Sigma_p,a R^T   (8.2)
+            r = self.Qm - self.P @ R.T - np.asarray(T[:2], dtype=float)
+            S = self.Sq + R @ self.Sp @ R.T
+            out[self.lm] = np.einsum("ki,ki->k", r, np.linalg.solve(S, r[:, :, None])[:, :, 0])
+        for i in self.other:
+            r, S, _J = self.cs[i].residual(T)
+            out[i] = float(r @ np.linalg.solve(S, r))
+        return out
+
+
+def _pcm_seed(cs, pairs, gate):
+    """Initial inliers and T from the PCM clique of the landmark pairs (plus consistent sightings)."""
+    clique = set(pcm_consistent_set(pairs))
+    seed = [i for i, c in enumerate(cs) if isinstance(c, _LandmarkConstraint) and c.label in clique]
+    if len(seed) < 2:
+        return None, None
+    T = _refine([cs[i] for i in seed], _procrustes([cs[i] for i in seed]))
+    chi2 = _Batch(cs).chi2(T)
+    return sorted(set(seed) | {i for i in range(len(cs)) if chi2[i] < gate}), T
+
+
 def _ransac(cs, gate, max_hypotheses, rng):
     """Best 2-point hypothesis (MSAC score); None if inconsistent or ambiguous."""
     m = len(cs)
@@ -382,8 +430,9 @@ def _ransac(cs, gate, max_hypotheses, rng):
     if not hyps:
         raise GeometryError("degenerate alignment: the common points coincide")
     scored = []
+    batch = _Batch(cs)
     for T in hyps:
-        _, chi2 = _eval(cs, T)
+        chi2 = batch.chi2(T)
         inl = [k for k in range(m) if chi2[k] < gate]
         score = (len(inl), -float(np.minimum(chi2, gate).sum()))
         scored.append((score, inl, T))
@@ -397,6 +446,57 @@ def _ransac(cs, gate, max_hypotheses, rng):
         if len(set(inl) & set(best_inl)) <= 1:
             return None, None  # two disjoint, equally supported hypotheses: ambiguous
     return best_inl, best_T
+
+
+def pcm_consistent_set(pairs: list[LandmarkPair], chi2_1: float = CHI2_1_99) -> list[int]:
+    """Largest pairwise-consistent set of landmark pairs (PCM, seif.md 8.4); ids in input order.
+
+    Pairs a, b are consistent when the rigid distance invariant holds:
+    (|p_a - p_b| - |q_a - q_b|)^2 / sigma_ab^2 < chi2_1(0.99) = 6.63, with
+    sigma_ab^2 = u^T (Sigma_p,a + Sigma_p,b) u + v^T (Sigma_q,a + Sigma_q,b) v. The maximum
+    clique of the consistency graph is found exactly (Bron-Kerbosch with pivoting); ties go
+    to the clique with the smaller summed inconsistency.
+    """
+    m = len(pairs)
+    p = [np.asarray(x.mean_peer, float) for x in pairs]
+    q = [np.asarray(x.mean_self, float) for x in pairs]
+    adj = [set() for _ in range(m)]
+    cost = np.zeros((m, m))
+    for a in range(m):
+        for b in range(a + 1, m):
+            dp, dq = p[a] - p[b], q[a] - q[b]
+            lp, lq = float(np.hypot(*dp)), float(np.hypot(*dq))
+            if lp < COINCIDENT_M or lq < COINCIDENT_M:
+                continue
+            u, v = dp / lp, dq / lq
+            # sigma_ab^2 = u^T (Sp_a + Sp_b) u + v^T (Sq_a + Sq_b) v
+            s2 = float(u @ (pairs[a].cov_peer + pairs[b].cov_peer) @ u + v @ (pairs[a].cov_self + pairs[b].cov_self) @ v)
+            # (|p_a - p_b| - |q_a - q_b|)^2 / sigma_ab^2
+            d2 = (lp - lq) ** 2 / max(s2, 1e-300)
+            cost[a, b] = cost[b, a] = d2
+            if d2 < chi2_1:
+                adj[a].add(b)
+                adj[b].add(a)
+    best: list[list[int]] = [[]]
+
+    def score(c):
+        return (len(c), -sum(cost[i, j] for i in c for j in c if i < j))
+
+    def bron_kerbosch(R, Pset, X):
+        if not Pset and not X:
+            if score(R) > score(best[0]):
+                best[0] = sorted(R)
+            return
+        if len(R) + len(Pset) < len(best[0]):
+            return  # cannot beat the best clique
+        pivot = max(Pset | X, key=lambda w: len(adj[w] & Pset))
+        for w in sorted(Pset - adj[pivot]):
+            bron_kerbosch(R | {w}, Pset & adj[w], X & adj[w])
+            Pset = Pset - {w}
+            X = X | {w}
+
+    bron_kerbosch(set(), set(range(m)), set())
+    return [int(pairs[i].id) for i in best[0]]
 
 
 def landmark_pairs(self_post: _post.LocalPosterior, peer_post: _post.LocalPosterior,

@@ -285,3 +285,21 @@ def test_symmetric_ambiguous_layout_is_not_merged():
 def test_rotation_helper_matches_se2():
     np.testing.assert_allclose(rot(0.4) @ A.J2, num_jac(lambda a: rot(a[0]).ravel(), [0.4]).reshape(2, 2),
                                atol=1e-8)
+
+
+@pytest.mark.parametrize("frac_wrong", [0.3, 0.4])
+def test_pcm_clique_excludes_injected_outliers(frac_wrong):
+    rng = np.random.default_rng(12)
+    T = np.array([-1.0, 4.0, -2.7])
+    n = 15
+    pairs = noisy_pairs(rng, T, n, sigma_max=0.03)
+    wrong = set(int(k) for k in rng.choice(n, size=int(frac_wrong * n), replace=False))
+    for k in wrong:
+        pp = pairs[k]
+        pairs[k] = A.LandmarkPair(pp.id, pp.mean_self, pp.cov_self, rng.uniform(-10, 10, 2), pp.cov_peer)
+    clique = A.pcm_consistent_set(pairs)
+    assert not set(clique) & wrong and len(clique) >= n - len(wrong) - 1
+    al = A.align(pairs, gating="pcm")
+    al_r = A.align(pairs, rng=np.random.default_rng(0))
+    assert set(al.outliers) == wrong == set(al_r.outliers)
+    assert_T_close(al.T_self_peer, al_r.T_self_peer, 1e-9)
