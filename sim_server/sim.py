@@ -162,7 +162,8 @@ class Simulator:
             v_cmd, w_cmd = st.cmd if fresh else (0.0, 0.0)
             st.v, st.w = limit_twist(v_cmd, w_cmd, st.v, st.w, self.dt_s, self.limits)
             _, q = p.getBasePositionAndOrientation(st.body, physicsClientId=c)
-            yaw = _yaw_of(q)
+            # move along the heading at mid-step: each step is a chord of the arc
+            yaw = _yaw_of(q) + 0.5 * st.w * self.dt_s
             p.resetBaseVelocity(
                 st.body, [st.v * math.cos(yaw), st.v * math.sin(yaw), 0.0], [0.0, 0.0, st.w], physicsClientId=c
             )
