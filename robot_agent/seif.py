@@ -117,7 +117,7 @@ class SEIF:
         self._diag = np.zeros((cap, 2, 2))
         self._xi_m = np.zeros((cap, 2))
         self._mu_m = np.zeros((cap, 2))
-        self._seen = np.zeros(cap, dtype=np.int64)  # step of the last observation
+        self._seen = np.zeros(cap, dtype=np.int32)  # step of the last observation
         # robot-landmark links: slot -> 3x2 block Omega[x, m_slot] (the active set)
         self._Oxm: dict[int, np.ndarray] = {}
         # landmark-landmark links: 2x2 blocks Omega[i, j] with i < j in a pool; adjacency table
@@ -208,13 +208,63 @@ class SEIF:
 
     # ----------------------------------------------------------- public updates
     def step(self, u: Sequence[float], dt: float, z: Sequence[tuple[int, float, float]] = ()) -> None:
-        """One filter cycle (Table 12.1): motion, measurement, state recovery, sparsification."""
+        """One filter cycle (Table 12.1): motion, measurement, state recovery, sparsification.
+
+        With the default "block" recovery the whole cycle runs on one dense local block
+        over {x} + active + observed landmarks, gathered once and written back once: the
+        motion update leaves rows without a robot link unchanged, so running it on that
+        superset of {x} + active is exactly Table 12.2. On any error the state is unchanged.
+        """
         z = models.check_measurements(z)
-        models.check_control(u, dt)
-        self.motion_update(u, dt)
-        self.measurement_update(z)
-        self.recover()
-        self.sparsify()
+        v, w, dt = models.check_control(u, dt)
+        cfg = self.config
+        periodic = bool(cfg.exact_every) and (self.step_count + 1) % cfg.exact_every == 0
+        if cfg.recovery != "block" or periodic:
+            self.motion_update((v, w), dt)
+            self.measurement_update(z)
+            self.recover()
+            self.sparsify()
+            self.step_count += 1
+            return
+        n_before = self._n
+        try:
+            for j, _, _ in z:
+                if j not in self._slot:
+                    self._add_landmark(j, np.zeros(2))  # mean set after the motion update
+            active = self._active_slots()
+            obs = [self._slot[j] for j, _, _ in z]
+            A = sorted(set(active) | set(obs))
+            L = self._local_slots(A)
+            Om, xi, mu = self._gather(L)
+            pos = {t: 3 + 2 * q for q, t in enumerate(A)}
+            if dt > 0.0:
+                Om, xi, mu = _motion_local(Om, xi, mu, self._R((v, w), dt), (v, w), dt)
+            for (j, r, phi), t in zip(z, obs):
+                if t >= n_before:  # new: inverse model at the motion-updated pose
+                    mu[pos[t] : pos[t] + 2] = models.inverse_observe(mu[:3], (r, phi))
+            Om, xi = _measure_local(Om, xi, mu, z, [pos[t] for t in obs], self._Qinv)
+            outside = self._outside_times_mu(A)
+            # Table 12.5 (block form): mu_B = Omega_BB^-1 (xi_B - Omega_B,out mu_out)
+            rhs = xi.copy()
+            rhs[3:] -= outside
+            mu = np.linalg.solve(Om, rhs)
+            m0 = self._choose_m0(A, set(obs))
+            if m0:
+                i0 = np.concatenate([np.arange(pos[t], pos[t] + 2) for t in m0])
+                Om, xi = _sparsify_local(Om, xi, mu, i0)
+        except Exception:
+            self._rollback(n_before)
+            raise
+        for t in obs:
+            self._seen[t] = self.step_count + 1
+            self._Oxm.setdefault(t, np.zeros((3, 2)))
+        self._scatter(L, Om, xi)
+        for t in m0:
+            self._Oxm.pop(t, None)
+        self._mu_x = mu[:3].copy()
+        self._mu_m[np.asarray(A, dtype=np.int64)] = mu[3:].reshape(-1, 2) if A else self._mu_m[:0]
+        self.last_motion = (v, w, dt)
+        self._recover_passive(self._active_slots(), cfg.passive_per_step)
         self.step_count += 1
 
     def motion_update(self, u: Sequence[float], dt: float) -> None:
@@ -224,34 +274,9 @@ class SEIF:
             return
         L = self._local_slots(self._active_slots())
         Om, xi, mu = self._gather(L)
-        delta, G_x, V = models.motion(self._mu_x, (v, w), dt)
-        R = self.R_fixed if self.R_fixed is not None else models.motion_noise(
-            V, (v, w), self.config.motion_alphas, self.config.motion_floor
-        )
-        n = Om.shape[0]
-        # Table 12.2 lines 5-6: Psi = F_x^T [(I + Delta)^-1 - I] F_x = F_x^T (G_x^-1 - I) F_x (E1)
-        Psi = np.zeros((n, n))
-        Psi[:3, :3] = np.linalg.inv(G_x) - np.eye(3)
-        # line 7: lambda = Psi^T Omega + Omega Psi + Psi^T Omega Psi
-        OmPsi = Om @ Psi
-        lam = OmPsi.T + OmPsi + Psi.T @ OmPsi
-        # line 8: Phi = Omega + lambda
-        Phi = Om + lam
-        # line 9: kappa = Phi F_x^T (R^-1 + F_x Phi F_x^T)^-1 F_x Phi, Woodbury form for singular R
-        Phi_x = Phi[:, :3]
-        kappa = Phi_x @ (R @ np.linalg.solve(np.eye(3) + Phi[:3, :3] @ R, Phi_x.T))
-        # line 10: Omega_bar = Phi - kappa (symmetrised, seif.md section 2)
-        Om_bar = Phi - kappa
-        Om_bar = 0.5 * (Om_bar + Om_bar.T)
-        # line 11: xi_bar = xi + (lambda - kappa) mu + Omega_bar F_x^T delta
-        xi_bar = xi + (lam - kappa) @ mu + Om_bar[:, :3] @ delta
-        # line 12: mu_bar = mu + F_x^T delta; wrapping theta moves xi along Omega_bar[:, theta]
-        mu_x = self._mu_x + delta
-        th = wrap_angle(mu_x[2])
-        xi_bar += Om_bar[:, 2] * (th - mu_x[2])
-        mu_x[2] = th
-        self._scatter(L, Om_bar, xi_bar)
-        self._mu_x = mu_x
+        Om, xi, mu = _motion_local(Om, xi, mu, self._R((v, w), dt), (v, w), dt)
+        self._scatter(L, Om, xi)
+        self._mu_x = mu[:3].copy()
         self.last_motion = (v, w, dt)
 
     def measurement_update(self, z: Sequence[tuple[int, float, float]]) -> None:
@@ -259,69 +284,40 @@ class SEIF:
         z = models.check_measurements(z)
         if not z:
             return
-        # new landmarks: initialised from the inverse model, zero information (section 3)
-        new_mu: dict[int, np.ndarray] = {}
+        n_before = self._n
         for j, r, phi in z:
             if j not in self._slot:
-                new_mu[j] = models.inverse_observe(self._mu_x, (r, phi))
-        for j, m in new_mu.items():
-            self._add_landmark(j, m)
-        obs_slots = [self._slot[j] for j, _, _ in z]
-        L = self._local_slots(sorted(set(self._active_slots()) | set(obs_slots)))
-        Om, xi, mu = self._gather(L)
-        pos = {s: 3 + 2 * k for k, s in enumerate(L[1:])}
-        Qinv = self._Qinv
-        for (j, r, phi), s in zip(z, obs_slots):
-            a = pos[s]
-            m = mu[a : a + 2]
-            z_hat, H_x, H_m = models.observe(mu[:3], m)
-            # innovation, bearing wrapped to [-pi, pi)
-            nu = np.array([r - z_hat[0], wrap_angle(phi - z_hat[1])])
-            H = np.hstack([H_x, H_m])  # 2x5 over (x, m_j)
-            idx = np.r_[0:3, a : a + 2]
-            # Table 12.3 line 15: xi += H^T Q^-1 (z - z_hat + H mu)   (E3: "+ H mu")
-            xi[idx] += H.T @ Qinv @ (nu + H @ mu[idx])
-            # line 16: Omega += H^T Q^-1 H
-            Om[np.ix_(idx, idx)] += H.T @ Qinv @ H
-        Om = 0.5 * (Om + Om.T)
+                # a new landmark: inverse model, zero information (seif.md section 3)
+                self._add_landmark(j, models.inverse_observe(self._mu_x, (r, phi)))
+        obs = [self._slot[j] for j, _, _ in z]
+        A = sorted(set(self._active_slots()) | set(obs))
+        L = self._local_slots(A)
+        try:
+            Om, xi, mu = self._gather(L)
+            pos = {t: 3 + 2 * q for q, t in enumerate(A)}
+            Om, xi = _measure_local(Om, xi, mu, z, [pos[t] for t in obs], self._Qinv)
+        except Exception:
+            self._rollback(n_before)
+            raise
+        for t in obs:
+            self._seen[t] = self.step_count + 1  # observed now: the most recent
+            self._Oxm.setdefault(t, np.zeros((3, 2)))  # observed landmarks become active
         self._scatter(L, Om, xi)
-        for s in obs_slots:
-            self._seen[s] = self.step_count + 1  # observed now: the most recent
-            a = pos[s]
-            self._Oxm[s] = Om[:3, a : a + 2].copy()  # observed landmarks become active
 
     def sparsify(self) -> None:
         """Table 12.4 (corrected): keep at most ``max_active`` landmarks linked to the robot."""
-        k = self.config.max_active
         active = self._active_slots()
-        if k is None or len(active) <= k:
+        m0 = self._choose_m0(active, set())
+        if not m0:
             return
-        # deactivate the least recently observed (ties: lower slot first)
-        order = sorted(active, key=lambda s: (self._seen[s], s))
-        m0 = order[: len(active) - k]
-        mp = order[len(active) - k :]
-        L = [-1] + mp + m0
+        L = self._local_slots(active)
         Om, xi, mu = self._gather(L)
-        n = Om.shape[0]
-        ix = np.arange(3)
-        i0 = np.arange(3 + 2 * len(mp), n)
-        ix0 = np.r_[ix, i0]
-
-        def schur(A: np.ndarray, S: np.ndarray) -> np.ndarray:
-            # M_S(A) = A[:, S] A[S, S]^-1 A[S, :]
-            return A[:, S] @ np.linalg.solve(A[np.ix_(S, S)], A[S, :])
-
-        # Omega^0 = Omega restricted to {x, m+, m0} (E5): the local block itself
-        # Omega~ = Omega - M_{m0}(Omega^0) + M_{x,m0}(Omega^0) - M_x(Omega)
-        Om_t = Om - schur(Om, i0) + schur(Om, ix0) - schur(Om, ix)
-        Om_t[np.ix_(ix, i0)] = 0.0  # exactly zero in exact arithmetic (seif.md section 4)
-        Om_t[np.ix_(i0, ix)] = 0.0
-        Om_t = 0.5 * (Om_t + Om_t.T)
-        # xi~ = xi + (Omega~ - Omega) mu   (E4)
-        xi_t = xi + (Om_t - Om) @ mu
-        self._scatter(L, Om_t, xi_t)
-        for s in m0:
-            self._Oxm.pop(s, None)
+        pos = {t: 3 + 2 * q for q, t in enumerate(active)}
+        i0 = np.concatenate([np.arange(pos[t], pos[t] + 2) for t in m0])
+        Om, xi = _sparsify_local(Om, xi, mu, i0)
+        self._scatter(L, Om, xi)
+        for t in m0:
+            self._Oxm.pop(t, None)
 
     def recover(self) -> None:
         """Table 12.5, amortized state recovery, with the configured strategy."""
@@ -338,8 +334,8 @@ class SEIF:
             self._recover_passive(active, cfg.passive_per_step)
         elif cfg.recovery == "gauss_seidel":
             for _ in range(cfg.sweeps):
-                for s in active:
-                    self._recover_landmark(s)
+                for t in active:
+                    self._recover_landmark(t)
                 self._recover_passive(active, cfg.passive_per_step)
                 self._recover_robot()
         elif cfg.recovery == "cg":
@@ -347,7 +343,28 @@ class SEIF:
             x, _ = spla.cg(Omega, xi, x0=self.mean(), maxiter=cfg.sweeps, rtol=1e-12)
             self._set_mean(x)
 
-    # ------------------------------------------------------------- recovery parts
+    # ------------------------------------------------------------- internals
+    def _R(self, u, dt) -> np.ndarray:
+        if self.R_fixed is not None:
+            return self.R_fixed
+        _, _, V = models.motion(self._mu_x, u, dt)
+        return models.motion_noise(V, u, self.config.motion_alphas, self.config.motion_floor)
+
+    def _choose_m0(self, active: Sequence[int], keep: set[int]) -> list[int]:
+        """The landmarks to deactivate: the least recently observed beyond max_active."""
+        k = self.config.max_active
+        if k is None or len(active) <= k:
+            return []
+        order = sorted(active, key=lambda t: (t in keep, self._seen[t], t))
+        return order[: len(active) - k]
+
+    def _rollback(self, n_before: int) -> None:
+        for t in range(n_before, self._n):
+            self._slot.pop(int(self._ids[t]), None)
+            self._Oxm.pop(t, None)
+        self._n = n_before
+        self._gathered = ((), None)
+
     def _set_mean(self, mu: np.ndarray) -> None:
         self._mu_x = np.array(mu[:3], dtype=float)
         self._mu_m[: self._n] = np.asarray(mu[3:], dtype=float).reshape(-1, 2)
@@ -404,18 +421,32 @@ class SEIF:
         """Exact solve of {x} + active given the other landmarks at their current estimates."""
         L = self._local_slots(active)
         Om, xi, _ = self._gather(L)
-        inside = set(active)
+        self._gathered = ((), None)
         rhs = xi.copy()
-        for k, s in enumerate(active):
-            a = 3 + 2 * k
-            rhs[a : a + 2] -= self._row_times_mu(s, exclude=inside)
-        try:
-            mu_B = np.linalg.solve(Om, rhs)
-        except np.linalg.LinAlgError:
-            return
+        rhs[3:] -= self._outside_times_mu(active)
+        mu_B = np.linalg.solve(Om, rhs)
         self._mu_x = mu_B[:3].copy()
-        for k, s in enumerate(active):
-            self._mu_m[s] = mu_B[3 + 2 * k : 5 + 2 * k]
+        if active:
+            self._mu_m[np.asarray(active, dtype=np.int64)] = mu_B[3:].reshape(-1, 2)
+
+    def _outside_times_mu(self, slots: Sequence[int]) -> np.ndarray:
+        """Omega[B, outside] mu_outside for the landmarks B = ``slots`` (flattened, 2 per slot)."""
+        acc = np.zeros((len(slots), 2))
+        if not len(slots):
+            return acc.ravel()
+        sl = np.asarray(slots, dtype=np.int64)
+        pm = self._posmap_for(sl)
+        nb = self._adj[sl]
+        out = (nb >= 0) & (pm[nb] < 0)
+        self._posmap_clear(sl)
+        rows = np.nonzero(out)[0]
+        if len(rows):
+            nbo = nb[out]
+            blk = self._pool[self._adjb[sl][out]]
+            flip = sl[rows] > nbo
+            blk = np.where(flip[:, None, None], np.transpose(blk, (0, 2, 1)), blk)  # Omega[s, nb]
+            np.add.at(acc, rows, np.einsum("kab,kb->ka", blk, self._mu_m[nbo]))
+        return acc.ravel()
 
     # ------------------------------------------------------------ sparse storage
     def _active_slots(self) -> list[int]:
@@ -439,7 +470,7 @@ class SEIF:
         self._deg[s] = 0
 
     def _grow_landmarks(self) -> None:
-        cap = len(self._ids) * 2
+        cap = len(self._ids) + len(self._ids) // 2  # 1.5x: bounded slack per landmark
 
         def grow(a, fill=0):
             b = np.full((cap,) + a.shape[1:], fill, dtype=a.dtype)
@@ -462,14 +493,14 @@ class SEIF:
             b = self._free.pop()
         else:
             if self._npool == len(self._pool):
-                pool = np.zeros((2 * len(self._pool), 2, 2))
+                pool = np.zeros((len(self._pool) + len(self._pool) // 2, 2, 2))
                 pool[: self._npool] = self._pool
                 self._pool = pool
             b = self._npool
             self._npool += 1
         for a, c in ((i, j), (j, i)):
             if self._deg[a] == self._D:
-                self._D *= 2
+                self._D += 8  # the table is as wide as the largest degree: grow it gently
                 for name in ("_adj", "_adjb"):
                     old = getattr(self, name)
                     new = np.full((old.shape[0], self._D), -1, dtype=np.int32)
@@ -480,71 +511,101 @@ class SEIF:
             self._deg[a] += 1
         return b
 
+    def _local_links(self, sl: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Landmark links among the slots ``sl``: (k, kk, pool index, flip) with k < kk positions."""
+        D = self._adj.shape[1]
+        posmap = self._posmap_for(sl)
+        nb = self._adj[sl]                     # (s, D) neighbour slots, -1 padded
+        kk = posmap[nb]                        # their positions in sl, -1 if outside
+        k = np.broadcast_to(np.arange(len(sl))[:, None], (len(sl), D))
+        sel = kk > k
+        self._posmap_clear(sl)
+        b = self._adjb[sl][sel]
+        k, kk = k[sel], kk[sel]
+        flip = sl[k] > sl[kk]                  # stored as Omega[min, max]
+        return k, kk, b, flip
+
+    def _posmap_for(self, sl: np.ndarray) -> np.ndarray:
+        pm = getattr(self, "_posmap", None)
+        if pm is None or len(pm) < len(self._ids) + 1:
+            pm = self._posmap = np.full(len(self._ids) + 1, -1, dtype=np.int64)
+        pm[sl] = np.arange(len(sl))
+        return pm  # index -1 (padding) reads the last element, which stays -1
+
+    def _posmap_clear(self, sl: np.ndarray) -> None:
+        self._posmap[sl] = -1
+
     def _gather(self, L: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Dense (Omega, xi, mu) restricted to the variables L ([-1] is the robot, then slots)."""
         slots = L[1:]
-        n = 3 + 2 * len(slots)
+        s = len(slots)
+        n = 3 + 2 * s
         Om = np.zeros((n, n))
         xi = np.empty(n)
         mu = np.empty(n)
         Om[:3, :3] = self._Oxx
         xi[:3] = self._xi_x
         mu[:3] = self._mu_x
+        self._gathered = (tuple(L), None)
         if not slots:
             return Om, xi, mu
         sl = np.asarray(slots, dtype=np.int64)
         xi[3:] = self._xi_m[sl].ravel()
         mu[3:] = self._mu_m[sl].ravel()
-        pos = {s: k for k, s in enumerate(slots)}
-        found: dict[tuple[int, int], int] = {}
-        self._gathered = (tuple(L), found)
-        for k, s in enumerate(slots):
-            a = 3 + 2 * k
-            Om[a : a + 2, a : a + 2] = self._diag[s]
-            link = self._Oxm.get(s)
+        B = np.zeros((s, s, 2, 2))             # block view of the landmark part
+        ar = np.arange(s)
+        B[ar, ar] = self._diag[sl]
+        k, kk, b, flip = self._local_links(sl)
+        blk = self._pool[b]
+        blk_t = np.where(flip[:, None, None], np.transpose(blk, (0, 2, 1)), blk)  # Omega[sl[k], sl[kk]]
+        B[k, kk] = blk_t
+        B[kk, k] = np.transpose(blk_t, (0, 2, 1))
+        Om[3:, 3:] = B.transpose(0, 2, 1, 3).reshape(2 * s, 2 * s)
+        for q, t in enumerate(slots):
+            link = self._Oxm.get(t)
             if link is not None:
+                a = 3 + 2 * q
                 Om[:3, a : a + 2] = link
                 Om[a : a + 2, :3] = link.T
-            d = self._deg[s]
-            if d:
-                for nb, b in zip(self._adj[s, :d].tolist(), self._adjb[s, :d].tolist()):
-                    kk = pos.get(nb)
-                    if kk is None or nb < s:
-                        continue
-                    c = 3 + 2 * kk
-                    B = self._pool[b]
-                    Om[a : a + 2, c : c + 2] = B
-                    Om[c : c + 2, a : a + 2] = B.T
-                    found[(s, nb)] = b
+        known = np.full((s, s), -1, dtype=np.int64)
+        known[k, kk] = b
+        self._gathered = (tuple(L), known)
         return Om, xi, mu
 
     def _scatter(self, L: list[int], Om: np.ndarray, xi: np.ndarray) -> None:
-        """Write a local dense (Omega, xi) back over the variables L."""
+        """Write a local dense (Omega, xi) back over the variables L (gathered just before)."""
         slots = L[1:]
-        gL, found = getattr(self, "_gathered", ((), {}))
-        known = found if gL == tuple(L) else None
-        self._gathered = ((), {})
+        s = len(slots)
+        gL, known = self._gathered
+        if gL != tuple(L):
+            raise RuntimeError("_scatter without a matching _gather")
+        self._gathered = ((), None)
         self._Oxx = Om[:3, :3].copy()
         self._xi_x = xi[:3].copy()
-        for k, s in enumerate(slots):
-            a = 3 + 2 * k
-            self._diag[s] = Om[a : a + 2, a : a + 2]
-            self._xi_m[s] = xi[a : a + 2]
-            link = Om[:3, a : a + 2]
-            if s in self._Oxm:
-                self._Oxm[s] = link.copy()
-            for kk in range(k + 1, len(slots)):
-                t = slots[kk]
-                c = 3 + 2 * kk
-                B = Om[a : a + 2, c : c + 2]
-                i, j = (s, t) if s < t else (t, s)
-                Bij = B if s < t else B.T
-                b = known.get((i, j), -1) if known is not None else self._find_block(i, j)
-                if b < 0:
-                    if not Bij.any():
-                        continue
-                    b = self._new_block(i, j)
-                self._pool[b] = Bij
+        if not slots:
+            return
+        sl = np.asarray(slots, dtype=np.int64)
+        B = Om[3:, 3:].reshape(s, 2, s, 2).transpose(0, 2, 1, 3)
+        ar = np.arange(s)
+        self._diag[sl] = B[ar, ar]
+        self._xi_m[sl] = xi[3:].reshape(s, 2)
+        for q, t in enumerate(slots):
+            if t in self._Oxm:
+                a = 3 + 2 * q
+                self._Oxm[t] = Om[:3, a : a + 2].copy()
+        k, kk = np.triu_indices(s, 1)
+        blk = B[k, kk]                                     # Omega[sl[k], sl[kk]]
+        flip = sl[k] > sl[kk]
+        blk = np.where(flip[:, None, None], np.transpose(blk, (0, 2, 1)), blk)  # as Omega[min, max]
+        b = known[k, kk]
+        old = b >= 0
+        self._pool[b[old]] = blk[old]
+        new = (~old) & blk.reshape(len(blk), 4).any(axis=1)
+        for q in np.nonzero(new)[0]:
+            i, j = int(sl[k[q]]), int(sl[kk[q]])
+            i, j = (i, j) if i < j else (j, i)
+            nbk = self._new_block(i, j)  # may grow the pool: index it afterwards
+            self._pool[nbk] = blk[q]
 
     def _assemble(self) -> sp.csr_matrix:
         n = 3 + 2 * self._n
@@ -590,3 +651,77 @@ class SEIF:
             (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)
         ).tocsr()
         return M
+
+
+# ---------------------------------------------------------------------------------------
+# The tables on a dense local block (robot first, then 2 entries per landmark). Pure.
+
+
+def _motion_local(Om: np.ndarray, xi: np.ndarray, mu: np.ndarray, R: np.ndarray, u, dt: float):
+    """Table 12.2 on the local block {x} + (landmarks); returns (Omega_bar, xi_bar, mu_bar)."""
+    delta, G_x, _ = models.motion(mu[:3], u, dt)
+    # lines 5-6: Psi = F_x^T [(I + Delta)^-1 - I] F_x = F_x^T (G_x^-1 - I) F_x   (E1)
+    Psi_x = np.linalg.inv(G_x) - np.eye(3)
+    # line 7: lambda = Psi^T Omega + Omega Psi + Psi^T Omega Psi (Psi nonzero in the x block only)
+    OmPsi = Om[:, :3] @ Psi_x                      # the x columns of Omega Psi
+    lam = np.zeros_like(Om)
+    lam[:, :3] += OmPsi
+    lam[:3, :] += OmPsi.T
+    lam[:3, :3] += Psi_x.T @ OmPsi[:3]
+    # line 8: Phi = Omega + lambda
+    Phi = Om + lam
+    # line 9: kappa = Phi F_x^T (R^-1 + F_x Phi F_x^T)^-1 F_x Phi, Woodbury form for singular R
+    Phi_x = Phi[:, :3]
+    kappa = Phi_x @ (R @ np.linalg.solve(np.eye(3) + Phi[:3, :3] @ R, Phi_x.T))
+    # line 10: Omega_bar = Phi - kappa, symmetrised (seif.md section 2)
+    Om_bar = Phi - kappa
+    Om_bar = 0.5 * (Om_bar + Om_bar.T)
+    # line 11: xi_bar = xi + (lambda - kappa) mu + Omega_bar F_x^T delta
+    xi_bar = xi + (lam - kappa) @ mu + Om_bar[:, :3] @ delta
+    # line 12: mu_bar = mu + F_x^T delta; a heading wrap moves xi along Omega_bar[:, theta]
+    mu_bar = mu.copy()
+    mu_bar[:3] += delta
+    th = wrap_angle(mu_bar[2])
+    xi_bar += Om_bar[:, 2] * (th - mu_bar[2])
+    mu_bar[2] = th
+    return Om_bar, xi_bar, mu_bar
+
+
+def _measure_local(Om: np.ndarray, xi: np.ndarray, mu: np.ndarray, z, positions, Qinv: np.ndarray):
+    """Table 12.3 on the local block: every measurement linearised at the same mu."""
+    Om = Om.copy()
+    xi = xi.copy()
+    for (j, r, phi), a in zip(z, positions):
+        z_hat, H_x, H_m = models.observe(mu[:3], mu[a : a + 2])
+        # innovation, bearing wrapped to [-pi, pi)
+        nu = np.array([r - z_hat[0], wrap_angle(phi - z_hat[1])])
+        # line 15: xi += H^T Q^-1 (z - z_hat + H mu)   (E3: "+ H mu")
+        e = Qinv @ (nu + H_x @ mu[:3] + H_m @ mu[a : a + 2])
+        xi[:3] += H_x.T @ e
+        xi[a : a + 2] += H_m.T @ e
+        # line 16: Omega += H^T Q^-1 H, on the (x, m_j) blocks
+        QHx, QHm = Qinv @ H_x, Qinv @ H_m
+        Om[:3, :3] += H_x.T @ QHx
+        Om[:3, a : a + 2] += H_x.T @ QHm
+        Om[a : a + 2, :3] += H_m.T @ QHx
+        Om[a : a + 2, a : a + 2] += H_m.T @ QHm
+    return 0.5 * (Om + Om.T), xi
+
+
+def _schur(A: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """M_S(A) = A[:, S] A[S, S]^-1 A[S, :] (seif.md section 0)."""
+    return A[:, S] @ np.linalg.solve(A[np.ix_(S, S)], A[S, :])
+
+
+def _sparsify_local(Om: np.ndarray, xi: np.ndarray, mu: np.ndarray, i0: np.ndarray):
+    """Table 12.4 on the local block {x, m+, m0}; ``i0`` indexes m0. Returns (Omega~, xi~)."""
+    ix = np.arange(3)
+    ix0 = np.r_[ix, i0]
+    # Omega^0 = Omega restricted to {x, m+, m0} (E5): the local block itself, so
+    # Omega~ = Omega - M_{m0}(Omega^0) + M_{x,m0}(Omega^0) - M_x(Omega)
+    Om_t = Om - _schur(Om, i0) + _schur(Om, ix0) - _schur(Om, ix)
+    Om_t[np.ix_(ix, i0)] = 0.0  # exactly zero in exact arithmetic (seif.md section 4)
+    Om_t[np.ix_(i0, ix)] = 0.0
+    Om_t = 0.5 * (Om_t + Om_t.T)
+    # xi~ = xi + (Omega~ - Omega) mu   (E4)
+    return Om_t, xi + (Om_t - Om) @ mu

@@ -1,0 +1,133 @@
+"""`fleet bench seif`: per-step time of SEIF and EKF against map size, side by side.
+
+World: N landmarks along a circular corridor (spacing 0.5 m, alternately 1 m left and
+right of the path); the robot drives the corridor 1 m per step and measures the
+``obs_per_step`` nearest landmarks ahead (a fixed number per step, 2 of them new). The map
+grows to N landmarks over one lap; the timed steps are the last ``timed_steps`` of the
+lap, when the map holds (almost) N landmarks. A step is motion + measurement +
+sparsification + amortized recovery (``SEIF.step``; for the EKF, prediction + update).
+Memory: tracemalloc's count of what the filter holds after the lap, divided by N.
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import time
+import tracemalloc
+
+import numpy as np
+
+from .ekf import EKF
+from .seif import SEIF, SEIFConfig
+
+SPACING_M = 0.5
+STEP_M = 1.0
+DT_S = 1.0
+LATERAL_M = 1.0
+
+
+def corridor(n: int) -> tuple[np.ndarray, float]:
+    """Landmark positions (n, 2) and the radius of the circular corridor."""
+    circumference = max(n * SPACING_M, 40.0)
+    R = circumference / (2 * math.pi)
+    s = (np.arange(n) + 0.5) * SPACING_M
+    a = s / R
+    off = np.where(np.arange(n) % 2 == 0, LATERAL_M, -LATERAL_M)
+    return np.c_[(R + off) * np.cos(a), (R + off) * np.sin(a)], R
+
+
+def _measurements(pos, R, k, landmarks, obs, rng, range_sigma, bearing_sigma):
+    """The obs nearest landmarks ahead of arc position k*STEP_M (ids = index)."""
+    first = int(k * STEP_M / SPACING_M)
+    ids = [i for i in range(first, first + obs) if i < len(landmarks)]
+    out = []
+    for i in ids:
+        d = landmarks[i] - pos[:2]
+        r = math.hypot(d[0], d[1])
+        b = math.atan2(d[1], d[0]) - pos[2]
+        b = (b + math.pi) % (2 * math.pi) - math.pi
+        out.append((i, r + range_sigma * rng.standard_normal(), b + bearing_sigma * rng.standard_normal()))
+    return out
+
+
+def run_one(kind: str, n: int, obs_per_step: int = 4, timed_steps: int = 200, max_active: int = 8, seed: int = 0) -> dict:
+    rng = np.random.default_rng([seed, n])
+    landmarks, R = corridor(n)
+    steps = int(math.ceil(n * SPACING_M / STEP_M))
+    Q = np.diag([0.05**2, 0.02**2])
+    pose0 = (R, 0.0, math.pi / 2)
+    gc.collect()
+    tracemalloc.start()
+    base = tracemalloc.get_traced_memory()[0]
+    if kind == "seif":
+        f = SEIF(pose0=pose0, Q=Q, config=SEIFConfig(max_active=max_active))
+    else:
+        f = EKF(pose0=pose0, Q=Q)
+    tracemalloc.stop()  # tracing slows every allocation: measure the size after the run
+    u = (STEP_M / DT_S, (STEP_M / DT_S) / R)
+    times = []
+    t_first = max(0, steps - timed_steps)
+    for k in range(steps):
+        # the robot drives the corridor exactly (the filter's own noise model is exercised
+        # by the consistency study); measurements are noisy
+        a = (k + 1) * STEP_M / R
+        pos = np.array([R * math.cos(a), R * math.sin(a), a + math.pi / 2])
+        z = _measurements(pos, R, k + 1, landmarks, obs_per_step, rng, 0.05, 0.02)
+        t0 = time.perf_counter()
+        f.step(u, DT_S, z)
+        if k >= t_first:
+            times.append(time.perf_counter() - t0)
+    out = {
+        "step_ms": float(np.median(times) * 1e3),
+        "step_ms_p90": float(np.percentile(times, 90) * 1e3),
+        "landmarks": int(f.n_landmarks),
+        "timed_steps": len(times),
+    }
+    # memory held by the filter: rebuild the same object graph size under tracemalloc
+    gc.collect()
+    tracemalloc.start()
+    snap0 = tracemalloc.get_traced_memory()[0]
+    clone = _deep_copy_filter(f)
+    size = tracemalloc.get_traced_memory()[0] - snap0
+    tracemalloc.stop()
+    del clone, base
+    out["bytes_per_landmark"] = float(size / max(1, f.n_landmarks))
+    if kind == "seif":
+        out["stored_blocks"] = int(f.nnz_blocks())
+        out["active"] = len(f.active_ids)
+    return out
+
+
+def _deep_copy_filter(f):
+    import copy
+
+    return copy.deepcopy(f)
+
+
+def run(counts=(10, 100, 1000, 10000), ekf_max: int = 2000, obs_per_step: int = 4, timed_steps: int = 200,
+        max_active: int = 8, seed: int = 0, progress=None) -> dict:
+    """The benchmark JSON: {"seif": {N: {...}}, "ekf": {N: {...}}, "ratios": {...}, "setup": {...}}."""
+    result: dict = {"seif": {}, "ekf": {}}
+    for n in counts:
+        for kind in ("seif", "ekf"):
+            if kind == "ekf" and n > ekf_max:
+                continue
+            if progress:
+                progress(f"{kind} N={n}")
+            result[kind][str(n)] = run_one(kind, n, obs_per_step, timed_steps if kind == "seif" else min(timed_steps, 30),
+                                          max_active, seed)
+    s, e = result["seif"], result["ekf"]
+    ratios = {}
+    if "100" in s and str(max(counts)) in s:
+        ratios[f"seif_step_{max(counts)}_over_100"] = s[str(max(counts))]["step_ms"] / s["100"]["step_ms"]
+    for n in e:
+        if n in s:
+            ratios[f"ekf_over_seif_at_{n}"] = e[n]["step_ms"] / s[n]["step_ms"]
+    result["ratios"] = ratios
+    result["setup"] = {
+        "obs_per_step": obs_per_step, "new_per_step": int(STEP_M / SPACING_M), "max_active": max_active,
+        "recovery": SEIFConfig().recovery, "timed_steps_seif": timed_steps, "timed_steps_ekf": min(timed_steps, 30),
+        "world": "circular corridor, landmarks every 0.5 m, robot 1 m per step",
+    }
+    return result
