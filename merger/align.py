@@ -45,6 +45,7 @@ from . import posterior as _post
 
 CHI2_2_99 = 9.21          # chi-square, 2 dof, 99 % (seif.md 8.4)
 CHI2_1_99 = 6.63          # chi-square, 1 dof, 99 % (PCM, seif.md 8.4)
+CHI2_1_999 = 10.83        # chi-square, 1 dof, 99.9 %: consistency of exactly two constraints
 SIGMA_ALPHA_MAX_RAD = 0.1  # rotation observability threshold (seif.md 8.3)
 COINCIDENT_M = 1e-6       # points closer than this are the same point
 J2 = np.array([[0.0, -1.0], [1.0, 0.0]])  # dR/dalpha = R J
@@ -338,6 +339,9 @@ def align(pairs: list[LandmarkPair] = (), sightings: list[Sighting] = (), *, sel
     if m == 2:
         inl = [0, 1]
         T = _refine(cs, _procrustes(cs))
+        # 4 scalar equations, 3 unknowns: 1 redundant dof to test the pair's consistency
+        if float(_eval(cs, T)[1].sum()) > CHI2_1_999:
+            return None  # the two constraints contradict each other (e.g. a wrong correspondence)
     else:
         if gating == "pcm":
             inl, T = _pcm_seed(cs, list(pairs), gate_chi2)
@@ -350,7 +354,9 @@ def align(pairs: list[LandmarkPair] = (), sightings: list[Sighting] = (), *, sel
             T = _refine([cs[i] for i in inl], T)
             _, chi2 = _eval(cs, T)
             new = [i for i in range(m) if chi2[i] < gate_chi2]
-            if new == inl or len(new) < 2:
+            if len(new) < 2:
+                return None  # nothing consistent survives the gate
+            if new == inl:
                 break
             inl = new
         if len(inl) < 2 or 2 * len(inl) <= m:

@@ -303,3 +303,13 @@ def test_pcm_clique_excludes_injected_outliers(frac_wrong):
     al_r = A.align(pairs, rng=np.random.default_rng(0))
     assert set(al.outliers) == wrong == set(al_r.outliers)
     assert_T_close(al.T_self_peer, al_r.T_self_peer, 1e-9)
+
+
+def test_two_contradicting_landmarks_return_none():
+    p = np.array([[0.0, 0.0], [5.0, 0.0]])
+    T = np.array([1.0, 2.0, 0.4])
+    pairs = pairs_from(p, T)
+    assert A.align(pairs) is not None
+    bad = A.LandmarkPair(1, pairs[1].mean_self + np.array([0.8, 0.0]) @ rot(0.4).T, pairs[1].cov_self,
+                         pairs[1].mean_peer, pairs[1].cov_peer)  # distance 5.8 m in one frame, 5 in the other
+    assert A.align([pairs[0], bad]) is None
