@@ -2,15 +2,16 @@
 
 What it does, per target (a landmark ball or another robot's coloured band):
 
-1. Colour segmentation in HSV. Every chromatic pixel (saturation >= ``min_saturation``,
-   value >= ``min_value``) is given to the target whose hue is nearest (circular hue
-   distance, so red's wrap at 0/360 deg is handled), if that distance is within the
-   target's hue tolerance (``hue_tol_deg``, narrowed to half the hue gap to the nearest
-   other target) and its saturation is at least ``saturation_ratio`` times the target's.
-   pybullet's TinyRenderer shades with a light (brightness changes, hue does not), so value
-   is not compared. Achromatic target colours (white, grey, black: saturation < 0.35) and
-   two targets of (nearly) the same hue cannot be told apart by this detector: they raise
-   ``DetectError``.
+1. Colour segmentation in HSV. Each colour is a point in the hue-saturation disk,
+   saturation * (cos hue, sin hue) (``chroma``): brightness does not move it (pybullet's
+   TinyRenderer shades with a light, so brightness varies; hue and saturation do not) and
+   red's hue wrap at 0/360 deg is continuous. Every chromatic pixel (saturation >=
+   ``min_saturation``, value >= ``min_value``) goes to the nearest target in that disk if it
+   lies within the target's tolerance (``chroma_tol``, narrowed to half the distance to the
+   nearest other target and to the grey centre). So two markers of one hue but different
+   saturation (the fleet's default marker colours include such pairs) are told apart.
+   Achromatic targets (white, grey, black: saturation < 0.35) and targets that differ only
+   in brightness cannot be detected by colour: ``check_targets`` raises ``DetectError``.
 2. Connected components (``cv2.connectedComponentsWithStats``, 8-connected); the largest
    blob of each target is kept. It is rejected when it has fewer than ``min_pixels`` pixels,
    when its bounding box comes within ``border_margin_px`` of the image border (clipped: the
@@ -81,7 +82,7 @@ from fleetlib.errors import AgentError
 
 ROBOT_BODY_RADIUS_M = 0.177
 MIN_TARGET_SATURATION = 0.35
-MIN_HUE_SEPARATION_DEG = 6.0
+MIN_CHROMA_SEPARATION = 0.1         # targets closer than this in the hue-saturation disk are ambiguous
 
 
 class DetectError(AgentError, ValueError):
@@ -94,8 +95,8 @@ class DetectorConfig:
     border_margin_px: int = 1          # blobs whose bounding box comes this close to the border are clipped
     depth_min_m: float = 0.5           # the sensor's depth range (CameraCfg.depth_min_m / depth_max_m)
     depth_max_m: float = 5.0
-    hue_tol_deg: float = 15.0          # max hue distance of a pixel to its target's hue
-    saturation_ratio: float = 0.5      # pixel saturation >= ratio * target saturation
+    chroma_tol: float = 0.25           # max hue-saturation disk distance of a pixel to its target
+                                       # (0.25: ~14 deg of hue at full saturation, or 0.25 of saturation)
     min_saturation: float = 0.25       # pixels below are achromatic (walls, ground, sky)
     min_value: float = 0.08            # pixels darker than this have no reliable hue
     erode_px: int = 1                  # erosion radius of the blob mask before ranging
@@ -385,13 +386,25 @@ def _is_occluded(blob: np.ndarray, z_all: np.ndarray, z_blob: np.ndarray,
     return bool((zr < near).any())
 
 
-def _hue_tolerances(hues: list[float], cfg: DetectorConfig) -> list[float]:
+def chroma(hue_deg: np.ndarray | float, saturation: np.ndarray | float) -> np.ndarray:
+    """A colour's point in the hue-saturation disk: saturation * (cos hue, sin hue), shape (..., 2).
+
+    Brightness (shading) does not move it; red's hue wrap (359 deg next to 1 deg) is continuous.
+    """
+    h = np.radians(np.asarray(hue_deg, dtype=np.float64))
+    s = np.asarray(saturation, dtype=np.float64)
+    return np.stack([s * np.cos(h), s * np.sin(h)], axis=-1)
+
+
+def _chroma_tolerances(points: np.ndarray, cfg: DetectorConfig) -> np.ndarray:
+    """Per target: ``chroma_tol``, narrowed to half the gap to the nearest other target and to
+    the achromatic centre (so grey never matches a pale target)."""
     tols = []
-    for i, h in enumerate(hues):
-        gaps = [float(hue_distance_deg(h, g)) for j, g in enumerate(hues) if j != i]
-        gap = min(gaps) if gaps else 360.0
-        tols.append(min(cfg.hue_tol_deg, 0.5 * gap))
-    return tols
+    for i in range(len(points)):
+        gaps = [float(np.linalg.norm(points[i] - points[j])) for j in range(len(points)) if j != i]
+        gaps.append(float(np.linalg.norm(points[i])))
+        tols.append(min(cfg.chroma_tol, 0.5 * min(gaps)))
+    return np.asarray(tols)
 
 
 def check_targets(targets: Iterable[Target]) -> None:
@@ -407,11 +420,13 @@ def check_targets(targets: Iterable[Target]) -> None:
                               f"value {v:.2f}); only saturated colours can be detected")
         if t.shape not in ("sphere", "cylinder") or not t.radius_m > 0:
             raise DetectError(f"{t.key}: bad shape {t.shape!r} or radius {t.radius_m}")
+    pts = [chroma(h, s_) for h, s_, _ in hsv]
     for i in range(len(ts)):
         for j in range(i + 1, len(ts)):
-            if float(hue_distance_deg(hsv[i][0], hsv[j][0])) < MIN_HUE_SEPARATION_DEG:
-                raise DetectError(f"{ts[i].key} and {ts[j].key} have the same hue "
-                                  f"({hsv[i][0]:.0f} and {hsv[j][0]:.0f} deg)")
+            if float(np.linalg.norm(pts[i] - pts[j])) < MIN_CHROMA_SEPARATION:
+                raise DetectError(f"{ts[i].key} and {ts[j].key} have indistinguishable colours "
+                                  f"{list(ts[i].color)} and {list(ts[j].color)} (same hue and "
+                                  f"saturation; brightness is not used)")
 
 
 def segment(rgb: np.ndarray, targets: Sequence[Target], cfg: DetectorConfig) -> np.ndarray:
@@ -421,19 +436,16 @@ def segment(rgb: np.ndarray, targets: Sequence[Target], cfg: DetectorConfig) -> 
     labels = np.full(H.shape, -1, dtype=np.int32)
     if not targets:
         return labels
-    t_hsv = [color_hsv(t.color) for t in targets]
-    hues = [h for h, _, _ in t_hsv]
-    tols = np.asarray(_hue_tolerances(hues, cfg))
-    chroma = (S >= cfg.min_saturation) & (V >= cfg.min_value)
-    if not chroma.any():
+    t_pts = np.asarray([chroma(h, s) for h, s, _ in (color_hsv(t.color) for t in targets)])
+    tols = _chroma_tolerances(t_pts, cfg)
+    chromatic = (S >= cfg.min_saturation) & (V >= cfg.min_value)
+    if not chromatic.any():
         return labels
-    hp, sp = H[chroma], S[chroma]
-    dist = hue_distance_deg(hp[None, :], np.asarray(hues)[:, None])      # (n_targets, n_pixels)
+    p_pts = chroma(H[chromatic], S[chromatic])                                   # (n_pixels, 2)
+    dist = np.linalg.norm(p_pts[None, :, :] - t_pts[:, None, :], axis=2)       # (n_targets, n_pixels)
     best = np.argmin(dist, axis=0)
     ok = dist[best, np.arange(best.size)] <= tols[best]
-    ok &= sp >= cfg.saturation_ratio * np.asarray([s for _, s, _ in t_hsv])[best]
-    lab = np.where(ok, best, -1).astype(np.int32)
-    labels[chroma] = lab
+    labels[chromatic] = np.where(ok, best, -1).astype(np.int32)
     return labels
 
 
@@ -604,11 +616,14 @@ def _measure(t: Target, blob: np.ndarray, area: int, bbox: tuple[int, int, int, 
 
 
 def targets_from_fleet(fleet: object, self_name: str | None = None) -> list[Target]:
-    """Targets for one robot from a fleet config (``fleetlib.config.FleetCfg``): every landmark,
-    and every other robot with a ``marker_color``."""
+    """Targets for robot ``self_name`` from a fleet config (``fleetlib.config.FleetCfg``):
+    every landmark, and every other robot's band in its marker colour (its ``marker_color``
+    or the fleet's default, ``fleetlib.config.robot_marker_colors``)."""
+    from fleetlib.config import robot_marker_colors
+
     out = [Target.landmark(lm.id, lm.color, lm.radius_m)  # type: ignore[attr-defined]
            for lm in fleet.world.landmarks]  # type: ignore[attr-defined]
-    for rb in fleet.robots:  # type: ignore[attr-defined]
-        if rb.name != self_name and rb.marker_color is not None:
-            out.append(Target.robot_band(rb.name, rb.marker_color))
+    for rb, color in zip(fleet.robots, robot_marker_colors(fleet)):  # type: ignore[attr-defined, arg-type]
+        if rb.name != self_name:
+            out.append(Target.robot_band(rb.name, color))
     return out

@@ -112,13 +112,26 @@ def test_check_targets_rejects_achromatic_and_ambiguous_colours():
     for grey in [(0.5, 0.5, 0.5), (1, 1, 1), (0, 0, 0), (0.9, 0.8, 0.8)]:
         with pytest.raises(DetectError, match="achromatic"):
             check_targets([Target.landmark(1, grey)])
-    with pytest.raises(DetectError, match="same hue"):
+    with pytest.raises(DetectError, match="indistinguishable"):
         check_targets([Target.landmark(1, (1, 0, 0)), Target.landmark(2, (0.6, 0, 0))])
     with pytest.raises(DetectError, match="duplicate"):
         check_targets([Target.landmark(1, (1, 0, 0)), Target.landmark(1, (0, 1, 0))])
     with pytest.raises(DetectError):
         Target.landmark(1, (2.0, 0, 0))
     check_targets(ALL_TARGETS)
+    # Same hue, different saturation: distinguishable (the fleet's default markers do this).
+    check_targets([Target.robot_band("a", (0.0, 0.5, 1.0)), Target.robot_band("b", (0.5, 0.75, 1.0))])
+
+
+def test_targets_of_the_example_fleets_are_detectable():
+    from fleetlib import config
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    for name in ("fleet.toml", "examples/three_turtlebots.toml", "examples/five_turtlebots.toml"):
+        path = os.path.join(root, name)
+        if os.path.exists(path):
+            fleet = config.load(path)
+            for rb in fleet.robots:
+                check_targets(targets_from_fleet(fleet, rb.name))
 
 
 def test_segment_handles_red_hue_wrap():
@@ -173,8 +186,10 @@ def test_targets_from_fleet():
                 RobotCfg(name="b", pose=[1, 0, 0], marker_color=[0.5, 0, 1]),
                 RobotCfg(name="c", pose=[2, 0, 0])])
     ts = targets_from_fleet(fleet, "a")
-    assert [t.key for t in ts] == ["id:7", "robot:b"]
+    assert [t.key for t in ts] == ["id:7", "robot:b", "robot:c"]   # c: the fleet's default colour
     assert ts[1].shape == "cylinder" and ts[1].radius_m == pytest.approx(0.177)
+    assert ts[1].color == (0.5, 0.0, 1.0)
+    check_targets(ts)
 
 
 # --------------------------------------------------------------------------------------
@@ -405,6 +420,21 @@ def test_robot_band_error_statistics():
     assert abs(e[:, 0].mean()) < 0.006 and e[:, 0].std() < 0.006
     assert abs(e[:, 1].mean()) < 0.001 and e[:, 1].std() < 0.003
     assert np.abs(e[:, 0]).max() < RANGE_TOL_M and np.abs(e[:, 1]).max() < BEARING_TOL_RAD
+
+
+def test_bands_of_one_hue_and_different_saturation_are_told_apart(scene):
+    # The five-robot example's default markers for turtlebot4 and turtlebot5.
+    deep, pale = (0.0, 0.5, 1.0), (0.5, 0.75, 1.0)
+    scene.add_robot((2.0, 0.5), deep)
+    scene.add_robot((3.0, -0.6), pale)
+    targets = LANDMARKS + [Target.robot_band("tb4", deep), Target.robot_band("tb5", pale)]
+    res = _run(scene, targets=targets)
+    got = {d.robot: d for d in res.detections}
+    assert sorted(got) == ["tb4", "tb5"], res.rejections
+    for name, xy in (("tb4", (2.0, 0.5)), ("tb5", (3.0, -0.6))):
+        true_r, true_b = ru.robot_frame((0, 0, 0), xy)
+        assert abs(got[name].range_m - true_r) < RANGE_TOL_M
+        assert abs(got[name].bearing_rad - true_b) < BEARING_TOL_RAD
 
 
 def test_grey_wall_and_brown_box_give_no_detections(scene):
