@@ -148,7 +148,11 @@ def fuse(self_post: LocalPosterior, peers=(), *, marginals: bool = True) -> Fuse
             raise MergeError(f"origin {post.robot!r} given twice: each origin is counted exactly once")
         seen.add(post.robot)
         check_frame(post.robot, post.frame)
-        peer_list.append((post, _check_transform(post.robot, T)))
+        T = _check_transform(post.robot, T)
+        if post.frame == self_post.frame == "world" and (np.hypot(T[0], T[1]) > 1e-9 or abs(wrap_angle(T[2])) > 1e-9):
+            raise MergeError(f"{post.robot!r} and {self_post.robot!r} are both in the world frame: "
+                             f"T_self_peer must be the identity, got {T.tolist()}")
+        peer_list.append((post, T))
     peer_list.sort(key=lambda pt: pt[0].robot)  # order-independent (commutative) stacking
 
     # Layout: own pose, own landmarks (own order), peer poses (name order), new landmarks (id order).

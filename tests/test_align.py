@@ -96,7 +96,7 @@ def test_residual_jacobians(maker):
 
 # ---------------------------------------------------------------- landmarks only
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=60, deadline=None, derandomize=True)
 @given(alpha=st.one_of(st.floats(-math.pi, math.pi), st.sampled_from([math.pi, -math.pi, 0.0])),
        tx=st.floats(-50, 50), ty=st.floats(-50, 50), n=st.integers(2, 8), seed=st.integers(0, 2 ** 31))
 def test_recovers_random_transform_noise_free(alpha, tx, ty, n, seed):

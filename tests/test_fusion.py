@@ -310,7 +310,7 @@ def test_commutative_and_idempotent(three_robot):
     compare_to_central(a, central)
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=15, deadline=None, derandomize=True)
 @given(perm_seed=st.integers(0, 2 ** 31))
 def test_commutative_any_order_hypothesis(perm_seed, three_robot):
     locals_, _central, T_true, *_ = three_robot
@@ -438,3 +438,15 @@ def test_finite_infinity_is_only_an_approximation(two_robot):
                         for i in k.ids))
     assert errs[0] > errs[1] > 1e-12  # converges towards the exact collapse, never reaching it exactly
     compare_to_central(exact, central)
+
+
+def test_known_initial_pose_mode_world_frames(two_robot):
+    """Both posteriors in the world frame: T is the identity, anything else is rejected."""
+    locals_, *_ = two_robot
+    k, j = locals_["k"], locals_["j"]
+    kw = P.make("k", "world", k.ids, k.Omega, k.xi)
+    jw = P.make("j", "world", j.ids, j.Omega, j.xi)
+    fused = F.fuse(kw, [(jw, np.zeros(3))])
+    assert fused.frame == "world" and set(fused.landmarks) == set(k.ids) | set(j.ids)
+    with pytest.raises(MergeError, match="identity"):
+        F.fuse(kw, [(jw, np.array([1.0, 0.0, 0.0]))])
