@@ -66,6 +66,11 @@ lies about 5 % of the radius inside the true sphere (measured: +2.4 mm for r = 0
 +16 mm for r = 0.3 m at 2 m). Recommended SEIF measurement noise Q (covers the worst case
 above with margin, and the renderer bias): range_sigma_m = 0.02, bearing_sigma_rad = 0.01;
 the schema defaults (0.05 m, 0.02 rad) are safe but pessimistic.
+
+Renderer quirk: TinyRenderer samples column i at u = i and row j at v = j + 1, half a pixel
+off the convention; tests/render_util.py shifts its projection matrix to correct this. An
+image rendered without the correction gives bearings biased by -0.5 / fx = -0.0034 rad at
+160x120 (measured through sim_server.camera as of this commit: bias -0.0032 rad).
 """
 
 from __future__ import annotations
