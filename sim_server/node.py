@@ -52,7 +52,7 @@ def world_msg(sim: Simulator, stamp: float) -> msgs.World:
     return msgs.World(
         stamp=stamp,
         landmarks=[
-            msgs.WorldLandmark(id=lm.id, color=list(lm.color), position=[lm.position[0], lm.position[1], lm.height_m])
+            msgs.WorldLandmark(id=lm.id, color=list(lm.color), position=[lm.position[0], lm.position[1]])
             for lm in cfg.world.landmarks
         ],
         robots=[
