@@ -402,13 +402,14 @@ def test_chain_covariance_propagation_matches_numeric():
     C1 = np.diag([0.01, 0.02, 0.001])
     C2 = np.diag([0.03, 0.01, 0.002])
     _, C = G.compose_with_cov(T1, C1, T2, C2)
-    samples = []
-    for _ in range(20000):
-        a = T1 + rng.multivariate_normal(np.zeros(3), C1)
-        b = T2 + rng.multivariate_normal(np.zeros(3), C2)
-        s = compose(a, b)
-        samples.append([s[0], s[1], wrap_angle(s[2] - compose(T1, T2)[2])])
-    np.testing.assert_allclose(np.cov(np.array(samples).T), C, rtol=0.1, atol=2e-4)
+    a = T1 + rng.multivariate_normal(np.zeros(3), C1, size=20000)
+    b = T2 + rng.multivariate_normal(np.zeros(3), C2, size=20000)
+    ca, sa = np.cos(a[:, 2]), np.sin(a[:, 2])
+    # a (+) b, vectorised; checked against se2.compose on the first sample
+    s = np.column_stack([a[:, 0] + ca * b[:, 0] - sa * b[:, 1], a[:, 1] + sa * b[:, 0] + ca * b[:, 1],
+                         wrap_angle(a[:, 2] + b[:, 2] - compose(T1, T2)[2])])
+    np.testing.assert_allclose(s[0, :2], compose(a[0], b[0])[:2], atol=1e-12)
+    np.testing.assert_allclose(np.cov(s.T), C, rtol=0.1, atol=2e-4)
     Ti, Ci = G.invert_with_cov(T1, C1)
     back, Cb = G.invert_with_cov(Ti, Ci)
     np.testing.assert_allclose(back, T1, atol=1e-12)
