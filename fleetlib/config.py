@@ -384,9 +384,10 @@ def _decode(value: Any, tp: Any, path: str, problems: list[PathProblem]) -> Any:
     except msgspec.ValidationError as e:
         m = re.match(r"^(.*?)(?: - at `\$(.*)`)?$", str(e))
         msg, suffix = (m.group(1), m.group(2) or "") if m else (str(e), "")
-        msg = re.sub(r"`([^`]*)`", r"\1", msg)
-        msg = msg.replace("Expected", "expected").replace("array of length", "array of length")
-        msg = msg.replace("`str`", "string").replace(" str", " string")
+        words = {"str": "string", "int": "integer", "bool": "boolean", "float": "number", "array": "array",
+                 "object": "table", "null": "nothing"}
+        msg = re.sub(r"`([^`]*)`", lambda g: words.get(g.group(1), g.group(1)), msg)
+        msg = msg.replace("Expected", "expected", 1).replace(" | nothing", "")
         problems.append((path + suffix, msg))
         return _BAD
 
