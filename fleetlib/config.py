@@ -3,6 +3,16 @@
 A file with only the contract's fields (shared/interfaces.md) is valid; every other
 field has a default here. Loading (``load``), line numbers and the cross-field
 checks live in this module too; ``fleet check`` reports every problem at once.
+
+- ``load(path)`` / ``loads(text, filename)`` -> ``FleetCfg``: tomllib, then a strict walk over
+  the schema (unknown keys rejected with a near-spelling suggestion, types checked field by
+  field so that every problem is found), then the cross-field checks (``CHECKS``, one pure
+  function per kind). Problems are ``(file, line, path, message)`` with 0-based paths
+  (``robots[1].name``); the line is found in the TOML text (``locate_lines``). Any problem
+  raises ``ConfigError(problems)``.
+- Defaults that depend on the whole file are functions, the configs stay frozen:
+  ``world_bounds``, ``robot_marker_color(s)``, ``robot_index``; ``ROBOT_RADIUS_M`` (Kobuki).
+- No I/O but ``load`` reading its file.
 """
 
 from __future__ import annotations
@@ -794,20 +804,27 @@ def check_inside_world(cfg: FleetCfg) -> list[PathProblem]:
     return out
 
 
-def check_landmarks(cfg: FleetCfg) -> list[PathProblem]:
-    """Landmark ids unique; landmark colours (their signatures) not near-identical."""
+def check_landmark_ids(cfg: FleetCfg) -> list[PathProblem]:
+    """Landmark ids are unique (the id is the landmark's identity in every map)."""
     out: list[PathProblem] = []
     ids: dict[int, int] = {}
+    for k, lm in enumerate(cfg.world.landmarks):
+        if lm is None or not isinstance(lm.id, int):
+            continue
+        if lm.id in ids:
+            out.append((f"world.landmarks[{k}].id", f"duplicate landmark id {lm.id} (also world.landmarks[{ids[lm.id]}])"))
+        else:
+            ids[lm.id] = k
+    return out
+
+
+def check_landmark_colors(cfg: FleetCfg) -> list[PathProblem]:
+    """Landmark colours (their signatures) are not near-identical (RGB distance >=
+    ``LANDMARK_COLOR_MIN_DIST``)."""
+    out: list[PathProblem] = []
     colors: list[tuple[int, tuple[float, ...]]] = []
     for k, lm in enumerate(cfg.world.landmarks):
-        if lm is None:
-            continue
-        if isinstance(lm.id, int):
-            if lm.id in ids:
-                out.append((f"world.landmarks[{k}].id", f"duplicate landmark id {lm.id} (also world.landmarks[{ids[lm.id]}])"))
-            else:
-                ids[lm.id] = k
-        c = _vec(lm.color, 3)
+        c = _vec(lm.color, 3) if lm is not None else None
         if c is None:
             continue
         for k2, c2 in colors:
@@ -853,7 +870,7 @@ def check_marker_colors(cfg: FleetCfg) -> list[PathProblem]:
 
 CHECKS: tuple[Callable[[FleetCfg], list[PathProblem]], ...] = (
     check_ranges, check_enums, check_robot_names, check_robot_overlap, check_inside_world,
-    check_landmarks, check_marker_colors,
+    check_landmark_ids, check_landmark_colors, check_marker_colors,
 )
 
 

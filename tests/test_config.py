@@ -462,4 +462,4 @@ def test_checks_are_pure_functions_on_structs():
         {"robots": [{"name": "a", "pose": [0, 0, 0]}, {"name": "a", "pose": [0.1, 0, 0]}]}, FleetCfg)
     assert [p for p, _ in config.check_robot_names(cfg)] == ["robots[1].name"]
     assert [p for p, _ in config.check_robot_overlap(cfg)] == ["robots[1].pose"]
-    assert config.check_landmarks(cfg) == [] and config.check_inside_world(cfg) == []
+    assert config.check_landmark_ids(cfg) == config.check_landmark_colors(cfg) == [] and config.check_inside_world(cfg) == []
