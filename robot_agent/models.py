@@ -20,37 +20,40 @@ import numpy as np
 
 from fleetlib.se2 import wrap_angle
 
-# |omega| below this is treated as straight-line motion (no 1e-10 hack on omega).
-OMEGA_EPS = 1e-9
+def _sinc(b: float) -> tuple[float, float]:
+    """S(b) = sin(b)/b and its derivative S'(b), by series near 0 (no division by ~0)."""
+    if abs(b) < 1e-4:
+        b2 = b * b
+        return 1.0 - b2 / 6.0 + b2 * b2 / 120.0, -b / 3.0 + b * b2 / 30.0
+    sb, cb = math.sin(b), math.cos(b)
+    return sb / b, (b * cb - sb) / (b * b)
 
 
 def motion(pose: np.ndarray, u: tuple[float, float], dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Velocity motion model g(u, x).
+    """Velocity motion model g(u, x) (PR Table 5.3, Table 10.1 line 3).
 
     Returns ``(delta, G_x, V)``: the pose increment (theta not wrapped), the Jacobian of
     g with respect to the pose (3x3) and with respect to the control (v, w) (3x2).
+
+    The book's form -(v/w) sin(theta) + (v/w) sin(theta + w dt) is evaluated in the
+    algebraically identical, numerically stable form v dt S(w dt / 2) cos(theta + w dt / 2)
+    with S(b) = sin(b)/b, so that w -> 0 needs no branch and no 1e-10 added to w.
     """
     v, w = float(u[0]), float(u[1])
     th = float(pose[2])
-    if abs(w) < OMEGA_EPS:
-        c, s = math.cos(th), math.sin(th)
-        # straight-line limit of Table 5.3
-        delta = np.array([v * dt * c, v * dt * s, w * dt])
-        G_x = np.array([[1.0, 0.0, -v * dt * s], [0.0, 1.0, v * dt * c], [0.0, 0.0, 1.0]])
-        V = np.array([[dt * c, -0.5 * v * dt * dt * s], [dt * s, 0.5 * v * dt * dt * c], [0.0, dt]])
-        return delta, G_x, V
-    r = v / w
-    th2 = th + w * dt
-    s1, c1, s2, c2 = math.sin(th), math.cos(th), math.sin(th2), math.cos(th2)
-    # Table 10.1 line 3 (Table 12.2 line 3): the increment delta
-    delta = np.array([-r * s1 + r * s2, r * c1 - r * c2, w * dt])
-    # Table 10.1 line 4: G_x = I + F_x^T [[0,0,-r c1 + r c2],[0,0,-r s1 + r s2],[0,0,0]] F_x
-    G_x = np.array([[1.0, 0.0, -r * c1 + r * c2], [0.0, 1.0, -r * s1 + r * s2], [0.0, 0.0, 1.0]])
-    # V = d g / d (v, w), PR Table 7.2 line 7
+    b = 0.5 * w * dt
+    S, dS = _sinc(b)
+    c, s = math.cos(th + b), math.sin(th + b)
+    dx, dy = v * dt * S * c, v * dt * S * s
+    delta = np.array([dx, dy, w * dt])
+    # Table 10.1 line 4 (E1: the EKF sign): d delta_x / d theta = -delta_y, d delta_y / d theta = delta_x
+    G_x = np.array([[1.0, 0.0, -dy], [0.0, 1.0, dx], [0.0, 0.0, 1.0]])
+    # V = d g / d (v, w)  (PR Table 7.2 line 7, in the stable form)
+    hdt = 0.5 * dt
     V = np.array(
         [
-            [(-s1 + s2) / w, v * (s1 - s2) / (w * w) + v * c2 * dt / w],
-            [(c1 - c2) / w, -v * (c1 - c2) / (w * w) + v * s2 * dt / w],
+            [dt * S * c, v * dt * hdt * (dS * c - S * s)],
+            [dt * S * s, v * dt * hdt * (dS * s + S * c)],
             [0.0, dt],
         ]
     )

@@ -61,7 +61,7 @@ class SEIFConfig:
     max_active: int | None = 6
     recovery: str = "block"
     sweeps: int = 1                # Gauss-Seidel sweeps (gauss_seidel) or CG iterations (cg)
-    passive_per_step: int = 2      # passive landmarks refreshed per step, round robin
+    passive_per_step: int = 4      # passive landmarks refreshed per step (one block, round robin)
     exact_every: int = 0           # also run an exact sparse solve every N steps (0: never)
     motion_alphas: tuple[float, float, float, float] = (0.1, 0.02, 0.05, 0.1)
     motion_floor: tuple[float, float] = (1e-3, 1e-3)
@@ -129,6 +129,8 @@ class SEIF:
         self._adjb = np.full((cap, self._D), -1, dtype=np.int32)  # pool index of the block
         self._deg = np.zeros(cap, dtype=np.int32)
         self.step_count = 0
+        self.last_step_touched = (3, 0)
+        self._last_outside_links = 0
         self._rr = 0  # round-robin cursor over passive landmarks
         self.last_motion = (0.0, 0.0, 0.0)
 
@@ -244,6 +246,8 @@ class SEIF:
                     mu[pos[t] : pos[t] + 2] = models.inverse_observe(mu[:3], (r, phi))
             Om, xi = _measure_local(Om, xi, mu, z, [pos[t] for t in obs], self._Qinv)
             outside = self._outside_times_mu(A)
+            # operation count of this step: the local block's variables and the links leaving it
+            self.last_step_touched = (len(Om), self._last_outside_links)
             # Table 12.5 (block form): mu_B = Omega_BB^-1 (xi_B - Omega_B,out mu_out)
             rhs = xi.copy()
             rhs[3:] -= outside
@@ -403,19 +407,28 @@ class SEIF:
         self._mu_x = np.linalg.solve(self._Oxx, self._xi_x - r)
 
     def _recover_passive(self, active: list[int], count: int) -> None:
+        """Refresh ``count`` passive landmarks, consecutive in round-robin slot order, by one
+        exact block solve given all other variables (block Gauss-Seidel). Slots are in order
+        of first sight, so a chunk is a stretch of map: chains converge far faster than with
+        single-landmark updates."""
         if count <= 0 or self._n == 0:
             return
         act = set(active)
-        done = 0
+        chunk: list[int] = []
         for _ in range(self._n):
-            if done >= count:
+            if len(chunk) >= count:
                 break
-            s = self._rr % self._n
+            t = self._rr % self._n
             self._rr += 1
-            if s in act:
-                continue
-            self._recover_landmark(s)
-            done += 1
+            if t not in act:
+                chunk.append(t)
+        if not chunk:
+            return
+        chunk.sort()
+        Om, xi, _ = self._gather(self._local_slots(chunk))
+        self._gathered = ((), None)
+        rhs = xi[3:] - self._outside_times_mu(chunk)  # passive landmarks have no robot link
+        self._mu_m[np.asarray(chunk, dtype=np.int64)] = np.linalg.solve(Om[3:, 3:], rhs).reshape(-1, 2)
 
     def _recover_block(self, active: list[int]) -> None:
         """Exact solve of {x} + active given the other landmarks at their current estimates."""
@@ -432,6 +445,7 @@ class SEIF:
     def _outside_times_mu(self, slots: Sequence[int]) -> np.ndarray:
         """Omega[B, outside] mu_outside for the landmarks B = ``slots`` (flattened, 2 per slot)."""
         acc = np.zeros((len(slots), 2))
+        self._last_outside_links = 0
         if not len(slots):
             return acc.ravel()
         sl = np.asarray(slots, dtype=np.int64)
@@ -440,6 +454,7 @@ class SEIF:
         out = (nb >= 0) & (pm[nb] < 0)
         self._posmap_clear(sl)
         rows = np.nonzero(out)[0]
+        self._last_outside_links = len(rows)
         if len(rows):
             nbo = nb[out]
             blk = self._pool[self._adjb[sl][out]]
