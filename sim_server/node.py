@@ -31,7 +31,7 @@ import time
 from fleetlib import keys, msgs
 from fleetlib.bus import DropCounter, NetConfig, net_from_args, open_session, payload_bytes, sender_of
 from fleetlib.config import FleetCfg, load
-from fleetlib.errors import MessageError
+from fleetlib.errors import MessageError, SimError
 
 from .robot import KOBUKI, within_limits
 from .sim import Simulator, StepOutput
@@ -298,6 +298,8 @@ def net_of(cfg: FleetCfg) -> NetConfig:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import zenoh
+
     ap = _parser()
     try:
         args = ap.parse_args(argv)
@@ -325,7 +327,11 @@ def main(argv: list[str] | None = None) -> int:
     sim = Simulator(cfg, render_workers=workers)   # before the Zenoh session: the pool forks
     session = None
     try:
-        session = open_session(net)
+        try:
+            session = open_session(net)
+        except zenoh.ZError as e:
+            log.error("cannot open the Zenoh session (listen %s, connect %s): %s", net.listen, net.connect, e)
+            return 1
         node = SimNode(sim, session, real_time_factor=rtf, lockstep=lockstep, stall_timeout_s=args.stall_timeout)
         node_ref["node"] = node
         node.serve()
@@ -334,7 +340,12 @@ def main(argv: list[str] | None = None) -> int:
             len(sim.robots), ",".join(sim.robots), ",".join(net.listen), rtf, lockstep, duration or "inf", os.getpid(),
         )
         if not got["signum"]:
-            node.run(duration)
+            try:
+                node.run(duration)
+            except SimError as e:
+                if not got["signum"]:      # a render worker lost while stopping is no failure
+                    log.error("simulation failed: %s", e)
+                    return 1
         node.close()
         if node.drops.total:
             log.info("dropped messages: %s", dict(node.drops.counts))

@@ -21,7 +21,14 @@ from fleetlib.errors import SimError
 
 
 def _worker(conn, cfg_builtins: dict) -> None:
+    import signal
+
     import pybullet as p
+
+    # the parent handles SIGINT/SIGTERM (also sent to the whole process group) and then
+    # closes the pipe, which ends this loop; a parent that dies leaves EOF here too
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
     from . import world as world_mod
     from .camera import RgbdCamera

@@ -293,3 +293,16 @@ def test_render_workers_give_identical_frames(sims):
         assert len(oa.frames) == len(ob.frames)
         for fa, fb in zip(oa.frames, ob.frames):
             assert fa.rgb == fb.rgb and np.array_equal(fa.depth, fb.depth) and fa.frame == fb.frame
+
+
+def test_core_modules_import_without_zenoh():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; sys.modules['zenoh'] = None\n"
+        "import sim_server.robot, sim_server.world, sim_server.camera, sim_server.sim, sim_server.render_pool\n"
+        "assert 'pybullet' not in sys.modules, 'robot/world/camera import pybullet lazily'\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
