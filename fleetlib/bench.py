@@ -1,0 +1,76 @@
+"""`fleet bench WHAT --json`: benchmarks. One JSON object on stdout; progress on stderr.
+
+- ``seif``: per-step time of SEIF and EKF against map size (robot_agent.bench).
+- ``consistency``: Monte-Carlo NEES, error and time of the filter variants (robot_agent.study).
+- ``sim``: simulator real-time factor and CPU per robot (sim_server.bench).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _progress(msg: str) -> None:
+    print(f"[bench] {msg}", file=sys.stderr, flush=True)
+
+
+def _print(result: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(result, indent=None, sort_keys=False))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    for section, rows in result.items():
+        if not isinstance(rows, dict) or not rows or not all(isinstance(v, dict) for v in rows.values()):
+            console.print(f"[bold]{section}[/]: {rows}")
+            continue
+        cols = sorted({c for v in rows.values() for c in v})
+        t = Table(title=section)
+        t.add_column("")
+        for c in cols:
+            t.add_column(c, justify="right")
+        for name, v in rows.items():
+            t.add_row(name, *[f"{v[c]:.4g}" if isinstance(v.get(c), float) else str(v.get(c, "")) for c in cols])
+        console.print(t)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="fleet bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("what", choices=["seif", "consistency", "sim"])
+    ap.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    ap.add_argument("--counts", default="10,100,1000,10000", help="seif: landmark counts")
+    ap.add_argument("--ekf-max", type=int, default=2000, help="seif: largest map for the EKF")
+    ap.add_argument("--max-active", type=int, default=None, help="SEIF active landmarks (default: the filter's)")
+    ap.add_argument("--runs", type=int, default=20, help="consistency: Monte-Carlo runs")
+    ap.add_argument("--steps", type=int, default=300, help="consistency: steps per run")
+    args, rest = ap.parse_known_args(argv)
+    if args.what == "seif":
+        from robot_agent import bench as seif_bench
+        from robot_agent.seif import SEIFConfig
+
+        k = args.max_active or SEIFConfig().max_active
+        counts = tuple(int(c) for c in args.counts.split(","))
+        result = seif_bench.run(counts=counts, ekf_max=args.ekf_max, max_active=k, progress=_progress)
+    elif args.what == "consistency":
+        from robot_agent import study
+        from robot_agent.seif import SEIFConfig
+
+        k = args.max_active or SEIFConfig().max_active
+        _progress(f"{args.runs} runs x {args.steps} steps, {len(study.VARIANTS)} variants, max_active={k}")
+        res = study.run_study(list(study.VARIANTS), runs=args.runs, steps=args.steps, max_active=k)
+        result = {"variants": study.summarize(res), "setup": {"runs": args.runs, "steps": args.steps, "max_active": k,
+                                                             "expected_robot_nees": 3, "expected_map_nees_per_dof": 1}}
+    else:
+        from sim_server import bench as sim_bench
+
+        result = sim_bench.run(rest)
+        rest = []
+    if rest:
+        print(f"fleet bench: unknown arguments {rest}", file=sys.stderr)
+        return 2
+    _print(result, args.json)
+    return 0
