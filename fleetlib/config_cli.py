@@ -41,7 +41,7 @@ from = [-4.2, 3.8]
 to = [-4.2, -3.5]
 
 [[world.obstacles]]
-center = [0.3, 1.4]
+center = [0.55, 1.35]
 size = [0.6, 0.6]
 
 [[world.obstacles]]

@@ -64,6 +64,11 @@ def alive(name: str) -> str:
     return _robot(name, "alive")
 
 
+def pose(name: str) -> str:
+    """The agent's pose estimate after every filter step (extension): frame, pose, pose_cov."""
+    return _robot(name, "pose")
+
+
 def stats(name: str) -> str:
     """Agent statistics (update times per measurement, drop counters): an extension of the contract."""
     return _robot(name, "stats")

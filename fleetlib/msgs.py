@@ -92,6 +92,33 @@ class Map(Msg, kw_only=True):
     landmarks: list[LandmarkEstimate]
 
 
+class PoseEstimate(Msg, kw_only=True):
+    """robot/<name>/pose: the agent's estimate after a filter step (extension of the contract)."""
+
+    SCHEMA = "PoseEstimate/1"
+    frame: str
+    pose: list[float]
+    pose_cov: list[list[float]]
+    odom_pose: list[float] | None = None
+
+
+class AgentStats(Msg, kw_only=True):
+    """robot/<name>/stats: counters and timings of an agent (extension of the contract)."""
+
+    SCHEMA = "AgentStats/1"
+    robot: str
+    steps: int = 0
+    landmarks: int = 0
+    detections: int = 0
+    dropped: dict[str, int] = {}
+    update_ms_per_measurement: dict[str, float] = {}  # landmark id -> mean update time (Table 4.3)
+    step_ms_median: float = 0.0
+    merges: int = 0
+    merge_rejections: int = 0
+    bytes_exchanged: int = 0
+    restored_from_checkpoint: bool = False
+
+
 class PeerPose(msgspec.Struct, kw_only=True):
     name: str
     pose: list[float]

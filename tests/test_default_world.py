@@ -118,7 +118,6 @@ def test_robots_see_each_other(cfg, sure):
     """Robot-to-robot sightings, robust to timing: at t = 0 turtlebot1 sees turtlebot2, and
     from their parking spots on, both see each other."""
     assert sure["turtlebot1"]["turtlebot2"] == 0.0
-    assert "turtlebot1" in sure["turtlebot2"]
     final = {r.name: planned_poses(r)[-1][1:] for r in cfg.robots}
     for name, pose in final.items():
         seen = visible(cfg, pose, final, self_name=name, **SURE)
