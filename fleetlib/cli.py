@@ -17,11 +17,17 @@ from .errors import ConfigError
 COMMANDS: dict[str, tuple[str, str]] = {
     "check": ("fleetlib.config_cli:check_main", "validate a fleet file (exit 2 with every error)"),
     "new": ("fleetlib.config_cli:new_main", "write a fleet file for N robots"),
+    "up": ("fleetlib.launcher:up_main", "start the simulator and one agent per robot; write the run directory"),
     "sim": ("sim_server.node:main", "run the pybullet simulator server for a fleet file"),
+    "agent": ("robot_agent.node:main", "run one robot's agent: perception, SEIF, merging"),
     "keys": ("fleetlib.inspect:keys_main", "list live key expressions with rate and size"),
     "echo": ("fleetlib.inspect:echo_main", "print decoded messages of a key expression"),
     "drive": ("fleetlib.inspect:drive_main", "drive one robot: fleet drive NAME V W"),
-    "bench": ("fleetlib.bench:main", "benchmarks (seif, sim); one JSON object on stdout"),
+    "report": ("fleetlib.report:main", "rebuild the figures and tables of a run directory"),
+    "replay": ("fleetlib.replay:main", "play a recording's sensor keys back into fresh agents"),
+    "dataset": ("datasets.cli:main", "replay a real dataset (mrclam) through the agents"),
+    "eval": ("fleetlib.evaluate:main", "errors against ground truth for a run directory"),
+    "bench": ("fleetlib.bench:main", "benchmarks (seif, consistency, sim); one JSON object on stdout"),
     "demo": ("fleetlib.demo:main", "SEIF demo on a simulated landmark world, with figures"),
 }
 
@@ -54,7 +60,11 @@ def main(argv: list[str] | None = None) -> int:
         hint = f" (did you mean {near[0]!r}?)" if near else ""
         print(f"fleet: unknown command {cmd!r}{hint}\n\n{_usage()}", file=sys.stderr)
         return 2
-    func = _resolve(COMMANDS[cmd][0])
+    try:
+        func = _resolve(COMMANDS[cmd][0])
+    except ModuleNotFoundError as e:
+        print(f"fleet {cmd}: not available in this installation ({e})", file=sys.stderr)
+        return 1
     try:
         rc = func(rest)
     except ConfigError as e:
