@@ -168,12 +168,22 @@ def test_demo_duration(cfg):
     assert 60.0 <= cfg.sim.duration_s <= 90.0
 
 
+# What the examples' header comments say each robot sees.
+EXAMPLE_SIGHTINGS = {
+    "five_turtlebots.toml": {"turtlebot1": {1, 3, 4, 6, 7, 8}, "turtlebot2": {1, 2, 3, 7, 8},
+                             "turtlebot3": {2, 3, 4, 5, 8}, "turtlebot4": {3, 4, 5}, "turtlebot5": {1, 6, 7}},
+    "three_turtlebots.toml": {"turtlebot1": {1, 3, 4, 6, 7, 8}, "turtlebot2": {1, 2, 6, 7},
+                              "turtlebot3": {2, 3, 4, 5, 8}},
+}
+
+
 @pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.name)
 def test_examples_share_landmarks_in_a_connected_chain(path, capsys):
     assert cli.main(["check", str(path)]) == 0, capsys.readouterr().err
     cfg = config.load(path)
     sure = sure_sightings(cfg)
     lms = {n: {k for k in s if isinstance(k, int)} for n, s in sure.items()}
+    assert lms == EXAMPLE_SIGHTINGS[path.name]
     for n, s in lms.items():
         assert len(s) >= 2, (n, s)
     linked = {(a, b) for a, b in itertools.permutations(lms, 2) if len(lms[a] & lms[b]) >= 2}
