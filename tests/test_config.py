@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import itertools
 import math
+import pathlib
+import subprocess
+import sys
 
 import msgspec
 import pytest
@@ -424,13 +427,13 @@ unit = st.floats(0.0, 1.0, allow_nan=False)
 colors = st.tuples(unit, unit, unit)
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=150, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(colors, max_size=8), st.integers(1, 5))
 def test_default_markers_distinct_from_any_landmarks(landmark_colors, n_robots):
     _assert_distinct(_fleet(landmark_colors, n_robots))
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=60, deadline=None, derandomize=True)
 @given(st.lists(colors, max_size=40), st.integers(1, 8))
 def test_check_reports_whenever_a_default_marker_is_too_close(landmark_colors, n_robots):
     """Whatever the file holds: a config that passes the marker check has clearly distinct markers."""
@@ -463,3 +466,9 @@ def test_checks_are_pure_functions_on_structs():
     assert [p for p, _ in config.check_robot_names(cfg)] == ["robots[1].name"]
     assert [p for p, _ in config.check_robot_overlap(cfg)] == ["robots[1].pose"]
     assert config.check_landmark_ids(cfg) == config.check_landmark_colors(cfg) == [] and config.check_inside_world(cfg) == []
+
+
+def test_config_modules_are_pure():
+    code = ("import sys; sys.modules['zenoh'] = None; sys.modules['pybullet'] = None; "
+            "import fleetlib.config, fleetlib.visibility, fleetlib.config_cli")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=pathlib.Path(__file__).resolve().parent.parent)
