@@ -58,7 +58,7 @@ def bench_fleet(n: int, *, width: int = 160, height: int = 120, camera_hz: float
 def run_case(n: int, sim_seconds: float, *, publish: bool = True, render_workers: int | None = None, **fleet_kw) -> dict:
     cfg = bench_fleet(n, **fleet_kw)
     workers = auto_render_workers(n) if render_workers is None else render_workers
-    sim = Simulator(cfg, render_workers=workers)
+    sim = Simulator(cfg, render_workers=workers, pipelined=True)
     session = open_session(NetConfig(listen=("tcp/127.0.0.1:0",))) if publish else None
     try:
         node = SimNode(sim, session, real_time_factor=0.0) if publish else None
@@ -70,6 +70,9 @@ def run_case(n: int, sim_seconds: float, *, publish: bool = True, render_workers
                 for k, name in enumerate(sim.robots):
                     sim.command(name, 0.25, 0.3 + 0.1 * (k % 5))
             out = sim.step()
+            if sim.t >= sim_seconds - 1e-9:
+                late = sim.flush()
+                out.frames.extend(late.frames)
             frames += len(out.frames)
             if node is not None:
                 node.publish(out)

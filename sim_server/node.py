@@ -324,7 +324,8 @@ def main(argv: list[str] | None = None) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     workers = auto_render_workers(len(cfg.robots)) if args.render_workers is None else max(args.render_workers, 0)
-    sim = Simulator(cfg, render_workers=workers)   # before the Zenoh session: the pool forks
+    # before the Zenoh session: the pool forks; pipelined rendering except in lockstep
+    sim = Simulator(cfg, render_workers=workers, pipelined=not lockstep)
     session = None
     try:
         try:

@@ -76,6 +76,8 @@ class RenderPool:
         builtins = msgspec.to_builtins(cfg)
         self.conns = []
         self.procs = []
+        self._shares: list[list[str]] = []
+        self._names: list[str] = []
         for _ in range(n):
             parent, child = ctx.Pipe()
             proc = ctx.Process(target=_worker, args=(child, builtins), daemon=True, name="sim-render")
@@ -95,18 +97,31 @@ class RenderPool:
             raise SimError(f"a render worker failed:\n{payload}")
         return payload
 
-    def render(self, poses: dict[str, tuple[float, float, float]], names: list[str]) -> list[tuple[bytes, np.ndarray]]:
+    def submit(self, poses: dict[str, tuple[float, float, float]], names: list[str]) -> None:
+        """Start rendering ``names`` (robot i goes to worker i mod n, always the same one)."""
         k = len(self.conns)
-        shares = [names[i::k] for i in range(k)]
-        for conn, share in zip(self.conns, shares):
+        self._shares = [names[i::k] for i in range(k)]
+        self._names = list(names)
+        for conn, share in zip(self.conns, self._shares):
             if share:
                 conn.send((poses, share))
+
+    def ready(self) -> bool:
+        """True when every worker of the submitted batch has answered."""
+        return all(c.poll() for c, share in zip(self.conns, self._shares) if share)
+
+    def collect(self) -> list[tuple[bytes, np.ndarray]]:
+        """The submitted batch's results, in the order of its names (blocks until done)."""
         results: dict[str, tuple[bytes, np.ndarray]] = {}
-        for conn, share in zip(self.conns, shares):
+        for conn, share in zip(self.conns, self._shares):
             if share:
                 for name, res in zip(share, self._expect(conn)):
                     results[name] = res
-        return [results[n] for n in names]
+        return [results[n] for n in self._names]
+
+    def render(self, poses: dict[str, tuple[float, float, float]], names: list[str]) -> list[tuple[bytes, np.ndarray]]:
+        self.submit(poses, names)
+        return self.collect()
 
     def cpu_s(self) -> float:
         """CPU seconds (user + system) the live workers have used so far (Linux /proc)."""
@@ -124,16 +139,18 @@ class RenderPool:
         return total
 
     def close(self) -> None:
+        """Stop the workers: a None asks them to leave; closing our end unblocks a worker
+        still sending an uncollected batch; SIGKILL for any that lingers (they ignore
+        SIGINT/SIGTERM)."""
         for c in self.conns:
             try:
                 c.send(None)
             except (OSError, BrokenPipeError):
                 pass
-        for proc in self.procs:
-            proc.join(timeout=2.0)
-            if proc.is_alive():
-                proc.terminate()
-                proc.join(timeout=1.0)
-        for c in self.conns:
             c.close()
+        for proc in self.procs:
+            proc.join(timeout=3.0)
+            if proc.is_alive():
+                proc.kill()
+                proc.join(timeout=1.0)
         self.conns, self.procs = [], []

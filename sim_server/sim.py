@@ -85,9 +85,16 @@ class Simulator:
     """One pybullet world with every robot of a fleet file."""
 
     def __init__(
-        self, cfg: FleetCfg, *, cameras: bool = True, limits: DriveLimits = KOBUKI, render_workers: int = 0
+        self, cfg: FleetCfg, *, cameras: bool = True, limits: DriveLimits = KOBUKI, render_workers: int = 0,
+        pipelined: bool = False,
     ):
-        """``render_workers`` > 0 renders the cameras in that many processes (RenderPool)."""
+        """``render_workers`` > 0 renders the cameras in that many processes (RenderPool).
+
+        ``pipelined`` (with workers): physics keeps stepping while the workers render a
+        tick's frames; the frames (stamped and posed at their own instant, identical to
+        the synchronous ones) come out of a later ``step``. Not for lockstep, where time
+        must not pass a frame before it is published.
+        """
         import pybullet as p
 
         self.p = p
@@ -125,6 +132,8 @@ class Simulator:
         self.cameras_on = bool(cameras and cam.enabled and cam.rate_hz > 0)
         self.camera = RgbdCamera(p, self.client, cam, world_mod.GROUND_RGBA) if self.cameras_on else None
         self.pool = None
+        self.pipelined = bool(pipelined)
+        self._inflight: list[tuple] = []
         if self.cameras_on and render_workers > 0 and self.robots:
             from .render_pool import RenderPool
 
@@ -208,6 +217,8 @@ class Simulator:
                 st.seq += 1
                 out.odom.append(OdomSample(st.name, self.t, pose.copy(), twist, st.seq))
                 out.truth.append(TruthSample(st.name, self.t, truth))
+        if self._inflight and self.pool.ready():
+            self._collect(out)
         if self.t >= self.next_cam_t - _EPS_S:
             self._render_all(out)
         return out
@@ -216,16 +227,36 @@ class Simulator:
         self.next_cam_t += self.cam_period_s
         truths = {name: self.truth(name) for name in self.robots}
         names = list(self.robots)
+        odom_poses = {n: self._odom_pose_now(self.robots[n], truths[n]) for n in names}
+        meta = (self.t, names, odom_poses)
         if self.pool is not None:
-            poses = {n: (float(t[0]), float(t[1]), float(t[2])) for n, t in truths.items()}
-            clean = self.pool.render(poses, names)
+            if self._inflight:                      # the previous tick first, in order
+                self._collect(out)
+            self.pool.submit({n: (float(t[0]), float(t[1]), float(t[2])) for n, t in truths.items()}, names)
+            self._inflight.append(meta)
+            if not self.pipelined:
+                self._collect(out)
         else:
-            clean = [self.camera.render_clean(*truths[n]) for n in names]
+            self._finish(out, meta, [self.camera.render_clean(*truths[n]) for n in names])
+
+    def _collect(self, out: StepOutput) -> None:
+        meta = self._inflight.pop(0)
+        self._finish(out, meta, self.pool.collect())
+
+    def _finish(self, out: StepOutput, meta, clean) -> None:
+        stamp, names, odom_poses = meta
         for name, (rgb, z) in zip(names, clean):
             st = self.robots[name]
             depth = finish_depth(z, self.cfg.sensors.camera, st.depth_rng)
             st.frame += 1
-            out.frames.append(CameraFrame(name, self.t, rgb, depth, st.frame, self._odom_pose_now(st, truths[name])))
+            out.frames.append(CameraFrame(name, stamp, rgb, depth, st.frame, odom_poses[name]))
+
+    def flush(self) -> StepOutput:
+        """Frames still being rendered (pipelined mode), now."""
+        out = StepOutput()
+        while self._inflight:
+            self._collect(out)
+        return out
 
     def close(self) -> None:
         if self.pool is not None:

@@ -287,12 +287,20 @@ def test_same_seed_same_run(sims):
 
 def test_render_workers_give_identical_frames(sims):
     cfg = make_cfg([{"name": f"r{k}", "pose": [k - 2.0, 0.5 * k, 0.4 * k]} for k in range(4)], landmarks=LANDMARKS)
-    a, b = sims(cfg), sims(cfg, render_workers=2)
+    a, b, c = sims(cfg), sims(cfg, render_workers=2), sims(cfg, render_workers=2, pipelined=True)
     cmds = {f"r{k}": (0.3, 0.4 - 0.2 * k) for k in range(4)}
-    for oa, ob in zip(run(a, 0.25, cmds), run(b, 0.25, cmds)):
-        assert len(oa.frames) == len(ob.frames)
-        for fa, fb in zip(oa.frames, ob.frames):
+    oa, ob, oc = run(a, 0.35, cmds), run(b, 0.35, cmds), run(c, 0.35, cmds)
+    for x, y in zip(oa, ob):                   # synchronous workers: the same frames in the same steps
+        assert len(x.frames) == len(y.frames)
+        for fa, fb in zip(x.frames, y.frames):
             assert fa.rgb == fb.rgb and np.array_equal(fa.depth, fb.depth) and fa.frame == fb.frame
+    fa_all = [f for o in oa for f in o.frames]
+    fc_all = [f for o in oc for f in o.frames] + c.flush().frames     # pipelined: the same frames, later
+    assert len(fa_all) == len(fc_all) == 4 * 4
+    for fa, fc in zip(fa_all, fc_all):
+        assert (fa.name, fa.frame, fa.stamp) == (fc.name, fc.frame, fc.stamp)
+        assert fa.rgb == fc.rgb and np.array_equal(fa.depth, fc.depth)
+        assert np.array_equal(fa.odom_pose, fc.odom_pose)
 
 
 def test_core_modules_import_without_zenoh():
@@ -306,3 +314,13 @@ def test_core_modules_import_without_zenoh():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
+
+
+def test_closing_with_frames_in_flight_stops_the_workers(sims):
+    cfg = make_cfg([{"name": f"r{k}", "pose": [k - 2.0, 0.0, 0.0]} for k in range(4)], landmarks=LANDMARKS)
+    sim = sims(cfg, render_workers=2, pipelined=True)
+    sim.step()                                   # the t = 0 frames are being rendered
+    procs = list(sim.pool.procs)
+    assert sim._inflight
+    sim.close()
+    assert all(not p.is_alive() for p in procs)

@@ -94,8 +94,9 @@ class SimProc:
         return self.proc.returncode
 
     def output(self) -> str:
-        self.log.flush()
-        return self.log_path.read_text()
+        if not self.log.closed:
+            self.log.flush()
+        return f"rc={self.proc.returncode}\n" + self.log_path.read_text()
 
 
 class Listener:
