@@ -156,6 +156,7 @@ def five(tmp_path_factory):
         for n in NAMES:
             bus.follow(keys.odom(n), msgs.Odom)
             bus.follow(keys.truth(n), msgs.Truth)
+            bus.follow(keys.camera(n), msgs.Camera)
         bus.follow(keys.SIM_CLOCK, msgs.Clock)
         bus.follow(keys.SIM_STATUS, msgs.SimStatus)
         wait_for(lambda: all(bus.get(keys.odom(n)) and bus.get(keys.truth(n)) for n in NAMES), what="every robot's odom")
@@ -197,6 +198,16 @@ def drive_until_moved(bus, name: str, v: float, min_move_m: float = 0.15) -> Non
     for _ in range(3):
         bus.put(keys.cmd_vel(name), stop)
     wait_stopped(bus, name)
+
+
+def test_every_robot_has_a_camera_with_the_documented_intrinsics(five):
+    sim, bus = five
+    wait_for(lambda: all(bus.get(keys.camera(n)) for n in NAMES), what="every robot's camera")
+    for n in NAMES:
+        cam = bus.get(keys.camera(n))
+        assert (cam.width, cam.height, cam.cx, cam.cy) == (160, 120, 80.0, 60.0)
+        assert cam.fx == cam.fy == pytest.approx(80.0 / math.tan(math.radians(57.0) / 2))
+        assert cam.frame >= 1 and len(cam.odom_pose) == 3 and cam.encoding == "rgb8"
 
 
 def test_each_robot_obeys_only_its_own_cmd_vel(five):
