@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+import sys
 import time
 
 import msgspec
@@ -97,6 +99,14 @@ def run_case(n: int, sim_seconds: float, *, publish: bool = True, render_workers
     }
 
 
+def _loadavg() -> float | None:
+    """The machine's 1-minute load average during the run (other work competes for the cores)."""
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:
+        return None
+
+
 def run(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="fleet bench sim")
     ap.add_argument("--robots", default=",".join(map(str, DEFAULT_COUNTS)), help="comma-separated robot counts")
@@ -109,11 +119,13 @@ def run(argv: list[str] | None = None) -> dict:
     ap.add_argument("--json", action="store_true", help="accepted for `fleet bench sim --json`")
     args = ap.parse_args(argv)
     counts = [int(c) for c in args.robots.split(",") if c.strip()]
-    cases = [
-        run_case(n, args.sim_seconds, publish=not args.no_publish, render_workers=args.render_workers,
-                 physics_hz=args.physics_hz)
-        for n in counts
-    ]
+    cases = []
+    for n in counts:
+        cases.append(run_case(n, args.sim_seconds, publish=not args.no_publish, render_workers=args.render_workers,
+                              physics_hz=args.physics_hz))
+        c = cases[-1]
+        print(f"[bench sim] {n} robots: rtf {c['real_time_factor']}, cpu/robot/sim-s {c['cpu_s_per_robot_per_sim_s']}",
+              file=sys.stderr, flush=True)
     single = None
     if args.compare_single and counts:
         single = run_case(max(counts), args.sim_seconds, publish=not args.no_publish, render_workers=0,
@@ -130,6 +142,7 @@ def run(argv: list[str] | None = None) -> dict:
         "cases": cases,
         "single_process_reference": single,
         "cpu_note": "cpu_s counts the main process (all threads) plus the render workers",
+        "load_average_1min": _loadavg(),
         "target": {"robots": 20, "real_time_factor_min": 1.0},
         "target_met": bool(biggest and biggest["robots"] >= 20 and biggest["real_time_factor"] >= 1.0),
     }

@@ -188,8 +188,10 @@ class SimNode:
     def status_msg(self) -> msgs.SimStatus:
         with self._lock:
             alive = sorted(self._alive)
+        with self.drops._lock:                 # written by Zenoh threads
+            dropped = dict(self.drops.counts)
         return msgs.SimStatus(
-            stamp=self.sim.t, real_time_factor=self.measured_rtf, dropped=dict(self.drops.counts),
+            stamp=self.sim.t, real_time_factor=self.measured_rtf, dropped=dropped,
             robots=list(self.sim.robots), lockstep=self.lockstep, stalls=self.stalls, alive=alive, step=self.sim.steps,
         )
 
@@ -265,6 +267,7 @@ class SimNode:
                     time.sleep(ahead_s)
                 elif ahead_s < -0.5:      # fell behind (a stall, a slow machine): do not rush
                     wall0, sim0 = now, sim.t
+        self.publish(sim.flush())            # frames still being rendered (pipelined)
         self.publish_status()
 
     def close(self) -> None:
