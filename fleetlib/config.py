@@ -116,9 +116,13 @@ class SlamCfg(_Cfg):
     initial_pose: str = "unknown"       # "unknown" | "known"
     max_active: int = 6                 # SEIF active landmarks kept after sparsification
     recovery: str = "block"             # amortized state recovery strategy
-    range_sigma_m: float = 0.05
-    bearing_sigma_rad: float = 0.02
-    # Motion noise in control space (v, w), PR Table 5.3 alphas
+    # Measurement noise of the detector (robot_agent/detect.py measured 0.003-0.005 m and
+    # 0.0005-0.0013 rad on rendered images; these defaults leave margin for occlusion)
+    range_sigma_m: float = 0.02
+    bearing_sigma_rad: float = 0.01
+    # Motion noise: "odometry" derives it from sensors.odometry (alphas and rate, the
+    # simulator's wheel odometry model); "velocity" uses motion_alphas (PR Table 5.3)
+    motion_noise: str = "odometry"
     motion_alphas: list[float] = msgspec.field(default_factory=lambda: [0.1, 0.02, 0.05, 0.1])
     map_rate_hz: float = 2.0
 
@@ -153,6 +157,8 @@ MARKER_PREFERRED_DIST = 0.45            # default markers stay pure hues while t
 BEHAVIORS = ("waypoints", "spin", "wander", "teleop")
 INITIAL_POSES = ("known", "unknown")
 NETWORK_MODES = ("peer", "client")
+MOTION_NOISE_MODELS = ("odometry", "velocity")
+RECOVERY_STRATEGIES = ("block", "gauss_seidel", "cg", "exact")
 
 Problem = tuple[str, int, str, str]     # (file, line, path, message)
 PathProblem = tuple[str, str]           # (path, message) before line numbers are attached
@@ -689,6 +695,8 @@ def check_enums(cfg: FleetCfg) -> list[PathProblem]:
             one(f"robots[{i}].behavior", r.behavior, BEHAVIORS)
     one("slam.initial_pose", cfg.slam.initial_pose, INITIAL_POSES)
     one("network.mode", cfg.network.mode, NETWORK_MODES)
+    one("slam.motion_noise", cfg.slam.motion_noise, MOTION_NOISE_MODELS)
+    one("slam.recovery", cfg.slam.recovery, RECOVERY_STRATEGIES)
     for i, ep in enumerate(cfg.network.listen):
         if not re.match(r"^[a-z0-9]+/.+", ep):
             out.append((f"network.listen[{i}]", f"must be a Zenoh endpoint like 'tcp/127.0.0.1:7447', got {ep!r}"))

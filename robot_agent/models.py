@@ -60,15 +60,27 @@ def motion(pose: np.ndarray, u: tuple[float, float], dt: float) -> tuple[np.ndar
     return delta, G_x, V
 
 
-def motion_noise(V: np.ndarray, u: tuple[float, float], alphas, floor: tuple[float, float] = (1e-4, 1e-4)) -> np.ndarray:
-    """R = V M V^T with M = diag(a1 v^2 + a2 w^2, a3 v^2 + a4 w^2) (PR Table 7.2 lines 8-9).
+def motion_noise(V: np.ndarray, u: tuple[float, float], alphas, floor: tuple[float, float] = (1e-4, 1e-4),
+                 kind: str = "velocity", dt: float = 1.0, odom_rate_hz: float = 50.0) -> np.ndarray:
+    """Motion noise R = V M V^T in state space from control-space noise M.
 
-    ``floor`` adds a minimum control variance so that R never vanishes for a robot at rest
-    (wheel slip, timing jitter), and a tiny heading term keeps R positive definite.
+    ``kind="velocity"``: the book's M = diag(a1 v^2 + a2 w^2, a3 v^2 + a4 w^2) (PR Table 7.2
+    lines 8-9). ``kind="odometry"``: wheel odometry whose every sample (at ``odom_rate_hz``)
+    has independent twist noise with standard deviations s_v = a1|v| + a2|w|,
+    s_w = a3|v| + a4|w| (the simulator's model); averaged over a step of ``dt`` s the
+    twist variance is s^2 / (odom_rate_hz * dt), so the pose variance grows linearly with
+    time, as for a random walk. ``floor`` adds a minimum control standard deviation so R
+    never vanishes for a robot at rest, and a tiny diagonal keeps R positive definite.
     """
-    v, w = float(u[0]), float(u[1])
+    v, w = abs(float(u[0])), abs(float(u[1]))
     a1, a2, a3, a4 = (float(a) for a in alphas)
-    M = np.diag([a1 * v * v + a2 * w * w + floor[0] ** 2, a3 * v * v + a4 * w * w + floor[1] ** 2])
+    if kind == "odometry":
+        n = max(1e-9, odom_rate_hz * dt)
+        M = np.diag([(a1 * v + a2 * w) ** 2 / n + floor[0] ** 2, (a3 * v + a4 * w) ** 2 / n + floor[1] ** 2])
+    elif kind == "velocity":
+        M = np.diag([a1 * v * v + a2 * w * w + floor[0] ** 2, a3 * v * v + a4 * w * w + floor[1] ** 2])
+    else:
+        raise ValueError(f"unknown motion noise kind {kind!r}")
     R = V @ M @ V.T
     return 0.5 * (R + R.T) + np.diag([1e-10, 1e-10, 1e-10])
 

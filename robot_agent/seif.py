@@ -39,6 +39,7 @@ observed and, for recovery, their neighbours: its cost does not grow with N.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Iterable, Sequence
@@ -65,6 +66,8 @@ class SEIFConfig:
     exact_every: int = 0           # also run an exact sparse solve every N steps (0: never)
     motion_alphas: tuple[float, float, float, float] = (0.1, 0.02, 0.05, 0.1)
     motion_floor: tuple[float, float] = (1e-3, 1e-3)
+    motion_noise: str = "velocity"    # "velocity" (PR Table 7.2) or "odometry" (see models.motion_noise)
+    odom_rate_hz: float = 50.0
 
     def __post_init__(self) -> None:
         if self.max_active is not None and (not isinstance(self.max_active, int) or self.max_active < 1):
@@ -75,6 +78,8 @@ class SEIFConfig:
             raise ValueError("sweeps must be >= 1, passive_per_step and exact_every >= 0")
         if len(self.motion_alphas) != 4 or any((not math.isfinite(a)) or a < 0 for a in self.motion_alphas):
             raise ValueError("motion_alphas must be four finite numbers >= 0")
+        if self.motion_noise not in ("velocity", "odometry") or not self.odom_rate_hz > 0:
+            raise ValueError("motion_noise must be 'velocity' or 'odometry', odom_rate_hz > 0")
 
 
 class SEIF:
@@ -133,6 +138,61 @@ class SEIF:
         self._last_outside_links = 0
         self._rr = 0  # round-robin cursor over passive landmarks
         self.last_motion = (0.0, 0.0, 0.0)
+
+    # ------------------------------------------------------------- persistence
+    _ARRAYS = ("_ids", "_diag", "_xi_m", "_mu_m", "_seen", "_pool", "_adj", "_adjb", "_deg")
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Everything needed to rebuild this filter exactly (for checkpoints)."""
+        n, npool = self._n, self._npool
+        d = {name: getattr(self, name) for name in self._ARRAYS}
+        out = {k: (v[:npool] if k == "_pool" else v[:n]).copy() for k, v in d.items()}
+        links = sorted(self._Oxm)
+        out.update(
+            Oxx=self._Oxx.copy(), xi_x=self._xi_x.copy(), mu_x=self._mu_x.copy(), Q=self.Q.copy(),
+            R_fixed=np.zeros((0, 0)) if self.R_fixed is None else self.R_fixed.copy(),
+            link_slots=np.asarray(links, dtype=np.int64),
+            link_blocks=np.array([self._Oxm[t] for t in links]).reshape(-1, 3, 2),
+            free=np.asarray(self._free, dtype=np.int64),
+            scalars=np.array([self._n, self._npool, self._D, self.step_count, self._rr], dtype=np.int64),
+            config=np.frombuffer(repr(dataclasses.asdict(self.config)).encode(), dtype=np.uint8),
+        )
+        return out
+
+    @classmethod
+    def from_state_dict(cls, d: dict[str, np.ndarray]) -> "SEIF":
+        """Rebuild a filter saved by ``state_dict`` (bit-identical state)."""
+        import ast
+
+        cfg = ast.literal_eval(bytes(np.asarray(d["config"], dtype=np.uint8)).decode())
+        cfg = {k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg.items()}
+        R = np.asarray(d["R_fixed"])
+        f = cls(pose0=np.asarray(d["mu_x"]), Q=np.asarray(d["Q"]), config=SEIFConfig(**cfg),
+                R=None if R.size == 0 else R)
+        n, npool, D, steps, rr = (int(v) for v in d["scalars"])
+        cap = max(16, n + n // 2 + 1)
+        pcap = max(64, npool + npool // 2 + 1)
+        for name in cls._ARRAYS:
+            a = np.asarray(d[name])
+            if name in ("_adj", "_adjb"):
+                full = np.full((cap, D), -1, dtype=np.int32)
+                full[:n, : a.shape[1]] = a
+            elif name == "_pool":
+                full = np.zeros((pcap, 2, 2))
+                full[:npool] = a
+            else:
+                full = np.zeros((cap,) + a.shape[1:], dtype=a.dtype)
+                full[:n] = a
+            setattr(f, name, full)
+        f._n, f._npool, f._D, f.step_count, f._rr = n, npool, D, steps, rr
+        f._slot = {int(i): k for k, i in enumerate(f._ids[:n])}
+        f._Oxm = {int(t): np.asarray(b, dtype=float).copy() for t, b in zip(d["link_slots"], d["link_blocks"])}
+        f._free = [int(v) for v in d["free"]]
+        f._Oxx = np.asarray(d["Oxx"], dtype=float).copy()
+        f._xi_x = np.asarray(d["xi_x"], dtype=float).copy()
+        f._mu_x = np.asarray(d["mu_x"], dtype=float).copy()
+        f._posmap = None
+        return f
 
     # ------------------------------------------------------------------ queries
     @property
@@ -352,7 +412,8 @@ class SEIF:
         if self.R_fixed is not None:
             return self.R_fixed
         _, _, V = models.motion(self._mu_x, u, dt)
-        return models.motion_noise(V, u, self.config.motion_alphas, self.config.motion_floor)
+        c = self.config
+        return models.motion_noise(V, u, c.motion_alphas, c.motion_floor, c.motion_noise, dt, c.odom_rate_hz)
 
     def _choose_m0(self, active: Sequence[int], keep: set[int]) -> list[int]:
         """The landmarks to deactivate: the least recently observed beyond max_active."""

@@ -328,3 +328,18 @@ def test_known_and_unknown_initial_pose_differ_by_the_start_transform():
     for lid in known.ids:
         np.testing.assert_allclose(transform_points(T_w_s, start.landmark_mean(lid)), known.landmark_mean(lid), atol=1e-6)
     np.testing.assert_allclose(angle_diff(compose(T_w_s, start.pose), known.pose), 0, atol=1e-6)
+
+
+def test_state_dict_round_trip_is_exact_and_continues_identically():
+    f, world, x, rng = _sparse_run(max_active=4, steps=60, recovery="block")
+    g = SEIF.from_state_dict({k: v.copy() for k, v in f.state_dict().items()})
+    for a, b in zip(_snapshot(f), _snapshot(g)):
+        assert np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b
+    rng2 = np.random.default_rng(9)
+    for k in range(30):
+        x = world.move(x, (0.4, 0.08), 0.5, rng2)
+        z = world.measure(x, rng2)
+        f.step((0.4, 0.08), 0.5, z)
+        g.step((0.4, 0.08), 0.5, z)
+    for a, b in zip(_snapshot(f), _snapshot(g)):
+        assert np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b

@@ -1,0 +1,218 @@
+"""The robot agent's pure core: odometry deltas and detections in, SEIF steps, maps out.
+
+No Zenoh, no clocks, no files: ``robot_agent.node`` is the shell around it.
+
+- A filter step runs at every detections message (one per camera frame, possibly empty),
+  with the control recovered from the odometry increment since the previous step
+  (``odom_to_control``: the exact inverse of the velocity model for an arc), so motion and
+  measurements are aligned at the image instant. Between detections, odometry alone
+  advances the estimate (motion-only steps) so that driving stays responsive.
+- Frames: known initial pose -> the world frame, starting at the fleet file's pose;
+  unknown -> the robot's own start frame ``<name>/start`` (origin at the start, X along the
+  initial heading: seed section 3.6.4).
+- Gross outliers are gated with a Mahalanobis test on the innovation, using the robot and
+  landmark marginal covariances cached at the map publishing rate (cross-covariances
+  ignored, which makes the gate lenient rather than strict).
+- Robot-to-robot detections are kept as sightings (with the own pose estimate at that
+  instant) for the merger.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fleetlib import msgs
+from fleetlib.se2 import inverse, compose, wrap_angle
+
+from . import models
+from .seif import SEIF, SEIFConfig
+
+GATE_CHI2 = 13.82  # chi-square 2 dof, 99.9 %
+
+
+def odom_to_control(p0, p1, dt: float) -> tuple[float, float]:
+    """(v, w) of the arc that takes odometry pose p0 to p1 in dt (velocity model inverse).
+
+    The increment in p0's frame is a chord of length d at angle dtheta/2 for an arc;
+    v = d/dt * (dtheta/2) / sin(dtheta/2), w = dtheta/dt; backwards motion gives v < 0.
+    """
+    if dt <= 0:
+        return 0.0, 0.0
+    rel = compose(inverse(p0), p1)
+    dth = float(rel[2])
+    d = math.hypot(rel[0], rel[1])
+    half = 0.5 * dth
+    S = 1.0 - half * half / 6.0 if abs(half) < 1e-4 else math.sin(half) / half
+    v = d / dt / S
+    # direction: forward if the chord points ahead of the mid-heading
+    if rel[0] * math.cos(half) + rel[1] * math.sin(half) < 0:
+        v = -v
+    return v, dth / dt
+
+
+@dataclass
+class Sighting:
+    """This robot saw another robot's marker."""
+
+    stamp: float
+    robot: str
+    range_m: float
+    bearing_rad: float
+    own_pose: np.ndarray
+    own_cov: np.ndarray
+
+
+@dataclass
+class CoreStats:
+    steps: int = 0
+    detections: int = 0
+    gated: int = 0
+    odom_resets: int = 0
+    update_s: dict = field(default_factory=dict)  # landmark id -> [total seconds, count]
+    step_s: deque = field(default_factory=lambda: deque(maxlen=500))
+
+
+class AgentCore:
+    def __init__(self, name: str, frame: str, pose0, Q: np.ndarray, config: SEIFConfig,
+                 gate_chi2: float = GATE_CHI2) -> None:
+        self.name = name
+        self.frame = frame
+        self.pose0 = np.asarray(pose0, dtype=float)
+        self.seif = SEIF(pose0=self.pose0, pose_cov0=np.diag([1e-6, 1e-6, 1e-6]), Q=Q, config=config)
+        self.gate_chi2 = gate_chi2
+        self.last_odom: np.ndarray | None = None   # odometry pose at the last filter step
+        self.last_stamp: float | None = None
+        self.stats = CoreStats()
+        self.sightings: deque[Sighting] = deque(maxlen=200)
+        self.version = 0                            # bumps when the correspondence list changes
+        self._marg_pose: np.ndarray | None = None
+        self._marg_lm: dict[int, np.ndarray] = {}
+        self.pose_cov = np.diag([1e-6, 1e-6, 1e-6])
+
+    # ------------------------------------------------------------------ inputs
+    def _control(self, stamp: float, odom_pose) -> tuple[float, float, float] | None:
+        odom_pose = np.asarray(odom_pose, dtype=float)
+        if self.last_odom is None or self.last_stamp is None:
+            self.last_odom, self.last_stamp = odom_pose, stamp
+            return None
+        dt = stamp - self.last_stamp
+        if dt < 0:
+            # simulated time went backwards: the simulator (and its odometry) restarted.
+            # Re-anchor the odometry; the map is kept, the robot's motion across the restart is lost.
+            self.stats.odom_resets += 1
+            self.last_odom, self.last_stamp = odom_pose, stamp
+            return None
+        v, w = odom_to_control(self.last_odom, odom_pose, dt)
+        self.last_odom, self.last_stamp = odom_pose, stamp
+        return v, w, dt
+
+    def motion_only(self, stamp: float, odom_pose) -> None:
+        c = self._control(stamp, odom_pose)
+        if c is not None and c[2] > 0:
+            self.seif.step((c[0], c[1]), c[2], [])
+            self.stats.steps += 1
+
+    def on_detections(self, stamp: float, odom_pose, detections: list[msgs.Detection]) -> list[int]:
+        """One filter step at the detections' instant. Returns the landmark ids used."""
+        c = self._control(stamp, odom_pose)
+        u, dt = ((c[0], c[1]), c[2]) if c is not None else ((0.0, 0.0), 0.0)
+        z: list[tuple[int, float, float]] = []
+        seen_robots = []
+        for d in detections:
+            if d.robot is not None:
+                seen_robots.append(d)
+                continue
+            if d.id is None or d.range <= 0:
+                continue
+            if any(j == d.id for j, _, _ in z):
+                continue
+            if self.seif.has(d.id) and not self._gate(d.id, d.range, d.bearing, u, dt):
+                self.stats.gated += 1
+                continue
+            z.append((int(d.id), float(d.range), float(d.bearing)))
+        ids_before = set(self.seif.ids)
+        t0 = time.perf_counter()
+        self.seif.step(u, dt, z)
+        elapsed = time.perf_counter() - t0
+        self.stats.steps += 1
+        self.stats.detections += len(z)
+        self.stats.step_s.append(elapsed)
+        for j, _, _ in z:
+            tot = self.stats.update_s.setdefault(j, [0.0, 0])
+            tot[0] += elapsed / max(1, len(z))
+            tot[1] += 1
+        if set(self.seif.ids) != ids_before:
+            self.version += 1
+        for d in seen_robots:
+            self.sightings.append(Sighting(stamp, d.robot, float(d.range), float(d.bearing), self.seif.pose, self.pose_cov.copy()))
+        return [j for j, _, _ in z]
+
+    def _gate(self, j: int, r: float, b: float, u, dt: float) -> bool:
+        Sm = self._marg_lm.get(j)
+        if Sm is None or self._marg_pose is None:
+            return True
+        pose = self.seif.pose
+        if dt > 0:
+            delta, _, _ = models.motion(pose, u, dt)
+            pose = pose + delta
+        m = self.seif.landmark_mean(j)
+        try:
+            z_hat, H_x, H_m = models.observe(pose, m)
+        except ValueError:
+            return False
+        nu = np.array([r - z_hat[0], wrap_angle(b - z_hat[1])])
+        S = H_x @ self._marg_pose @ H_x.T + H_m @ Sm @ H_m.T + self.seif.Q
+        return float(nu @ np.linalg.solve(S, nu)) <= self.gate_chi2
+
+    # ----------------------------------------------------------------- outputs
+    def refresh_marginals(self) -> None:
+        """Marginal covariances (sparse solves; called at the map rate, not per step)."""
+        if self.seif.n_landmarks == 0:
+            self._marg_pose = None
+            return
+        Sxx, Sm = self.seif.marginals()
+        self._marg_pose, self._marg_lm = Sxx, Sm
+        self.pose_cov = Sxx
+
+    def map_msg(self, stamp: float) -> msgs.Map:
+        self.refresh_marginals()
+        lms = [msgs.LandmarkEstimate(id=j, mean=self.seif.landmark_mean(j).tolist(), cov=self._marg_lm[j].tolist())
+               for j in self.seif.ids]
+        return msgs.Map(stamp=stamp, frame=self.frame, pose=self.seif.pose.tolist(),
+                        pose_cov=self.pose_cov.tolist(), landmarks=lms)
+
+    def pose_msg(self, stamp: float) -> msgs.PoseEstimate:
+        return msgs.PoseEstimate(stamp=stamp, frame=self.frame, pose=self.seif.pose.tolist(),
+                                 pose_cov=self.pose_cov.tolist(),
+                                 odom_pose=None if self.last_odom is None else self.last_odom.tolist())
+
+    def landmarks_msg(self, stamp: float) -> msgs.Landmarks:
+        return msgs.Landmarks(stamp=stamp, ids=self.seif.ids, version=self.version, frame=self.frame)
+
+    def update_ms_per_measurement(self) -> dict[str, float]:
+        return {str(j): 1e3 * tot / max(1, n) for j, (tot, n) in sorted(self.stats.update_s.items())}
+
+    # ------------------------------------------------------------- checkpoint
+    def state_dict(self) -> dict[str, np.ndarray]:
+        d = {f"seif.{k}": v for k, v in self.seif.state_dict().items()}
+        d["core.last_odom"] = np.zeros(0) if self.last_odom is None else self.last_odom
+        d["core.last_stamp"] = np.array([np.nan if self.last_stamp is None else self.last_stamp])
+        d["core.version"] = np.array([self.version], dtype=np.int64)
+        d["core.frame"] = np.frombuffer(self.frame.encode(), dtype=np.uint8)
+        return d
+
+    def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
+        frame = bytes(np.asarray(d["core.frame"], dtype=np.uint8)).decode()
+        if frame != self.frame:
+            raise ValueError(f"checkpoint is in frame {frame!r}, this agent maps in {self.frame!r}")
+        self.seif = SEIF.from_state_dict({k[5:]: v for k, v in d.items() if k.startswith("seif.")})
+        lo = np.asarray(d["core.last_odom"], dtype=float)
+        self.last_odom = lo.copy() if lo.size == 3 else None
+        ls = float(np.asarray(d["core.last_stamp"])[0])
+        self.last_stamp = None if math.isnan(ls) else ls
+        self.version = int(np.asarray(d["core.version"])[0]) + 1

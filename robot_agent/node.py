@@ -1,0 +1,473 @@
+"""`fleet agent FLEET --robot NAME`: one robot's agent process (the thin Zenoh shell).
+
+It reads only its own robot's sensor keys (``robot/<name>/odom``, ``/camera``, or
+``/detections`` when the robot has no camera, e.g. a dataset replay) and its peers' agent
+keys (``robot/*/landmarks``, ``/pose``, ``/detections``, ``/posterior``); never
+``sim/truth`` or ``sim/world``. It publishes ``robot/<name>/detections`` (its perception),
+``/pose`` (every step), ``/map`` (``slam.map_rate_hz``), ``/landmarks`` (when the
+correspondence list changes, and every 2 s for late joiners), ``/merged``, ``/stats``,
+``/cmd_vel`` (its behaviour), ``/frame_ack`` (lockstep), holds the liveliness token
+``/alive`` and serves ``/posterior`` as a queryable.
+
+The math lives in ``robot_agent.core`` (SEIF steps), ``robot_agent.detect`` (OpenCV),
+``robot_agent.behaviour`` (driving) and ``merger`` (alignment, fusion, the peer protocol).
+State a user would hate to lose, the filter, is checkpointed atomically to ``--state-dir``
+every ``--checkpoint-s`` and restored on start. Malformed messages are counted, logged once
+per sender and dropped. SIGINT/SIGTERM stop it cleanly (exit 130/143).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import queue
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fleetlib import config as fconfig
+from fleetlib import keys, msgs
+from fleetlib.bus import DropCounter, NetConfig, net_from_args, open_session, payload_bytes, sender_of
+from fleetlib.errors import ConfigError, MergeError, MessageError
+
+from . import behaviour, checkpoint, detect
+from .core import AgentCore
+from .seif import SEIFConfig
+
+log = logging.getLogger("robot_agent")
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="fleet agent", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("fleet", nargs="?", default="fleet.toml")
+    ap.add_argument("--robot", required=True, help="the robot's name in the fleet file")
+    ap.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (default tcp/127.0.0.1:0)")
+    ap.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (default: the simulator's)")
+    ap.add_argument("--state-dir", default=None, help="where checkpoints live (default: none kept)")
+    ap.add_argument("--checkpoint-s", type=float, default=2.0, help="seconds between checkpoints")
+    ap.add_argument("--no-merge", action="store_true", help="map alone, do not merge with peers")
+    return ap
+
+
+def agent_net(cfg: fconfig.FleetCfg) -> NetConfig:
+    """Agents listen on an ephemeral loopback port and connect to where the simulator listens."""
+    n = cfg.network
+    connect = tuple(n.connect) or tuple(n.listen)
+    return NetConfig(mode=n.mode, listen=("tcp/127.0.0.1:0",), connect=connect, multicast=n.multicast)
+
+
+class Agent:
+    def __init__(self, cfg: fconfig.FleetCfg, name: str, net: NetConfig, state_dir: str | None,
+                 checkpoint_s: float = 2.0, merge: bool = True) -> None:
+        robots = {r.name: r for r in cfg.robots}
+        if name not in robots:
+            raise ConfigError([("<args>", 1, "--robot", f"no robot named {name!r} in the fleet file "
+                                                        f"(robots: {', '.join(robots)})")])
+        self.cfg, self.name, self.rcfg = cfg, name, robots[name]
+        slam = cfg.slam
+        self.known = slam.initial_pose == "known"
+        self.frame = "world" if self.known else f"{name}/start"
+        start = np.asarray(self.rcfg.pose, dtype=float)
+        Q = np.diag([slam.range_sigma_m**2, slam.bearing_sigma_rad**2])
+        odo = cfg.sensors.odometry
+        if slam.motion_noise == "odometry":  # the robot's own wheel-odometry noise model
+            seif_cfg = SEIFConfig(max_active=slam.max_active, recovery=slam.recovery, motion_noise="odometry",
+                                  motion_alphas=tuple(odo.alphas), odom_rate_hz=odo.rate_hz)
+        else:
+            seif_cfg = SEIFConfig(max_active=slam.max_active, recovery=slam.recovery,
+                                  motion_alphas=tuple(slam.motion_alphas))
+        self.core = AgentCore(name, self.frame, start if self.known else np.zeros(3), Q, seif_cfg)
+        self.camera_on = cfg.sensors.camera.enabled
+        self.targets = detect.targets_from_fleet(cfg, name)
+        if self.camera_on:
+            detect.check_targets(self.targets)  # a bad colour fails now, not mid-run
+        self.det_cfg = detect.DetectorConfig.from_camera(cfg.sensors.camera)
+        limits = behaviour.DriveLimits(max_speed_mps=self.rcfg.max_speed_mps, max_turn_rps=self.rcfg.max_turn_rps)
+        T_world_map = np.zeros(3) if self.known else start
+        self.behaviour = behaviour.make(self.rcfg.behavior, limits, self.rcfg.waypoints, T_world_map,
+                                        self.rcfg.loop, np.random.default_rng([cfg.sim.seed, fconfig.robot_index(cfg, name)]))
+        self.net = net
+        self.state_dir = Path(state_dir) if state_dir else None
+        self.checkpoint_s = checkpoint_s
+        self.merge_enabled = merge
+        self.restored = False
+        self.drops = DropCounter()
+        self.lock = threading.RLock()
+        self.stop_event = threading.Event()
+        self.odom_q: queue.Queue = queue.Queue(maxsize=2000)
+        self.det_q: queue.Queue = queue.Queue(maxsize=2000)
+        self.camera_slot: msgs.Camera | None = None
+        self.camera_event = threading.Event()
+        self.clearance = (math.inf, math.inf, math.inf)
+        self.robot_ahead_m = math.inf
+        self.last_odom: msgs.Odom | None = None
+        self.last_step_stamp = -math.inf
+        self.stamp = 0.0
+        self.posterior_cache: bytes | None = None
+        self.published_version = -1
+        from merger.exchange import PeerBook
+
+        self.peers = PeerBook(name, Q_sighting=np.diag([(2 * slam.range_sigma_m) ** 2, (2 * slam.bearing_sigma_rad) ** 2]))
+        self.bytes_sent = 0
+        self.merged_with: list[str] = []
+        if self.state_dir is not None:
+            self._restore()
+
+    # ------------------------------------------------------------- checkpoint
+    def _restore(self) -> None:
+        d = checkpoint.load(self.state_dir / "checkpoint.npz")
+        if d is None:
+            return
+        try:
+            self.core.load_state_dict(d)
+        except (ValueError, KeyError) as e:
+            log.error("checkpoint in %s not usable (%s): starting a new map", self.state_dir, e)
+            return
+        if isinstance(self.behaviour, behaviour.Waypoints) and "behaviour.index" in d:
+            self.behaviour.index = int(np.asarray(d["behaviour.index"])[0])
+            self.behaviour.done = self.behaviour.index >= len(self.behaviour.waypoints)
+            self.behaviour.turning = True
+        self.restored = True
+        log.info("restored %d landmarks from %s", self.core.seif.n_landmarks, self.state_dir)
+
+    def save_checkpoint(self) -> None:
+        if self.state_dir is None:
+            return
+        with self.lock:
+            d = self.core.state_dict()
+            if isinstance(self.behaviour, behaviour.Waypoints):
+                d["behaviour.index"] = np.array([self.behaviour.index], dtype=np.int64)
+        checkpoint.save(self.state_dir / "checkpoint.npz", d)
+
+    # ------------------------------------------------------------------ bus
+    def _decoder(self, cls, key_of_sample=True):
+        def decode(sample):
+            key = str(sample.key_expr)
+            try:
+                return key, msgs.decode(payload_bytes(sample), cls)
+            except MessageError as e:
+                self.drops.drop(key, sender_of(sample), str(e))
+                return key, None
+        return decode
+
+    def _open(self) -> None:
+        import zenoh
+
+        s = self.session = open_session(self.net)
+        n = self.name
+        dec_odom, dec_cam, dec_det = self._decoder(msgs.Odom), self._decoder(msgs.Camera), self._decoder(msgs.Detections)
+        dec_lm, dec_pose = self._decoder(msgs.Landmarks), self._decoder(msgs.PoseEstimate)
+
+        def on_odom(sample):
+            _, m = dec_odom(sample)
+            if m is not None:
+                try:
+                    self.odom_q.put_nowait(m)
+                except queue.Full:
+                    self.drops.drop(keys.odom(n), "self", "odometry queue full")
+
+        def on_camera(sample):
+            _, m = dec_cam(sample)
+            if m is not None:
+                self.camera_slot = m  # newest only
+                self.camera_event.set()
+
+        def on_own_detections(sample):
+            _, m = dec_det(sample)
+            if m is not None:
+                try:
+                    self.det_q.put_nowait(m)
+                except queue.Full:
+                    self.drops.drop(keys.detections(n), "self", "detections queue full")
+
+        def on_peer_landmarks(sample):
+            key, m = dec_lm(sample)
+            peer = keys.robot_of(key)
+            if m is not None and peer and peer != n:
+                with self.lock:
+                    self.peers.on_landmarks(peer, m.ids, m.version, m.frame)
+
+        def on_peer_pose(sample):
+            key, m = dec_pose(sample)
+            peer = keys.robot_of(key)
+            if m is not None and peer and peer != n:
+                with self.lock:
+                    self.peers.on_pose(peer, m.stamp, m.pose, m.pose_cov)
+
+        def on_peer_detections(sample):
+            key, m = dec_det(sample)
+            peer = keys.robot_of(key)
+            if m is not None and peer and peer != n:
+                with self.lock:
+                    for d in m.detections:
+                        if d.robot == n:
+                            self.peers.on_sighting(m.stamp, peer, n, d.range, d.bearing)
+
+        def on_query(query):
+            with self.lock:
+                data = self.posterior_cache
+            if data is None:
+                query.reply_err(b"no posterior yet")
+                return
+            query.reply(keys.posterior(n), data)
+            with self.lock:
+                self.bytes_sent += len(data)
+
+        self.subs = [
+            s.declare_subscriber(keys.odom(n), on_odom),
+            s.declare_subscriber(keys.ALL_ROBOTS_LANDMARKS, on_peer_landmarks),
+            s.declare_subscriber("robot/*/pose", on_peer_pose),
+        ]
+        if self.camera_on:
+            self.subs.append(s.declare_subscriber(keys.camera(n), on_camera))
+            self.subs.append(s.declare_subscriber("robot/*/detections", on_peer_detections))
+        else:
+            self.subs.append(s.declare_subscriber("robot/*/detections",
+                                                  lambda smp: (on_own_detections(smp) if keys.robot_of(str(smp.key_expr)) == n
+                                                               else on_peer_detections(smp))))
+        self.queryable = s.declare_queryable(keys.posterior(n), on_query)
+        block = zenoh.CongestionControl.BLOCK
+        self.pub = {
+            "cmd": s.declare_publisher(keys.cmd_vel(n), congestion_control=block),
+            "det": s.declare_publisher(keys.detections(n)),
+            "pose": s.declare_publisher(keys.pose(n)),
+            "map": s.declare_publisher(keys.map_(n)),
+            "merged": s.declare_publisher(keys.merged(n)),
+            "landmarks": s.declare_publisher(keys.landmarks(n)),
+            "stats": s.declare_publisher(keys.stats(n)),
+            "ack": s.declare_publisher(keys.frame_ack(n), congestion_control=block),
+        }
+        self.token = s.liveliness().declare_token(keys.alive(n))
+
+    # ------------------------------------------------------------------ loop
+    def _drive(self) -> None:
+        if not self.behaviour.drives:
+            return
+        with self.lock:
+            pose = self.core.seif.pose
+        cmd = self.behaviour.command(pose, self.clearance, self.robot_ahead_m)
+        if cmd is not None:
+            self.pub["cmd"].put(msgs.encode(msgs.CmdVel(stamp=self.stamp, linear=cmd[0], angular=cmd[1])))
+
+    def _after_step(self, stamp: float) -> None:
+        self.stamp = stamp
+        self.last_step_stamp = stamp
+        with self.lock:
+            pose_msg = self.core.pose_msg(stamp)
+            self.peers.on_pose(self.name, stamp, pose_msg.pose, pose_msg.pose_cov)
+        self.pub["pose"].put(msgs.encode(pose_msg))
+        self._drive()
+
+    def _process_camera(self, cam: msgs.Camera) -> None:
+        rgb = np.frombuffer(cam.rgb, dtype=np.uint8).reshape(cam.height, cam.width, 3)
+        depth = np.frombuffer(cam.depth, dtype=np.float32).reshape(cam.height, cam.width)
+        dets = detect.detect(rgb, depth, cam.fx, cam.fy, cam.cx, cam.cy, self.targets, self.det_cfg)
+        self.clearance = behaviour.depth_clearance(depth)
+        ahead = [d.range_m for d in dets if d.robot is not None and abs(d.bearing_rad) < 0.6]
+        self.robot_ahead_m = min(ahead) if ahead else math.inf
+        odom_pose = cam.odom_pose or (self.last_odom.pose if self.last_odom else [0.0, 0.0, 0.0])
+        det_msg = msgs.Detections(stamp=cam.stamp, detections=[d.to_msg() for d in dets], odom_pose=list(odom_pose))
+        self.pub["det"].put(msgs.encode(det_msg))
+        self._process_detections(det_msg)
+        self.pub["ack"].put(msgs.encode(msgs.FrameAck(stamp=cam.stamp, frame=cam.frame)))
+
+    def _process_detections(self, m: msgs.Detections) -> None:
+        odom_pose = m.odom_pose or (self.last_odom.pose if self.last_odom else None)
+        if odom_pose is None:
+            return
+        with self.lock:
+            self.core.on_detections(m.stamp, odom_pose, m.detections)
+            for s in list(self.core.sightings):
+                self.peers.on_sighting(s.stamp, self.name, s.robot, s.range_m, s.bearing_rad)
+            self.core.sightings.clear()
+        self._after_step(m.stamp)
+
+    def _drain_odom(self) -> None:
+        while True:
+            try:
+                m = self.odom_q.get_nowait()
+            except queue.Empty:
+                return
+            self.last_odom = m
+        # no measurements for a while (no camera frame yet, or a dataset gap): odometry alone
+
+    def _motion_only_if_stale(self) -> None:
+        m = self.last_odom
+        if m is None or m.stamp - self.last_step_stamp < 0.15:
+            return
+        if self.core.last_stamp is not None and m.stamp <= self.core.last_stamp:
+            return
+        with self.lock:
+            self.core.motion_only(m.stamp, m.pose)
+        self._after_step(m.stamp)
+
+    def _publish_map(self) -> None:
+        with self.lock:
+            stamp = self.stamp
+            map_msg = self.core.map_msg(stamp)
+            lm_msg = self.core.landmarks_msg(stamp)
+            post = self._posterior(stamp)
+            self.posterior_cache = msgs.encode(post)
+        self.pub["map"].put(msgs.encode(map_msg))
+        if lm_msg.version != self.published_version or time.monotonic() - getattr(self, "_lm_at", 0) > 2.0:
+            self.pub["landmarks"].put(msgs.encode(lm_msg))
+            self.published_version = lm_msg.version
+            self._lm_at = time.monotonic()
+
+    def _posterior(self, stamp: float) -> msgs.Posterior:
+        from merger.posterior import LocalPosterior, to_msg
+
+        Omega, xi = self.core.seif.information()
+        mu = self.core.seif.exact_mean()
+        post = LocalPosterior(robot=self.name, frame=self.frame, ids=np.asarray(self.core.seif.ids, dtype=np.int64),
+                              Omega=Omega, xi=xi, mu=mu, version=self.core.version, stamp=stamp)
+        self._own_post = post
+        return to_msg(post)
+
+    def _publish_stats(self) -> None:
+        with self.lock:
+            st = self.core.stats
+            steps = list(st.step_s)
+            msg = msgs.AgentStats(
+                stamp=self.stamp, robot=self.name, steps=st.steps, landmarks=self.core.seif.n_landmarks,
+                detections=st.detections, dropped=dict(self.drops.counts),
+                update_ms_per_measurement=self.core.update_ms_per_measurement(),
+                step_ms_median=float(np.median(steps) * 1e3) if steps else 0.0,
+                merges=self.peers.merges, merge_rejections=self.peers.rejections,
+                bytes_exchanged=self.peers.bytes_received + self.bytes_sent,
+                restored_from_checkpoint=self.restored)
+        self.pub["stats"].put(msgs.encode(msg))
+
+    # ----------------------------------------------------------------- merge
+    def _merge_loop(self) -> None:
+        from merger.posterior import from_msg
+        from merger.fusion import to_merged_msg
+
+        while not self.stop_event.wait(0.5):
+            now = time.monotonic()
+            with self.lock:
+                own = getattr(self, "_own_post", None)
+                todo = self.peers.peers_to_pull(self.core.seif.ids, now) if own is not None else []
+            for peer in todo:
+                try:
+                    replies = list(self.session.get(keys.posterior(peer), timeout=2.0))
+                except Exception as e:  # noqa: BLE001 - a Zenoh error must not stop the agent
+                    log.warning("query of %s failed: %s", peer, e)
+                    continue
+                for r in replies:
+                    if r.ok is None:
+                        continue
+                    data = r.ok.payload.to_bytes()
+                    try:
+                        post = from_msg(msgs.decode(data, msgs.Posterior))
+                        if post.robot != peer:
+                            raise MergeError(f"posterior from {peer!r} claims to be {post.robot!r}")
+                    except (MessageError, MergeError) as e:
+                        with self.lock:
+                            self.peers.on_rejected(peer, str(e), now)
+                        self.drops.drop(keys.posterior(peer), peer, f"rejected: {e}")
+                        continue
+                    with self.lock:
+                        self.peers.on_posterior(peer, post, len(data), now)
+            with self.lock:
+                own = getattr(self, "_own_post", None)
+                if own is None:
+                    continue
+                fused = self.peers.merge(own)
+                stamp = self.stamp
+                nbytes = self.peers.bytes_received + self.bytes_sent
+            if fused is not None:
+                self.merged_with = list(fused.merged_with)
+                self.pub["merged"].put(msgs.encode(to_merged_msg(fused, stamp=stamp, bytes_exchanged=nbytes)))
+
+    def run(self, duration_s: float = 0.0) -> None:
+        self._open()
+        if self.merge_enabled:
+            threading.Thread(target=self._merge_loop, name="merge", daemon=True).start()
+        t_map = t_stats = t_ckpt = time.monotonic()
+        start = time.monotonic()
+        map_period = 1.0 / max(0.5, self.cfg.slam.map_rate_hz)
+        log.info("agent %s up: frame %s, camera %s, behaviour %s", self.name, self.frame,
+                 "on" if self.camera_on else "off", self.rcfg.behavior)
+        while not self.stop_event.is_set():
+            if duration_s and time.monotonic() - start > duration_s:
+                break
+            self._drain_odom()
+            worked = False
+            if self.camera_on:
+                if self.camera_event.wait(0.02):
+                    self.camera_event.clear()
+                    cam, self.camera_slot = self.camera_slot, None
+                    if cam is not None:
+                        self._drain_odom()
+                        self._process_camera(cam)
+                        worked = True
+            else:
+                try:
+                    m = self.det_q.get(timeout=0.02)
+                    self._drain_odom()
+                    self._process_detections(m)
+                    worked = True
+                except queue.Empty:
+                    pass
+            if not worked:
+                self._motion_only_if_stale()
+            now = time.monotonic()
+            if now - t_map >= map_period:
+                self._publish_map()
+                t_map = now
+            if now - t_stats >= 1.0:
+                self._publish_stats()
+                t_stats = now
+            if now - t_ckpt >= self.checkpoint_s:
+                self.save_checkpoint()
+                t_ckpt = now
+
+    def close(self) -> None:
+        self.stop_event.set()
+        try:
+            if self.behaviour.drives and hasattr(self, "pub"):
+                self.pub["cmd"].put(msgs.encode(msgs.CmdVel(stamp=self.stamp, linear=0.0, angular=0.0)))
+            if hasattr(self, "pub"):
+                self._publish_map()
+                self._publish_stats()
+        except Exception as e:  # noqa: BLE001 - best effort while closing
+            log.debug("final publish failed: %s", e)
+        self.save_checkpoint()
+        if hasattr(self, "session"):
+            try:
+                self.token.undeclare()
+                self.session.close()
+            except Exception as e:  # noqa: BLE001
+                log.debug("close: %s", e)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    cfg = fconfig.load(args.fleet)
+    net = net_from_args(agent_net(cfg), args.listen, args.connect)
+    agent = Agent(cfg, args.robot, net, args.state_dir, args.checkpoint_s, merge=not args.no_merge)
+    got: list[int] = []
+
+    def on_signal(signum, _frame) -> None:
+        got.append(signum)
+        agent.stop_event.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        agent.run()
+    finally:
+        agent.close()
+    if got:
+        return 130 if got[0] == signal.SIGINT else 143
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
