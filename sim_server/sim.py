@@ -74,6 +74,7 @@ class RobotState:
     last_odom_t: float = 0.0
     seq: int = 0
     frame: int = 0
+    pose: tuple[float, float, float] = (0.0, 0.0, 0.0)   # true pose after the last step (cached)
 
 
 def _yaw_of(q) -> float:
@@ -126,6 +127,7 @@ class Simulator:
                 odometry=WheelOdometry(cfg.sensors.odometry.alphas, np.random.default_rng(seeds[2 * i])),
                 depth_rng=np.random.default_rng(seeds[2 * i + 1]),
             )
+        self._settle()                          # reads every pose into the cache
         for st in self.robots.values():
             st.last_odom_truth = self.truth(st.name)
         cam = cfg.sensors.camera
@@ -156,8 +158,8 @@ class Simulator:
 
     # -- state ----------------------------------------------------------------------------
     def truth(self, name: str) -> np.ndarray:
-        pos, q = self.p.getBasePositionAndOrientation(self.robots[name].body, physicsClientId=self.client)
-        return np.array([pos[0], pos[1], _yaw_of(q)])
+        """The true pose (x, y, theta), world frame, at the current time."""
+        return np.array(self.robots[name].pose)
 
     def next_frame_time(self) -> float:
         return self.next_cam_t
@@ -170,24 +172,24 @@ class Simulator:
             fresh = (self.t - st.cmd_stamp) <= timeout + _EPS_S
             v_cmd, w_cmd = st.cmd if fresh else (0.0, 0.0)
             st.v, st.w = limit_twist(v_cmd, w_cmd, st.v, st.w, self.dt_s, self.limits)
-            _, q = p.getBasePositionAndOrientation(st.body, physicsClientId=c)
             # move along the heading at mid-step: each step is a chord of the arc
-            yaw = _yaw_of(q) + 0.5 * st.w * self.dt_s
+            yaw = st.pose[2] + 0.5 * st.w * self.dt_s
             p.resetBaseVelocity(
                 st.body, [st.v * math.cos(yaw), st.v * math.sin(yaw), 0.0], [0.0, 0.0, st.w], physicsClientId=c
             )
 
     def _settle(self) -> None:
-        """Keep the bases planar: contacts may tilt or lift a body; put it back."""
+        """Read every pose; keep the bases planar (contacts may tilt or lift a body)."""
         p, c = self.p, self.client
         for st in self.robots.values():
             pos, q = p.getBasePositionAndOrientation(st.body, physicsClientId=c)
+            yaw = _yaw_of(q)
             if abs(pos[2] - self.z0) > 1e-6 or abs(q[0]) > 1e-9 or abs(q[1]) > 1e-9:
-                yaw = _yaw_of(q)
                 p.resetBasePositionAndOrientation(
                     st.body, [pos[0], pos[1], self.z0], (0.0, 0.0, math.sin(0.5 * yaw), math.cos(0.5 * yaw)),
                     physicsClientId=c,
                 )
+            st.pose = (pos[0], pos[1], yaw)
 
     def _odom_pose_now(self, st: RobotState, truth: np.ndarray) -> np.ndarray:
         """Odometry pose at this instant: last sample plus the (noise-free) motion since."""
