@@ -257,6 +257,8 @@ def drive_main(argv: list[str] | None = None) -> int:
                 pub.put(msgs.encode(msgs.CmdVel(linear=0.0, angular=0.0)))
                 time.sleep(0.02)
             pub.undeclare()
+            print(f"fleet drive: {args.name} at {args.v} m/s, {args.w} rad/s for {args.seconds} s, then stop",
+                  file=sys.stderr)
         finally:
             session.close()
         return intr.status(0)

@@ -280,7 +280,7 @@ def test_safety_timeout_stops_the_robot(five):
     assert 0.05 < moved < 0.5
 
 
-def test_inspection_commands_against_a_running_sim(five):
+def test_inspection_commands_against_a_running_sim(five, tmp_path):
     sim, bus = five
     out = subprocess.run(fleet("keys", "--connect", sim.ep, "--seconds", "2", "--json"),
                          capture_output=True, text=True, timeout=60)
@@ -307,6 +307,14 @@ def test_inspection_commands_against_a_running_sim(five):
     out = subprocess.run(fleet("echo", keys.camera("turtlebot2"), "--count", "1", "--connect", sim.ep),
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "<57600 bytes>" in out.stdout and "<76800 bytes>" in out.stdout
+
+    # without --connect: the endpoint comes from ./fleet.toml's network.listen
+    (tmp_path / "fleet.toml").write_text(
+        f'[[robots]]\nname = "x"\npose = [0.0, 0.0, 0.0]\n[network]\nlisten = ["{sim.ep}"]\n'
+    )
+    out = subprocess.run(fleet("echo", keys.SIM_CLOCK, "--count", "1"), capture_output=True, text=True, timeout=60,
+                         cwd=tmp_path)
+    assert out.returncode == 0 and '"schema": "Clock/1"' in out.stdout, out.stderr
 
     name = "turtlebot4"
     before = list(bus.get(keys.truth(name)).pose)
