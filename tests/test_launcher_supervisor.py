@@ -1,0 +1,153 @@
+"""The supervisor of `fleet up` with small real Python child processes.
+
+Backoff schedules are checked against an injected clock (no wall-clock assertions);
+stopping is checked with children that exit on SIGINT and children that ignore it.
+"""
+
+from __future__ import annotations
+
+import signal
+import socket
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from fleetlib import config
+from fleetlib.launcher import ChildSpec, Supervisor, choose_listen, port_taken, split_tcp, up_main
+
+PY = sys.executable
+EXIT3 = [PY, "-c", "import sys; sys.exit(3)"]
+SLEEPER = [PY, "-c", "import time, sys\nprint('up', flush=True)\ntime.sleep(60)"]
+STUBBORN = [PY, "-c", "import signal, time\nsignal.signal(signal.SIGINT, signal.SIG_IGN)\n"
+                      "signal.signal(signal.SIGTERM, signal.SIG_IGN)\nprint('up', flush=True)\ntime.sleep(60)"]
+
+
+def wait_for(cond, timeout_s=20.0, what="condition"):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        v = cond()
+        if v:
+            return v
+        time.sleep(0.01)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_crashing_child_is_restarted_with_doubling_backoff(tmp_path):
+    clock = FakeClock()
+    sup = Supervisor(backoff_initial_s=0.5, backoff_max_s=2.0, stable_s=10.0, clock=clock)
+    sup.add(ChildSpec("agent-a", EXIT3, tmp_path / "a.log", restart=True))
+    sup.start("agent-a")
+    delays = []
+    for _ in range(5):
+        c = sup.children["agent-a"]
+        c.proc.wait()
+        exits = sup.poll()
+        assert [e.name for e in exits] == ["agent-a"] and exits[0].returncode == 3
+        delays.append(exits[0].restart_in_s)
+        # not yet due: nothing starts
+        clock.t += exits[0].restart_in_s * 0.5
+        assert sup.poll() == [] and not c.running and c.restart_at is not None
+        clock.t += exits[0].restart_in_s * 0.5
+        sup.poll()
+        assert c.proc is not None and c.restart_at is None
+    assert delays == [0.5, 1.0, 2.0, 2.0, 2.0]
+    assert sup.children["agent-a"].restarts == 5
+    assert len(set(sup.children["agent-a"].pids)) == 6
+    sup.stop(grace_s=5)
+    sup.close_logs()
+    assert (tmp_path / "a.log").read_text().count("----- restart") == 5
+
+
+def test_backoff_resets_after_a_stable_run(tmp_path):
+    clock = FakeClock()
+    sup = Supervisor(backoff_initial_s=0.5, backoff_max_s=10.0, stable_s=10.0, clock=clock)
+    sup.add(ChildSpec("agent-a", EXIT3, None, restart=True))
+    sup.start("agent-a")
+    c = sup.children["agent-a"]
+    seen = []
+    for uptime in (0.1, 0.1, 0.1, 30.0, 0.1):
+        c.proc.wait()
+        clock.t += uptime          # how long the child "ran" by the supervisor's clock
+        (ex,) = sup.poll()
+        seen.append(ex.restart_in_s)
+        clock.t += ex.restart_in_s
+        sup.poll()
+    assert seen == [0.5, 1.0, 2.0, 0.5, 1.0]
+    sup.stop(grace_s=5)
+
+
+def test_a_child_without_restart_is_reported_once(tmp_path):
+    sup = Supervisor()
+    sup.add(ChildSpec("sim", EXIT3, None, restart=False))
+    sup.add(ChildSpec("agent-b", SLEEPER, None, restart=True))
+    sup.start("sim")
+    sup.start("agent-b")
+    exits = wait_for(lambda: sup.poll(), what="the sim's exit")
+    assert [(e.name, e.returncode, e.restart_in_s) for e in exits] == [("sim", 3, None)]
+    assert sup.poll() == []
+    assert sup.children["agent-b"].running        # the others carry on
+    rc = sup.stop(["agent-b"], grace_s=10)
+    assert rc["agent-b"] == -signal.SIGINT or rc["agent-b"] == 1  # KeyboardInterrupt in the child
+
+
+def test_stop_sends_sigint_then_sigkill_after_the_grace_period(tmp_path):
+    sup = Supervisor()
+    sup.add(ChildSpec("nice", [PY, "-c", "import signal, sys, time\n"
+                                        "signal.signal(signal.SIGINT, lambda *a: sys.exit(130))\n"
+                                        "print('up', flush=True)\ntime.sleep(60)"], tmp_path / "n.log"))
+    sup.add(ChildSpec("stubborn", STUBBORN, tmp_path / "s.log"))
+    sup.start("nice")
+    sup.start("stubborn")
+    for n in ("n", "s"):
+        wait_for(lambda: "up" in (tmp_path / f"{n}.log").read_text(), what=f"{n} to start")
+    rc = sup.stop(grace_s=1.0)
+    assert rc == {"nice": 130, "stubborn": -signal.SIGKILL}
+    assert not any(c.running for c in sup.children.values())
+    assert sup.poll() == []                       # stopped children are neither reported nor restarted
+
+
+def test_force_kills_at_once(tmp_path):
+    sup = Supervisor()
+    sup.add(ChildSpec("stubborn", STUBBORN, tmp_path / "s.log"))
+    sup.start("stubborn")
+    wait_for(lambda: "up" in (tmp_path / "s.log").read_text(), what="start")
+    rc = sup.stop(grace_s=600.0, force=lambda: True)
+    assert rc == {"stubborn": -signal.SIGKILL}
+
+
+def test_split_and_choose_listen(tmp_path):
+    assert split_tcp("tcp/127.0.0.1:7447") == ("127.0.0.1", 7447)
+    assert split_tcp("udp/1.2.3.4:1") is None
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        assert port_taken("127.0.0.1", port)
+        cfg = config.loads(f'[network]\nlisten = ["tcp/127.0.0.1:{port}"]\n[[robots]]\nname = "a"\npose = [0, 0, 0]\n')
+        ep, note = choose_listen(cfg, None)
+        assert ep != f"tcp/127.0.0.1:{port}" and ep.startswith("tcp/127.0.0.1:")
+        assert note and str(port) in note
+        # an explicit --listen is used as given
+        assert choose_listen(cfg, [f"tcp/127.0.0.1:{port}"]) == (f"tcp/127.0.0.1:{port}", None)
+
+
+def test_bad_fleet_file_exits_2_before_starting_anything(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[robots]]\nname = "a b"\npose = [0, 0]\n')
+    rd = tmp_path / "run"
+    assert up_main([str(bad), "--run-dir", str(rd)]) == 2
+    assert not rd.exists()
+    err = capsys.readouterr().err
+    assert "bad.toml:" in err and "robots[0]" in err
+    assert up_main([str(tmp_path / "missing.toml"), "--run-dir", str(rd)]) == 2
+    assert up_main(["--rtf", "-1", str(bad)]) == 2
