@@ -78,8 +78,9 @@ def run_case(n: int, sim_seconds: float, *, publish: bool = True, render_workers
             frames += len(out.frames)
             if node is not None:
                 node.publish(out)
-        wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
-        cpu += (sim.pool.cpu_s() - pool_cpu0) if sim.pool else 0.0
+        wall, cpu_main = time.perf_counter() - wall0, time.process_time() - cpu0
+        cpu_workers = (sim.pool.cpu_s() - pool_cpu0) if sim.pool else 0.0
+        cpu = cpu_main + cpu_workers
         if node is not None:
             node.close()
     finally:
@@ -93,6 +94,8 @@ def run_case(n: int, sim_seconds: float, *, publish: bool = True, render_workers
         "wall_s": round(wall, 3),
         "real_time_factor": round(sim.t / wall, 3),
         "cpu_s": round(cpu, 3),
+        "cpu_s_main": round(cpu_main, 3),
+        "cpu_s_render_workers": round(cpu_workers, 3),
         "cpu_s_per_robot_per_sim_s": round(cpu / (n * sim.t), 4),
         "camera_frames": frames,
         "ms_per_frame_all_in": round(1000.0 * wall / max(frames, 1), 3),
