@@ -1,0 +1,167 @@
+"""`fleet up` end to end: three robots, one agent SIGKILLed mid-run, the run directory checked.
+
+Real processes (simulator, three agents, the launcher with its recorder) over real Zenoh on
+loopback. The test follows the run through its own Zenoh session connected to the
+simulator's endpoint, waits on conditions (never on wall-clock times), kills turtlebot2's
+agent once a checkpoint newer than a known landmark count exists, and checks that the
+agent came back with its map (restored_from_checkpoint, landmarks >= before) and that the
+report is complete.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from fleetlib import keys, msgs
+from fleetlib.bus import NetConfig, open_session
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[1]
+THREE = ROOT / "examples" / "three_turtlebots.toml"
+VICTIM = "turtlebot2"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(cond, timeout_s: float, what: str, proc=None):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        v = cond()
+        if v:
+            return v
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"fleet up exited ({proc.returncode}) while waiting for {what}")
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def run_json(rd: Path) -> dict:
+    try:
+        return json.loads((rd / "run.json").read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return {}
+
+
+class StatsFollower:
+    def __init__(self, ep: str):
+        self.session = open_session(NetConfig(listen=("tcp/127.0.0.1:0",), connect=(ep,)))
+        self.lock = threading.Lock()
+        self.stats: dict[str, list[msgs.AgentStats]] = {}
+
+        def cb(sample):
+            try:
+                m = msgs.decode(sample.payload.to_bytes(), msgs.AgentStats)
+            except msgs.MessageError:
+                return
+            with self.lock:
+                self.stats.setdefault(keys.robot_of(str(sample.key_expr)), []).append(m)
+
+        self.sub = self.session.declare_subscriber("robot/*/stats", cb)
+
+    def latest(self, name: str):
+        with self.lock:
+            s = self.stats.get(name)
+            return s[-1] if s else None
+
+    def close(self):
+        self.sub.undeclare()
+        self.session.close()
+
+
+def test_fleet_up_three_robots_survives_a_killed_agent(tmp_path):
+    rd = tmp_path / "run"
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    out = open(tmp_path / "up.out", "w")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fleetlib.cli", "up", str(THREE), "--duration", "40", "--run-dir", str(rd),
+         "--listen", ep, "--no-progress", "--grace", "15"],
+        stdout=out, stderr=subprocess.STDOUT, cwd=tmp_path,
+    )
+    follower = None
+    try:
+        wait_for(lambda: run_json(rd).get("status") == "running", 90, "the run to start", proc)
+        follower = StatsFollower(ep)
+        # a landmark count known to the agent, then a checkpoint written after it
+        st = wait_for(lambda: (s := follower.latest(VICTIM)) is not None and s.landmarks >= 2 and s,
+                      90, f"{VICTIM} to map two landmarks", proc)
+        n_before, seen_at = st.landmarks, time.time()
+        ck = rd / "state" / VICTIM / "checkpoint.npz"
+        wait_for(lambda: ck.exists() and ck.stat().st_mtime > seen_at + 0.1, 30, "a newer checkpoint", proc)
+        info = run_json(rd)["processes"][f"agent-{VICTIM}"]
+        pid = info["pid"]
+        os.kill(pid, signal.SIGKILL)
+        # it comes back, restored from its checkpoint, with at least the map it had
+        wait_for(lambda: run_json(rd).get("restarts", {}).get(VICTIM) == 1, 60, "the restart", proc)
+        new_pid = run_json(rd)["processes"][f"agent-{VICTIM}"]["pid"]
+        assert new_pid != pid
+        back = wait_for(lambda: (s := follower.latest(VICTIM)) is not None and s.restored_from_checkpoint and s,
+                        60, "stats of the restarted agent", proc)
+        assert back.landmarks >= n_before
+        # the others carried on
+        assert run_json(rd)["restarts"].get("turtlebot1") == 0 and run_json(rd)["restarts"].get("turtlebot3") == 0
+        rc = proc.wait(timeout=240)
+    finally:
+        if follower is not None:
+            follower.close()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        out.close()
+        for info in run_json(rd).get("processes", {}).values():   # never leave a child behind
+            for p in info.get("pids", []):
+                try:
+                    os.kill(p, signal.SIGKILL)
+                except (ProcessLookupError, PermissionError):
+                    pass
+    text = (tmp_path / "up.out").read_text()
+    assert rc == 0, text[-3000:]
+    assert "Landmark errors in the world frame" in text
+
+    meta = run_json(rd)
+    assert meta["status"] == "finished" and meta["exit_status"] == 0
+    assert meta["restarts"] == {"turtlebot1": 0, VICTIM: 1, "turtlebot3": 0}
+    exits = meta["processes"][f"agent-{VICTIM}"]["exits"]
+    assert exits[0]["returncode"] == -signal.SIGKILL
+    for name in ("sim", "agent-turtlebot1", f"agent-{VICTIM}", "agent-turtlebot3"):
+        assert (rd / "logs" / f"{name}.log").stat().st_size > 0
+
+    rep = json.loads((rd / "report.json").read_text())
+    assert rep["restarts"][VICTIM] == 1
+    assert rep["robots"][VICTIM]["restored_from_checkpoint"] is True
+    assert rep["robots"][VICTIM]["landmarks"] >= n_before
+    assert {r["id"] for r in rep["landmark_errors"]["rows"]} == set(range(1, 9))
+    for name in ("turtlebot1", VICTIM, "turtlebot3"):
+        d = rd / "robots" / name
+        for f in ("estimate.tum", "estimate_world.tum", "truth.tum", "map.json", "stats.json", "start_pose.json"):
+            assert (d / f).stat().st_size > 0, f"{name}/{f}"
+        assert rep["robots"][name]["ate_m"] is not None
+        assert rep["landmark_errors"]["summary"][name]["before"]["landmarks"] >= 1
+        assert rep["update_ms_per_measurement"][name]
+    for fig in ("map_turtlebot1.png", f"map_{VICTIM}.png", "map_turtlebot3.png", "fleet.png", "update_time.png"):
+        assert (rd / "figures" / fig).stat().st_size > 1000, fig
+    with open(rd / "recording.mcap", "rb") as f:
+        summary = make_reader(f).get_summary()
+    topics = {ch.topic for ch in summary.channels.values()}
+    for name in ("turtlebot1", VICTIM, "turtlebot3"):
+        assert {keys.odom(name), keys.camera(name), keys.map_(name), keys.pose(name), keys.alive(name),
+                keys.truth(name)} <= topics
+    assert summary.statistics.message_count > 1000
