@@ -1,0 +1,413 @@
+"""Run SEIF, dense EIF and EKF over a MR.CLAM dataset offline, merge the maps, and (when
+``gtsam`` is importable) the batch reference. Pure core: no Zenoh, no files.
+
+Filter loop per robot (the same SEIF as the agent, robot_agent/seif.py):
+- the filter steps at every scan instant (the robot's measurement stamps) and at least every
+  ``max_step_s`` without one; the control of a step is the constant (v, w) whose arc gives the
+  odometry increment between the two instants (``mrclam.increment_to_control``), so the filter
+  integrates exactly the published odometry pose track;
+- measurements of known landmarks are gated (robot_agent/gating.py, chi-square 99.9 % with the
+  robot and landmark marginal covariances after the motion update); never-seen landmarks are
+  initialised from their first measurement; robot-to-robot measurements are not used by the
+  filters (see docs/mrclam.md: a moving robot is no static landmark, and using them would
+  correlate the robots' posteriors, which the information-form fusion assumes independent);
+- known initial pose: the filter starts at the groundtruth pose at the robot's first odometry
+  stamp, in the world frame; unknown: at (0, 0, 0) in "<name>/start".
+
+Noise (``NoiseModel``; Probabilistic Robotics notation: **R is motion noise, Q is measurement
+noise**): Q = diag(range_sigma^2, bearing_sigma^2) from the dataset's documented accuracy;
+R = V M V^T (Table 5.3 with the control Jacobian V) where M is the variance of the step's
+mean control error. The odometry is the commanded velocity, tracked by the robot's speed loop
+with a relative error and an absolute (lag, slip) error, correlated over ``tau_s``: the step's
+mean error has variance sigma^2 tau / dt (for dt << tau this is the random-walk limit), so the
+pose covariance grows like sigma^2 tau T whatever the step rate.
+
+Merging: each robot's final posterior becomes a merger.posterior.LocalPosterior; peers are
+aligned into the self frame with merger.align.align_posteriors (landmark pairs with marginal
+covariances; in the known mode all frames are "world" and the transform is the identity) and
+fused with merger.fusion.fuse.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from fleetlib.se2 import between, compose, inverse, transform_points, wrap_angle
+from merger import align as malign
+from merger import fusion, posterior
+from robot_agent import gating, models
+from robot_agent.eif import EIF
+from robot_agent.ekf import EKF
+from robot_agent.seif import SEIF, SEIFConfig
+
+from .mrclam import Dataset, RobotRecord, increment_to_control
+
+KINDS = ("seif", "eif", "ekf")
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """Noise for MR.CLAM-like data: camera range-bearing (Q) and velocity-command odometry (R)."""
+
+    range_sigma_m: float = 0.13        # documented 0.12-0.13 m: the upper end
+    bearing_sigma_rad: float = 0.011   # documented 0.008-0.011 rad: the upper end
+    v_rel: float = 0.15                # speed tracking error of the velocity loop, relative
+    v_abs_mps: float = 0.01            # absolute speed error (acceleration lag, slip)
+    w_rel: float = 0.2                 # turn rate tracking error, relative
+    w_abs_rps: float = 0.05            # absolute turn rate error (lag, differential slip)
+    tau_s: float = 1.0                 # correlation time of the command-tracking error
+    floor_var_per_s: float = 1e-6      # isotropic random walk (m^2/s, rad^2/s) keeping R definite
+    gate_chi2: float = gating.CHI2_2_999
+
+    @property
+    def Q(self) -> np.ndarray:
+        return np.diag([self.range_sigma_m ** 2, self.bearing_sigma_rad ** 2])
+
+    def M(self, u, dt: float) -> np.ndarray:
+        """Variance of the mean control error over a step of length dt (see module docstring)."""
+        v, w = abs(float(u[0])), abs(float(u[1]))
+        sv = self.v_rel * v + self.v_abs_mps
+        sw = self.w_rel * w + self.w_abs_rps
+        return np.diag([sv * sv, sw * sw]) * (self.tau_s / max(dt, 1e-6))
+
+    def R(self, pose, u, dt: float) -> np.ndarray:
+        """3x3 motion noise R = V M V^T for the step (u, dt) from ``pose`` (world frame)."""
+        _, _, V = models.motion(np.asarray(pose, dtype=float), u, dt)
+        R = V @ self.M(u, dt) @ V.T
+        # V M V^T has rank 2 (two controls): a small isotropic random walk keeps R positive
+        # definite (lateral slip, unmodelled vibration): floor_var_per_s * dt
+        return 0.5 * (R + R.T) + np.eye(3) * (self.floor_var_per_s * max(dt, 1e-6))
+
+    def motion_alphas(self, max_speed_mps: float = 0.1) -> tuple[float, float, float, float]:
+        """Table 5.3 alphas (variance a1 v^2 + a2 w^2, a3 v^2 + a4 w^2) closest to this model for
+        a step of length tau_s, for a fleet file: the absolute terms are folded in at
+        ``max_speed_mps`` (the agent's own motion_floor covers the robot at rest)."""
+        vmax = max(float(max_speed_mps), 1e-3)
+        return (self.v_rel ** 2 + (self.v_abs_mps / vmax) ** 2, 0.0, (self.w_abs_rps / vmax) ** 2, self.w_rel ** 2)
+
+
+@dataclass
+class FilterRun:
+    robot: str
+    kind: str
+    frame: str
+    stamps: np.ndarray                     # (K,) seconds since t0
+    poses: np.ndarray                      # (K, 3) in ``frame``
+    pose_cov: np.ndarray                   # final 3x3
+    landmarks: dict[int, tuple[np.ndarray, np.ndarray]]   # id -> (mean, 2x2 marginal cov)
+    post: posterior.LocalPosterior
+    stats: dict = field(default_factory=dict)
+
+
+@dataclass
+class MergedRun:
+    robot: str
+    kind: str
+    frame: str
+    fused: fusion.FusedMap
+    T_self_peer: dict[str, np.ndarray]
+    bytes_exchanged: int
+    failed: list[str] = field(default_factory=list)
+
+
+def step_times(rec: RobotRecord, max_step_s: float) -> tuple[np.ndarray, list]:
+    """Filter step instants (the start, scan stamps, fill-ins every ``max_step_s``) and their scans."""
+    t_prev = rec.t_start
+    out_t: list[float] = [t_prev]   # the start instant: the filter's pose0, the batch's anchored pose
+    out_s: list = [None]
+    for sc in rec.scans:
+        if sc.t < t_prev:
+            t = t_prev  # a scan before the first odometry stamp: the robot has not moved yet
+        else:
+            t = sc.t
+        while t - t_prev > max_step_s:
+            t_prev += max_step_s
+            out_t.append(t_prev)
+            out_s.append(None)
+        out_t.append(t)
+        out_s.append(sc)
+        t_prev = t
+    while rec.t_end - t_prev > max_step_s:
+        t_prev += max_step_s
+        out_t.append(t_prev)
+        out_s.append(None)
+    return np.array(out_t), out_s
+
+
+def _make_filter(kind: str, pose0, noise: NoiseModel, seif_config: SEIFConfig | None):
+    P0 = np.diag([1e-6, 1e-6, 1e-8])
+    R0 = np.eye(3) * 1e-6
+    if kind == "seif":
+        return SEIF(pose0=pose0, pose_cov0=P0, Q=noise.Q, config=seif_config or SEIFConfig(), R=R0)
+    if kind == "eif":
+        return EIF(pose0=pose0, pose_cov0=P0, Q=noise.Q, R=R0)
+    if kind == "ekf":
+        return EKF(pose0=pose0, pose_cov0=P0, Q=noise.Q, R=R0)
+    raise ValueError(f"unknown filter kind {kind!r} (one of {KINDS})")
+
+
+def _marginals(f, kind: str, ids) -> tuple[np.ndarray, np.ndarray, dict[int, tuple[np.ndarray, np.ndarray]]]:
+    """(pose mean, pose cov, {id: (mean, cov)}) for the landmarks ``ids`` the filter holds."""
+    mu = f.mean()
+    index = {int(j): 3 + 2 * k for k, j in enumerate(f.ids)}
+    ids = [int(j) for j in ids if int(j) in index]
+    if kind == "seif":
+        Sxx, covs = f.marginals(ids)
+        return mu[:3], Sxx, {j: (mu[index[j]:index[j] + 2], covs[j]) for j in ids}
+    Sigma = f.covariance()
+    return mu[:3], Sigma[:3, :3], {j: (mu[index[j]:index[j] + 2], Sigma[index[j]:index[j] + 2, index[j]:index[j] + 2])
+                                   for j in ids}
+
+
+def _posterior(f, kind: str, robot: str, frame: str, stamp: float) -> posterior.LocalPosterior:
+    if kind == "seif":
+        Omega, xi = f.information()
+        return posterior.make(robot, frame, f.ids, Omega, xi, mu=f.mean(), stamp=stamp)
+    if kind == "eif":
+        return posterior.make(robot, frame, f.ids, f.Omega, f.xi, mu=f.mean(), stamp=stamp)
+    Sigma = f.covariance()
+    Omega = np.linalg.inv(Sigma)
+    Omega = 0.5 * (Omega + Omega.T)
+    return posterior.make(robot, frame, f.ids, Omega, Omega @ f.mean(), mu=f.mean(), stamp=stamp)
+
+
+def run_filter(rec: RobotRecord, kind: str = "seif", noise: NoiseModel | None = None, initial_pose: str = "known",
+               seif_config: SEIFConfig | None = None, max_step_s: float = 1.0, landmark_ids: set[int] | None = None,
+               progress: Callable[[float], None] | None = None) -> FilterRun:
+    """One filter over one robot's data (see the module docstring)."""
+    noise = noise or NoiseModel()
+    if initial_pose not in ("known", "unknown"):
+        raise ValueError("initial_pose must be 'known' or 'unknown'")
+    pose0 = rec.start_pose if initial_pose == "known" else np.zeros(3)
+    frame = "world" if initial_pose == "known" else f"{rec.name}/start"
+    f = _make_filter(kind, pose0, noise, seif_config)
+    ts, scans = step_times(rec, max_step_s)
+    odo = rec.odom_poses_at(ts)
+    t_prev, o_prev = rec.t_start, np.zeros(3)
+    stamps, poses = [], []
+    accepted = rejected = new = skipped_unknown = 0
+    d2_all: list[float] = []
+    for k, (t, sc) in enumerate(zip(ts, scans)):
+        dt = float(t - t_prev)
+        if dt > 0.0:
+            u = increment_to_control(between(o_prev, odo[k]), dt)
+            f.R_fixed = noise.R(f.mean()[:3], u, dt)
+            f.step(u, dt, [])
+        t_prev, o_prev = t, odo[k]
+        if sc is not None and sc.landmarks:
+            z_all = [(j, r, b) for j, r, b in sc.landmarks if landmark_ids is None or j in landmark_ids]
+            skipped_unknown += len(sc.landmarks) - len(z_all)
+            known = [j for j, _, _ in z_all if j in set(f.ids)]
+            z = []
+            lms: dict = {}
+            if known:
+                mx, Pxx, lms = _marginals(f, kind, known)
+            for j, r, b in z_all:
+                if j not in lms:
+                    z.append((j, r, b))
+                    new += 1
+                    continue
+                ok, d2 = gating.mahalanobis_gate(mx, Pxx, lms[j][0], lms[j][1], (r, b), noise.Q, noise.gate_chi2)
+                d2_all.append(d2)
+                if ok:
+                    z.append((j, r, b))
+                    accepted += 1
+                else:
+                    rejected += 1
+            if z:
+                f.step((0.0, 0.0), 0.0, z)
+        stamps.append(float(t))
+        poses.append(f.mean()[:3].copy())
+        if progress is not None and k % 500 == 0:
+            progress(k / max(len(ts), 1))
+    _mx, Pxx, lms = _marginals(f, kind, f.ids)
+    post = _posterior(f, kind, rec.name, frame, float(ts[-1]) if len(ts) else 0.0)
+    d2a = np.array(d2_all) if d2_all else np.zeros(0)
+    stats = {"steps": len(ts), "accepted": accepted, "rejected": rejected, "initialised": new,
+             "unknown_landmark_measurements": skipped_unknown,
+             "median_d2": float(np.median(d2a)) if len(d2a) else None,
+             "mean_d2_accepted": float(d2a[d2a <= noise.gate_chi2].mean()) if len(d2a) else None}
+    return FilterRun(robot=rec.name, kind=kind, frame=frame, stamps=np.array(stamps), poses=np.array(poses),
+                     pose_cov=Pxx, landmarks=lms, post=post, stats=stats)
+
+
+def merge_all(runs: dict[str, FilterRun], rng_seed: int = 0) -> dict[str, MergedRun]:
+    """For every robot: align each peer's posterior into its frame and fuse them all."""
+    out: dict[str, MergedRun] = {}
+    names = sorted(runs)
+    for me in names:
+        self_post = runs[me].post
+        peers, Ts, failed, nbytes = [], {}, [], 0
+        for other in names:
+            if other == me:
+                continue
+            peer = runs[other].post
+            if self_post.frame == peer.frame == "world":
+                T = np.zeros(3)
+            else:
+                a = malign.align_posteriors(self_post, peer, rng=np.random.default_rng(rng_seed))
+                if a is None:
+                    failed.append(other)
+                    continue
+                T = a.T_self_peer
+            peers.append((peer, T))
+            Ts[other] = np.asarray(T, dtype=float)
+            nbytes += posterior.encoded_size(peer)
+        fused = fusion.fuse(self_post, peers)
+        out[me] = MergedRun(robot=me, kind=runs[me].kind, frame=self_post.frame, fused=fused, T_self_peer=Ts,
+                            bytes_exchanged=nbytes, failed=failed)
+    return out
+
+
+def run_dataset(ds: Dataset, kinds=KINDS, initial_pose: str = "known", noise: NoiseModel | None = None,
+                seif_config: SEIFConfig | None = None, max_step_s: float = 1.0,
+                progress: Callable[[str], None] | None = None) -> dict:
+    """{kind: {"runs": {name: FilterRun}, "merged": {name: MergedRun}}} for every robot of ``ds``."""
+    noise = noise or NoiseModel()
+    out: dict = {}
+    ids = set(ds.landmarks) if ds.landmarks else None
+    for kind in kinds:
+        runs = {}
+        for name, rec in ds.robots.items():
+            if progress:
+                progress(f"{kind} {name}")
+            runs[name] = run_filter(rec, kind, noise, initial_pose, seif_config, max_step_s, ids)
+        merged = merge_all(runs) if len(runs) > 1 else {}
+        out[kind] = {"runs": runs, "merged": merged}
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# Batch reference (optional): full SLAM with GTSAM over every filter step instant.
+
+
+def gtsam_available() -> bool:
+    try:
+        import gtsam  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+@dataclass
+class BatchResult:
+    frame: str
+    poses: dict[str, tuple[np.ndarray, np.ndarray]]      # robot -> (stamps, (K, 3) poses)
+    landmarks: dict[int, tuple[np.ndarray, np.ndarray]]  # id -> (mean, 2x2 marginal cov)
+    stats: dict = field(default_factory=dict)
+
+
+def run_gtsam(ds: Dataset, names: list[str], init: dict[str, FilterRun], T_ref: dict[str, np.ndarray] | None = None,
+              initial_pose: str = "known", noise: NoiseModel | None = None, max_step_s: float = 1.0) -> BatchResult:
+    """Full SLAM (poses at the filter's step instants, landmarks) for the robots ``names``, jointly.
+
+    Odometry: BetweenFactorPose2 with the local-frame covariance V M V^T (V at heading 0);
+    measurements: BearingRangeFactor2D with Q, first with a Huber kernel, then, after removing
+    measurements whose whitened error exceeds the filters' chi-square gate, plainly. Gauge:
+    known mode, a tight prior on each robot's true start pose (world frame); unknown mode, on
+    the first robot's start (its start frame) only, the others placed by the landmarks. The
+    initial guess is ``init`` (a filter run per robot; in the unknown mode mapped into the
+    first robot's frame by ``T_ref[name]`` = T_first_name).
+    """
+    import gtsam
+
+    noise = noise or NoiseModel()
+    ref = names[0]
+    frame = "world" if initial_pose == "known" else f"{ref}/start"
+    X = lambda r, k: gtsam.symbol(chr(ord("a") + r), k)  # noqa: E731
+    L = lambda j: gtsam.symbol("l", int(j))  # noqa: E731
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    prior_noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3, 1e-3, 1e-4]))
+    # BearingRange measurement order: (bearing, range)
+    meas_sigmas = np.array([noise.bearing_sigma_rad, noise.range_sigma_m])
+    meas = []   # (robot index, step index, id, bearing, range)
+    lm_init: dict[int, np.ndarray] = {}
+    stamps_of = {}
+    for ri, name in enumerate(names):
+        rec = ds.robots[name]
+        ts, scans = step_times(rec, max_step_s)
+        run = init[name]
+        if len(run.stamps) != len(ts) or not np.allclose(run.stamps, ts):
+            raise ValueError(f"initial run of {name} does not match its step instants")
+        T = np.zeros(3) if (T_ref is None or name == ref or initial_pose == "known") else T_ref[name]
+        odo = rec.odom_poses_at(ts)
+        stamps_of[name] = ts
+        for k in range(len(ts)):
+            p = compose(T, run.poses[k])
+            values.insert(X(ri, k), gtsam.Pose2(*p))
+        if initial_pose == "known":
+            graph.add(gtsam.PriorFactorPose2(X(ri, 0), gtsam.Pose2(*rec.start_pose), prior_noise))
+        elif name == ref:
+            graph.add(gtsam.PriorFactorPose2(X(ri, 0), gtsam.Pose2(0.0, 0.0, 0.0), prior_noise))
+        t_prev = rec.t_start
+        o_prev = np.zeros(3)
+        for k in range(len(ts)):
+            dt = float(ts[k] - t_prev)
+            if k > 0:
+                d = between(o_prev, odo[k])
+                u = increment_to_control(d, dt) if dt > 0 else (0.0, 0.0)
+                Rl = noise.R(np.zeros(3), u, max(dt, 1e-3))
+                graph.add(gtsam.BetweenFactorPose2(X(ri, k - 1), X(ri, k), gtsam.Pose2(*d),
+                                                   gtsam.noiseModel.Gaussian.Covariance(Rl)))
+            t_prev, o_prev = ts[k], odo[k]
+            sc = scans[k]
+            if sc is None:
+                continue
+            for j, r, b in sc.landmarks:
+                if j not in ds.landmarks:
+                    continue
+                meas.append((ri, k, j, b, r))
+        for j, (m, _C) in run.landmarks.items():
+            if j not in lm_init:
+                lm_init[j] = transform_points(T, m)
+    for j, m in lm_init.items():
+        values.insert(L(j), gtsam.Point2(*m))
+
+    def add_meas(g, keep, robust: bool):
+        base = gtsam.noiseModel.Diagonal.Sigmas(meas_sigmas)
+        nm = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345), base) if robust else base
+        for i, (ri, k, j, b, r) in enumerate(meas):
+            if keep[i] and j in lm_init:
+                g.add(gtsam.BearingRangeFactor2D(X(ri, k), L(j), gtsam.Rot2.fromAngle(b), r, nm))
+
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(100)
+    g1 = gtsam.NonlinearFactorGraph(graph)
+    add_meas(g1, np.ones(len(meas), dtype=bool), robust=True)
+    est = gtsam.LevenbergMarquardtOptimizer(g1, values, params).optimize()
+    # gate on the robust solution, then the plain least-squares optimum of the inliers
+    keep = np.ones(len(meas), dtype=bool)
+    for i, (ri, k, j, b, r) in enumerate(meas):
+        if j not in lm_init:
+            keep[i] = False
+            continue
+        p = est.atPose2(X(ri, k))
+        m = est.atPoint2(L(j))
+        zh, _, _ = models.observe(np.array([p.x(), p.y(), p.theta()]), np.asarray(m))
+        e = np.array([(r - zh[0]) / noise.range_sigma_m, wrap_angle(b - zh[1]) / noise.bearing_sigma_rad])
+        keep[i] = float(e @ e) <= noise.gate_chi2
+    g2 = gtsam.NonlinearFactorGraph(graph)
+    add_meas(g2, keep, robust=False)
+    est = gtsam.LevenbergMarquardtOptimizer(g2, est, params).optimize()
+    marg = gtsam.Marginals(g2, est)
+    lms = {j: (np.asarray(est.atPoint2(L(j)), dtype=float), np.asarray(marg.marginalCovariance(L(j))))
+           for j in sorted(lm_init)}
+    poses = {}
+    for ri, name in enumerate(names):
+        ts = stamps_of[name]
+        P = np.array([[est.atPose2(X(ri, k)).x(), est.atPose2(X(ri, k)).y(), est.atPose2(X(ri, k)).theta()]
+                      for k in range(len(ts))])
+        poses[name] = (ts, P)
+    return BatchResult(frame=frame, poses=poses, landmarks=lms,
+                       stats={"measurements": len(meas), "rejected": int(np.count_nonzero(~keep)),
+                              "error": float(g2.error(est)), "factors": int(g2.size())})
+
+
+def frame_pose_of(T_self_peer: np.ndarray) -> np.ndarray:
+    """T_peer_self from T_self_peer."""
+    return inverse(T_self_peer)
