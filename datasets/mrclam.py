@@ -231,7 +231,9 @@ def group_scans(t: np.ndarray, subj: np.ndarray, r: np.ndarray, b: np.ndarray, r
                 repeated += 1
                 continue
             seen.add(s)
-            (rbs if s in robot_subjects else lms).append((s, float(r[k]), float(wrap_angle(b[k]))))
+            bk = float(b[k])
+            bk = bk if -math.pi <= bk < math.pi else float(wrap_angle(bk))
+            (rbs if s in robot_subjects else lms).append((s, float(r[k]), bk))
         if lms or rbs:
             scans.append(Scan(t=float(t[i]), landmarks=tuple(lms), robots=tuple(rbs)))
         i = j

@@ -1,0 +1,64 @@
+"""robot_agent.gating: the Mahalanobis gate accepts normal measurements, rejects gross outliers."""
+
+import math
+
+import numpy as np
+import pytest
+
+from robot_agent import gating, models
+
+Q = np.diag([0.13 ** 2, 0.011 ** 2])
+POSE = np.array([1.0, -0.5, 0.3])
+P = np.diag([0.01 ** 2, 0.01 ** 2, 0.005 ** 2])
+M = np.array([4.0, 1.5])
+C = np.diag([0.03 ** 2, 0.02 ** 2])
+
+
+def test_hand_computed_d2_with_exact_landmark_and_pose():
+    z_hat, _, _ = models.observe(POSE, M)
+    tiny = np.eye(3) * 1e-12
+    ok, d2 = gating.mahalanobis_gate(POSE, tiny, M, np.eye(2) * 1e-12, (z_hat[0] + 0.13, z_hat[1]), Q)
+    assert ok and d2 == pytest.approx(1.0, rel=1e-6)  # one sigma in range only
+    ok, d2 = gating.mahalanobis_gate(POSE, tiny, M, np.eye(2) * 1e-12, (z_hat[0], z_hat[1] + 2 * 0.011), Q)
+    assert ok and d2 == pytest.approx(4.0, rel=1e-6)
+
+
+def test_accepts_normal_measurements_at_the_chi2_rate():
+    rng = np.random.default_rng(3)
+    z_hat, H_x, H_m = models.observe(POSE, M)
+    S = H_x @ P @ H_x.T + H_m @ C @ H_m.T + Q
+    Z = rng.multivariate_normal(z_hat, S, size=4000)
+    acc = [gating.mahalanobis_gate(POSE, P, M, C, z, Q)[0] for z in Z]
+    assert np.mean(acc) > 0.995  # 99.9 % expected
+
+
+@pytest.mark.parametrize("dz", [(2.0, 0.0), (-1.0, 0.0), (0.0, 0.3), (0.5, -0.1)])
+def test_rejects_gross_outliers(dz):
+    z_hat, _, _ = models.observe(POSE, M)
+    ok, d2 = gating.mahalanobis_gate(POSE, P, M, C, (z_hat[0] + dz[0], z_hat[1] + dz[1]), Q)
+    assert not ok and d2 > gating.CHI2_2_999
+
+
+def test_bearing_wraps():
+    pose = np.array([0.0, 0.0, 0.0])
+    m = np.array([-3.0, 1e-3])  # bearing ~ +pi
+    ok, d2 = gating.mahalanobis_gate(pose, P, m, C, (3.0, -math.pi + 1e-3), Q)
+    assert ok and d2 < 1.0
+
+
+def test_cross_covariance_enters_S():
+    z_hat, H_x, H_m = models.observe(POSE, M)
+    X = np.array([[1e-4, 0.0], [0.0, 1e-4], [0.0, 0.0]])
+    nu, S = gating.innovation(POSE, P, M, C, z_hat, Q, cross_cov=X)
+    S0 = H_x @ P @ H_x.T + H_m @ C @ H_m.T + Q
+    assert np.allclose(S, S0 + H_x @ X @ H_m.T + H_m @ X.T @ H_x.T)
+    assert np.allclose(nu, 0.0)
+
+
+def test_degenerate_inputs():
+    ok, d2 = gating.mahalanobis_gate(POSE, P, POSE[:2], C, (1.0, 0.0), Q)  # landmark at the robot
+    assert not ok and math.isinf(d2)
+    ok, d2 = gating.mahalanobis_gate(POSE, P * np.nan, M, C, (1.0, 0.0), Q)
+    assert not ok and math.isinf(d2)
+    with pytest.raises(ValueError):
+        gating.mahalanobis_gate(POSE, P, M, C, (1.0, 0.0), Q, threshold=0.0)
