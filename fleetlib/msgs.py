@@ -159,6 +159,11 @@ class FrameAck(Msg, kw_only=True):
 
     SCHEMA = "FrameAck/1"
     frame: int
+    # Optional: the command to apply from this frame on. The simulator applies it together
+    # with the ack, so that a lockstep run is reproducible (a separate cmd_vel may arrive
+    # after the ack, one step late: Zenoh does not order different keys).
+    linear: float | None = None
+    angular: float | None = None
 
 
 class Clock(Msg, kw_only=True):

@@ -14,8 +14,12 @@ and dropped; it is never clamped.
 Lockstep: after publishing camera frame k of every robot, simulated time does not
 advance until each robot whose agent is alive has acknowledged frame k on
 ``robot/<name>/frame_ack`` (or the stall timeout passes, which is counted). Robots
-without a live agent never block. ``sim.real_time_factor`` still caps the speed
-(0 = as fast as the machine allows).
+without a live agent never block. A FrameAck may carry the agent's command
+(``linear``, ``angular``): it is applied together with the ack, so that a lockstep run
+with the same seed is reproducible (a separate cmd_vel may arrive after the ack and
+take effect one step later: Zenoh does not order messages of different keys). In lockstep the agents pace the run (as fast as
+they consume frames); only an explicit ``--rtf X`` caps it. Free-running, the speed
+follows ``sim.real_time_factor`` (0 = as fast as the machine allows) or ``--rtf``.
 """
 
 from __future__ import annotations
@@ -131,10 +135,16 @@ class SimNode:
         def handler(sample) -> None:
             try:
                 ack = msgs.decode(payload_bytes(sample), msgs.FrameAck)
+                if (ack.linear is None) != (ack.angular is None):
+                    raise MessageError("frame_ack: give both linear and angular, or neither")
+                if ack.linear is not None and not within_limits(ack.linear, ack.angular, KOBUKI):
+                    raise MessageError(f"frame_ack command ({ack.linear}, {ack.angular}) beyond the hardware limits")
             except MessageError as e:
                 self.drops.drop(key, sender_of(sample), str(e))
                 return
             with self._lock:
+                if ack.linear is not None:          # applied with the ack: before the next step
+                    self._pending_cmds[name] = (ack.linear, ack.angular)
                 self._acked[name] = max(self._acked[name], ack.frame)
                 self._lock.notify_all()
 
@@ -236,7 +246,22 @@ class SimNode:
                 self._lock.wait(timeout=min(0.1, max(deadline - now, 0.0)))
 
     def serve(self) -> None:
-        """Declare readiness (liveliness token ``sim/ready``) and announce the world."""
+        """Declare readiness (liveliness token ``sim/ready``) and announce the world.
+
+        In lockstep, first ask synchronously which agents are alive, so that agents up
+        before the simulator pace it from t = 0 (a reproducible start).
+        """
+        if self.lockstep:
+            import zenoh
+
+            try:
+                for reply in self.session.liveliness().get(keys.ALL_ROBOTS_ALIVE, timeout=2.0):
+                    if reply.ok is not None:
+                        self._on_alive(reply.ok)
+            except zenoh.ZError as e:
+                log.warning("lockstep: liveliness query failed: %s", e)
+            with self._lock:
+                log.info("lockstep: agents alive at the start: %s", sorted(self._alive) or "none")
         self._token = self.session.liveliness().declare_token(keys.SIM_READY)
         self.publish_status()
 
@@ -287,7 +312,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--duration", type=float, default=None, metavar="S",
                     help="simulated seconds to run (default sim.duration_s; 0 = until interrupted)")
     ap.add_argument("--lockstep", action="store_true", default=None, help="advance only when agents acked frames")
-    ap.add_argument("--rtf", type=float, default=None, metavar="X", help="real-time factor (0 = as fast as possible)")
+    ap.add_argument("--rtf", type=float, default=None, metavar="X",
+                    help="real-time factor (0 = as fast as possible; default sim.real_time_factor, "
+                         "or 0 in lockstep)")
     ap.add_argument("--stall-timeout", type=float, default=5.0, metavar="S",
                     help="lockstep: wall seconds to wait for a frame_ack before proceeding (default 5)")
     ap.add_argument("--render-workers", type=int, default=None, metavar="N",
@@ -312,8 +339,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.rtf is not None and args.rtf < 0:
         print("fleet sim: --rtf must be >= 0", file=sys.stderr)
         return 2
-    rtf = cfg.sim.real_time_factor if args.rtf is None else args.rtf
     lockstep = bool(args.lockstep) or cfg.sim.lockstep
+    # free-running: sim.real_time_factor paces; lockstep: the agents pace (as fast as they
+    # consume frames), and only an explicit --rtf caps the speed
+    rtf = args.rtf if args.rtf is not None else (0.0 if lockstep else cfg.sim.real_time_factor)
     duration = cfg.sim.duration_s if args.duration is None else args.duration
     net = net_from_args(net_of(cfg), args.listen, args.connect)
 

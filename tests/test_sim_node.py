@@ -252,6 +252,11 @@ def test_malformed_cmd_vel_is_counted_and_dropped(five):
     assert sim.proc.poll() is None
     # still alive and obeying a valid command
     drive_until_moved(bus, name, -0.3, min_move_m=0.1)
+    # a frame_ack carrying a command is checked the same way
+    ack_key = keys.frame_ack(name)
+    bus.put(ack_key, msgs.encode(msgs.FrameAck(frame=1, linear=5.0, angular=0.0)))
+    bus.put(ack_key, msgs.encode(msgs.FrameAck(frame=1, linear=0.1)))
+    wait_for(lambda: bus.get(keys.SIM_STATUS).dropped.get(ack_key, 0) >= 2, what="the frame_ack drop counter")
     # logged once per sender (all of these came from this test's one session)
     assert sim.output().count("dropped malformed message on robot/turtlebot3/cmd_vel") == 1
 
@@ -423,3 +428,63 @@ def test_bad_fleet_file_is_status_2(tmp_path):
     out = subprocess.run(fleet("sim", str(bad), "--duration", "1"), capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
     assert "bad.toml:" in out.stderr
+
+
+def _lockstep_run(two_file, tmp_path, n_frames: int) -> list[tuple[float, tuple]]:
+    """One lockstep run with a fake agent on robot a that, per frame, commands then acks.
+
+    The agent is up before the simulator (as `fleet up` does it): its session listens on a
+    free port, the simulator connects there, and its token exists from t = 0.
+    """
+    agent_ep = f"tcp/127.0.0.1:{free_port()}"
+    session = open_session(NetConfig(listen=(agent_ep,)))
+    lock = threading.Lock()
+    hist: list[tuple[float, tuple]] = []
+    done = threading.Event()
+    sim = None
+    try:
+        ack_pub = session.declare_publisher(keys.frame_ack("a"))
+
+        def on_truth(sample):
+            m = msgs.decode(sample.payload.to_bytes(), msgs.Truth)
+            with lock:
+                hist.append((m.stamp, tuple(m.pose)))
+
+        def on_frame(sample):
+            cam = msgs.decode(sample.payload.to_bytes(), msgs.Camera)
+            if cam.frame > n_frames:
+                done.set()
+                return
+            # a reaction that depends on the frame (and so on time): drive and turn; the command
+            # travels in the ack (a separate cmd_vel could arrive after the ack: a step late)
+            w = 0.8 * math.sin(0.3 * cam.frame)
+            ack_pub.put(msgs.encode(msgs.FrameAck(frame=cam.frame, linear=0.25, angular=w)))
+
+        subs = [session.declare_subscriber(keys.truth("a"), on_truth),
+                session.declare_subscriber(keys.camera("a"), on_frame)]
+        token = session.liveliness().declare_token(keys.alive("a"))
+        sim = SimProc(two_file, tmp_path, "--lockstep", "--duration", "0", "--stall-timeout", "120",
+                      "--connect", agent_ep)
+        wait_for(done.is_set, what=f"{n_frames} lockstep frames")
+        token.undeclare()
+        for s in subs:
+            s.undeclare()
+        with lock:
+            return list(hist)
+    finally:
+        session.close()
+        if sim is not None:
+            sim.stop(signal.SIGINT)
+
+
+def test_lockstep_runs_with_the_same_seed_are_identical(two_file, tmp_path):
+    n = 25
+    a = _lockstep_run(two_file, tmp_path, n)
+    b = _lockstep_run(two_file, tmp_path, n)
+    t_end = 0.1 * (n - 1)                     # up to the last frame both answered
+    sa = {round(t, 6): p for t, p in a if t <= t_end}
+    sb = {round(t, 6): p for t, p in b if t <= t_end}
+    assert sorted(sa) == sorted(sb) and len(sa) == round(t_end * 50)   # every 50 Hz truth sample, from t = 0
+    assert max(abs(p[0]) for p in sa.values()) > 0.1, "robot a never moved"
+    diff = [t for t in sorted(sa) if sa[t] != sb[t]]
+    assert not diff, (diff[0], sa[diff[0]], sb[diff[0]], len(diff))
