@@ -12,7 +12,7 @@ Conventions (robot_agent's perception relies on them exactly):
   (distance along the optical axis), 0.0 where the return lies outside
   [depth_min_m, depth_max_m]; valid depths carry Gaussian noise of sigma
   depth_noise_m * z^2 / (4 m^2) (Kinect-like growth with range).
-- The near plane (0.2 m) lies beyond the robot's own body (radius 0.177 m), so a
+- The near plane (0.19 m) lies beyond the robot's own body (radius 0.177 m, band 0.181 m), so a
   camera never sees its own robot.
 
 The floor (the plane z = 0) is not a pybullet body: the tiny renderer spends most
@@ -30,7 +30,7 @@ import numpy as np
 
 from fleetlib.config import CameraCfg
 
-NEAR_M = 0.20
+NEAR_M = 0.19                # beyond the own body (0.177 m) and band (0.181 m)
 LIGHT_DIRECTION = (0.4, 0.3, 1.0)
 
 
