@@ -84,10 +84,19 @@ class NoiseModel:
 
     def motion_alphas(self, max_speed_mps: float = 0.1) -> tuple[float, float, float, float]:
         """Table 5.3 alphas (variance a1 v^2 + a2 w^2, a3 v^2 + a4 w^2) closest to this model for
-        a step of length tau_s, for a fleet file: the absolute terms are folded in at
-        ``max_speed_mps`` (the agent's own motion_floor covers the robot at rest)."""
+        a step of length tau_s (``slam.motion_noise = "velocity"``): the absolute terms are
+        folded in at ``max_speed_mps``."""
         vmax = max(float(max_speed_mps), 1e-3)
         return (self.v_rel ** 2 + (self.v_abs_mps / vmax) ** 2, 0.0, (self.w_abs_rps / vmax) ** 2, self.w_rel ** 2)
+
+    def odometry_alphas(self, rate_hz: float, typical_speed_mps: float) -> tuple[float, float, float, float]:
+        """The agent's ``motion_noise = "odometry"`` model (robot_agent.models.motion_noise:
+        per-sample s_v = a1|v| + a2|w|, s_w = a3|v| + a4|w|, step variance s^2 / (rate dt)) that
+        equals this one (variance sigma^2 tau / dt): s = sigma sqrt(rate tau); the absolute
+        terms are folded in at ``typical_speed_mps`` (it has no speed-independent term)."""
+        k = math.sqrt(max(rate_hz, 1e-6) * self.tau_s)
+        v = max(float(typical_speed_mps), 1e-3)
+        return (k * (self.v_rel + self.v_abs_mps / v), 0.0, k * self.w_abs_rps / v, k * self.w_rel)
 
 
 @dataclass

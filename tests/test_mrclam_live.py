@@ -1,0 +1,65 @@
+"""A live replay of Dataset 1 through real agent processes (``fleet dataset mrclam``).
+
+Two robots, the first 180 s, ten times faster than real time, over Zenoh on loopback; the
+agents (``fleet agent``, robot_agent/node.py) run the same SEIF and merge code as in the
+simulation with perception bypassed. Errors are bounded relative to the EKF run offline on
+the same data (datasets/offline.py): the live agent steps at every odometry message and
+every scan, gates with marginals cached at the map rate and may merge with an older peer
+posterior, so the bound is looser than the offline SEIF's 25 %: within 50 % of the EKF plus
+10 cm (landmarks, after the SE(2) fit) and 15 cm (trajectory).
+"""
+
+import importlib.util
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from datasets import mrclam, offline
+from fleetlib import evaluate as ev
+
+from test_mrclam import DATASET1, need_data
+
+pytestmark = [
+    need_data,
+    pytest.mark.slow,
+    pytest.mark.skipif(importlib.util.find_spec("robot_agent.node") is None, reason="the live agent is missing"),
+]
+
+DURATION_S = 180.0
+
+
+def test_live_replay_two_robots_within_bounds_of_ekf(tmp_path):
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "fleetlib.cli", "dataset", "mrclam", DATASET1, "--robots", "1,2",
+           "--duration", str(DURATION_S), "--speed", "10", "--initial-pose", "known", "--run-dir", str(run)]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]
+    for n in ("robot1", "robot2"):
+        for f in ("estimate.tum", "map.json", "stats.json", "truth.tum", "start_pose.json"):
+            assert (run / "robots" / n / f).exists(), (n, f)
+    p = subprocess.run([sys.executable, "-m", "fleetlib.cli", "eval", str(run), "--json"],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    live = json.loads(p.stdout)
+
+    ds = mrclam.crop(mrclam.load(DATASET1, robots=[1, 2]), DURATION_S)
+    ekf = offline.run_dataset(ds, ("ekf",), "known")["ekf"]
+    for n in ("robot1", "robot2"):
+        e_run = ekf["runs"][n]
+        r = ds.robots[n]
+        e_lm = ev.landmark_errors(e_run.landmarks, ds.landmarks)
+        e_ate = ev.ate(e_run.stamps, e_run.poses, r.gt_t, r.gt_pose)
+        got = live["robots"][n]
+        assert got["landmarks"] >= e_lm["landmarks"] - 1
+        assert got["landmark_rmse_aligned_m"] <= 1.5 * e_lm["landmark_rmse_aligned_m"] + 0.10, (n, got, e_lm)
+        assert got["ate_m"] <= 1.5 * e_ate["ate_m"] + 0.15, (n, got, e_ate)
+    merged = [live["merged"][n] for n in ("robot1", "robot2") if n in live["merged"]]
+    assert merged, "no agent published a merged map"
+    e_m = ev.landmark_errors(ekf["merged"]["robot1"].fused.landmarks, ds.landmarks)
+    for m in merged:
+        assert m["landmarks"] >= e_m["landmarks"] - 1
+        assert m["landmark_rmse_aligned_m"] <= 1.5 * e_m["landmark_rmse_aligned_m"] + 0.10, (m, e_m)
+        assert m["bytes_exchanged"] > 0
