@@ -244,8 +244,20 @@ def run_filter(rec: RobotRecord, kind: str = "seif", noise: NoiseModel | None = 
                      pose_cov=Pxx, landmarks=lms, post=post, stats=stats)
 
 
-def merge_all(runs: dict[str, FilterRun], rng_seed: int = 0) -> dict[str, MergedRun]:
-    """For every robot: align each peer's posterior into its frame and fuse them all."""
+WORLD_GATE = (1.0, 0.35)   # m, rad: a world-frame peer map this far from the own is a gross failure
+
+
+def merge_all(runs: dict[str, FilterRun], rng_seed: int = 0,
+              world_gate: tuple[float, float] | None = WORLD_GATE) -> dict[str, MergedRun]:
+    """For every robot: align each peer's posterior into its frame and fuse them all.
+
+    Two world-frame posteriors are fused with the identity transform (fusion requires it), but
+    only if aligning them anyway gives a transform within ``world_gate`` (translation m,
+    rotation rad) of the identity: a robot whose map is rotated by a gross heading failure
+    (20 degrees puts a landmark 5 m away 1.7 m off) is not merged (``failed``). The chi-square
+    test of the transform against the identity is useless here: every filter's covariance is
+    overconfident about the map's rotation (docs/mrclam.md).
+    """
     out: dict[str, MergedRun] = {}
     names = sorted(runs)
     for me in names:
@@ -257,6 +269,12 @@ def merge_all(runs: dict[str, FilterRun], rng_seed: int = 0) -> dict[str, Merged
             peer = runs[other].post
             if self_post.frame == peer.frame == "world":
                 T = np.zeros(3)
+                if world_gate is not None:
+                    a = malign.align_posteriors(self_post, peer, rng=np.random.default_rng(rng_seed))
+                    if a is None or (np.hypot(*a.T_self_peer[:2]) > world_gate[0]
+                                     or abs(wrap_angle(a.T_self_peer[2])) > world_gate[1]):
+                        failed.append(other)
+                        continue
             else:
                 a = malign.align_posteriors(self_post, peer, rng=np.random.default_rng(rng_seed))
                 if a is None:

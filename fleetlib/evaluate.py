@@ -278,6 +278,33 @@ def _table(res: dict):
     return t
 
 
+def markdown(res: dict) -> str:
+    """The results as a Markdown table: one row per robot and map, one column group per filter."""
+    groups = [("SEIF", res)] + [(k.upper() if k != "gtsam" else "GTSAM", v) for k, v in res.get("baselines", {}).items()]
+    head = "| robot | map | " + " | ".join(f"{g} lm RMSE m (aligned) | {g} ATE m (aligned)" for g, _ in groups) + " |"
+    sep = "|" + "---|" * (2 + 2 * len(groups))
+    rows = [head, sep]
+
+    def cell(e, a, b):
+        if not e or e.get(a) is None:
+            return "-"
+        return f"{e[a]:.3f} ({e[b]:.3f})" if e.get(b) is not None else f"{e[a]:.3f}"
+
+    names = sorted(res.get("robots", {}))
+    for part, label in (("robots", "own"), ("merged", "merged")):
+        for n in names:
+            cells = []
+            for _g, r in groups:
+                e = r.get(part, {}).get(n)
+                cells.append(cell(e, "landmark_rmse_m", "landmark_rmse_aligned_m"))
+                if part == "robots":
+                    cells.append(cell(e, "ate_m", "ate_aligned_m"))
+                else:
+                    cells.append("with " + ",".join(x.replace("robot", "") for x in e.get("merged_with", [])) if e else "-")
+            rows.append(f"| {n} | {label} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
 def _plots(run_dir: str, res: dict, truth_dir: str | None) -> list[str]:
     import matplotlib
 
@@ -344,6 +371,7 @@ def main(argv: list[str] | None = None) -> int:
                     "with landmarks.json (default: RUN_DIR/truth and robots/*/truth.tum)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--no-plots", action="store_true")
+    ap.add_argument("--markdown", action="store_true", help="print the results as a Markdown table")
     args = ap.parse_args(argv)
     if not os.path.isdir(os.path.join(args.run_dir, "robots")):
         print(f"fleet eval: {args.run_dir}: not a run directory (no robots/)", file=sys.stderr)
@@ -359,6 +387,8 @@ def main(argv: list[str] | None = None) -> int:
         res.setdefault("figures", res_plots)
     if args.json:
         print(json.dumps(res))
+    elif args.markdown:
+        print(markdown(res))
     else:
         from rich.console import Console
 
