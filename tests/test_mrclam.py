@@ -145,3 +145,13 @@ def test_synthetic_directory_generic(tmp_path):
         mrclam.load(str(d), robots=[7])
     with pytest.raises(mrclam.DatasetError):
         mrclam.load(str(d / "missing"))
+
+
+def test_pure_cores_import_without_zenoh():
+    import subprocess
+    import sys
+
+    code = ("import sys; sys.modules['zenoh'] = None\n"
+            "import datasets.mrclam, datasets.offline, robot_agent.gating, fleetlib.evaluate\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert p.returncode == 0, p.stderr
