@@ -168,13 +168,16 @@ def map_landmarks(payload: dict) -> dict[int, tuple[np.ndarray, np.ndarray]]:
             for lm in payload.get("landmarks", [])}
 
 
-def _truth_from_dataset(path: str, names: list[str]):
+def _truth_from_dataset(path: str, names: list[str], t0_unix: float | None = None):
+    """Landmark truth, groundtruth tracks and true start poses from a MR.CLAM directory, on the
+    run's time base (``t0_unix`` from run.json when given, else the dataset's own t0)."""
     from datasets import mrclam
 
     subjects = [int(n[5:]) for n in names if n.startswith("robot") and n[5:].isdigit()]
     ds = mrclam.load(path, robots=subjects or None)
+    shift = 0.0 if t0_unix is None else ds.t0_unix - float(t0_unix)
     lms = {int(j): np.asarray(p, dtype=float) for j, p in ds.landmarks.items()}
-    tracks = {n: (r.gt_t, r.gt_pose) for n, r in ds.robots.items()}
+    tracks = {n: (r.gt_t + shift, r.gt_pose) for n, r in ds.robots.items()}
     starts = {n: r.start_pose for n, r in ds.robots.items()}
     return lms, tracks, starts
 
@@ -188,7 +191,11 @@ def evaluate_dir(run_dir: str, truth_dir: str | None = None, sub: str = "") -> d
     tracks: dict = {}
     starts: dict = {}
     if truth_dir and os.path.isfile(os.path.join(truth_dir, "Barcodes.dat")):
-        lms_truth, tracks, starts = _truth_from_dataset(truth_dir, names)
+        t0 = None
+        rj = os.path.join(run_dir, "run.json")
+        if os.path.exists(rj):
+            t0 = (_json(rj).get("preprocessing") or {}).get("t0_unix")
+        lms_truth, tracks, starts = _truth_from_dataset(truth_dir, names, t0)
     else:
         tdir = truth_dir or os.path.join(run_dir, "truth")
         p = os.path.join(tdir, "landmarks.json")
