@@ -519,7 +519,7 @@ class Run:
         rec.attach(session)
         viewer = None
         if args.viewer is not None:
-            viewer = _start_viewer(session, args.viewer, self.names)
+            viewer = _start_viewer(session, args.viewer, self.names, start_poses)
         progress = Progress(self.names, self.duration, enabled=not args.no_progress)
         self.sig.install()
         status = 0
@@ -634,14 +634,14 @@ def _fetch_posteriors(session, names: list[str], rd: Path, timeout_s: float = 3.
             log.info("no posterior from %s: %s", n, e)
 
 
-def _start_viewer(session, port: int, names: list[str]):
+def _start_viewer(session, port: int, names: list[str], start_poses: dict):
     try:
         from .viewer import LiveViewer
     except ImportError as e:
         print(f"fleet up: the live viewer needs foxglove-sdk ({e})", file=sys.stderr)
         return None
     try:
-        v = LiveViewer(session, names, port=port)
+        v = LiveViewer(session, names, port=port, start_poses=start_poses)
         print(f"fleet up: live view on ws://127.0.0.1:{v.port} (Foxglove: open connection, Foxglove WebSocket)",
               file=sys.stderr)
         return v
