@@ -165,3 +165,81 @@ def test_fleet_up_three_robots_survives_a_killed_agent(tmp_path):
         assert {keys.odom(name), keys.camera(name), keys.map_(name), keys.pose(name), keys.alive(name),
                 keys.truth(name)} <= topics
     assert summary.statistics.message_count > 1000
+
+
+ONE = """
+[sim]
+duration_s = 600.0
+[[world.landmarks]]
+id = 1
+color = [1.0, 0.0, 0.0]
+position = [2.0, 0.0]
+[[robots]]
+name = "solo"
+pose = [0.0, 0.0, 0.0]
+behavior = "spin"
+"""
+
+
+def _start_up(tmp_path: Path, name: str):
+    fleet_file = tmp_path / "one.toml"
+    fleet_file.write_text(ONE)
+    rd = tmp_path / name
+    out = open(tmp_path / f"{name}.out", "w")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fleetlib.cli", "up", str(fleet_file), "--run-dir", str(rd), "--listen",
+         f"tcp/127.0.0.1:{free_port()}", "--no-progress", "--grace", "10"],
+        stdout=out, stderr=subprocess.STDOUT, cwd=tmp_path)
+    return proc, rd, out
+
+
+def _children_gone(rd: Path) -> None:
+    for name, info in run_json(rd).get("processes", {}).items():
+        for p in info.get("pids", []):
+            try:
+                os.kill(p, 0)
+            except ProcessLookupError:
+                continue
+            os.kill(p, signal.SIGKILL)
+            raise AssertionError(f"{name} (pid {p}) outlived fleet up")
+
+
+def test_simulator_death_ends_the_run_with_status_1_and_keeps_the_recording(tmp_path):
+    proc, rd, out = _start_up(tmp_path, "simdeath")
+    try:
+        wait_for(lambda: run_json(rd).get("status") == "running" and (rd / "recording.mcap").stat().st_size > 10_000,
+                 90, "the run to record", proc)
+        os.kill(run_json(rd)["processes"]["sim"]["pid"], signal.SIGKILL)
+        rc = proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        out.close()
+    assert rc == 1, (tmp_path / "simdeath.out").read_text()[-2000:]
+    meta = run_json(rd)
+    assert "simulator exited" in meta["status"] and meta["exit_status"] == 1
+    _children_gone(rd)
+    with open(rd / "recording.mcap", "rb") as f:
+        assert make_reader(f).get_summary().statistics.message_count > 0
+    assert (rd / "report.json").exists() and (rd / "robots" / "solo" / "truth.tum").stat().st_size > 0
+
+
+def test_sigint_stops_agents_then_sim_and_exits_130(tmp_path):
+    proc, rd, out = _start_up(tmp_path, "sigint")
+    try:
+        wait_for(lambda: run_json(rd).get("status") == "running", 90, "the run to start", proc)
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        out.close()
+    assert rc == 130
+    meta = run_json(rd)
+    assert meta["status"] == "signal SIGINT"
+    _children_gone(rd)
+    # every child was stopped by the launcher, none restarted
+    assert meta["restarts"] == {"solo": 0}
+    for name in ("sim", "agent-solo"):
+        assert meta["processes"][name]["exits"][-1].get("stopped") is True
+    assert (rd / "report.json").exists()
