@@ -405,7 +405,8 @@ def figures(run_dir: Path, robots: list[RobotRun], world, truth_lms, rep: dict) 
                r, r.before, world, truth_lms, c)
         _panel(axes[1], f"{r.name}: after merging with {merged_with}" if r.merged else f"{r.name}: never merged",
                r, r.merged, world, truth_lms, c)
-        axes[0].legend(loc="lower left", fontsize=7)
+        if axes[0].get_legend_handles_labels()[0]:
+            axes[0].legend(loc="lower left", fontsize=7)
         fig.suptitle(f"True and estimated trajectory and landmarks, world frame (estimate placed with the true start pose)",
                      fontsize=10)
         fig.tight_layout()
@@ -429,7 +430,8 @@ def figures(run_dir: Path, robots: list[RobotRun], world, truth_lms, rep: dict) 
             _ellipse(ax, mean, cov, col, lw=0.8)
     ax.set_aspect("equal")
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7, loc="lower left")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7, loc="lower left")
     ax.set_title("All robots: true (solid) and estimated (dashed) trajectories, merged maps", fontsize=10)
     fig.tight_layout()
     fig.savefig(figdir / "fleet.png", dpi=110, bbox_inches="tight")
