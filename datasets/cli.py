@@ -221,6 +221,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--offline", action="store_true", help="run the filters in this process (no Zenoh, no agents)")
     ap.add_argument("--filters", default="seif,eif,ekf", help="offline: filters to run (seif first)")
     ap.add_argument("--no-batch", action="store_true", help="offline: skip the GTSAM batch reference")
+    ap.add_argument("--no-mcap", action="store_true", help="live: do not write recording.mcap")
     ap.add_argument("--agent-timeout", type=float, default=60.0, help="live: seconds to wait for the agents")
     return ap
 

@@ -9,27 +9,26 @@ Publishes, in recorded-time order and scaled by ``--speed`` (recorded seconds si
   ``sim/world`` (landmark truth and the robots' true start poses, once a second).
 It starts the agents as subprocesses (``python -m fleetlib.cli agent FLEET --robot robotN
 --connect EP``), waits for their liveliness tokens, replays, waits for each agent's map to
-catch up with the last scan, stops them (SIGINT, then SIGKILL after a grace period) and writes
-the run directory from what it received on robot/*/pose, map, merged and stats.
+catch up with the last scan, stops them (SIGINT, then SIGKILL after a grace period). The run
+directory (recording.mcap of every key expression, and robot/*/pose, map, merged, stats as
+files) is written by fleetlib.recorder.RunRecorder, as for ``fleet up``; truth.tum is then
+rewritten from the dataset's full-rate groundtruth.
 """
 
 from __future__ import annotations
 
 import heapq
-import json
 import logging
 import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
 
 from fleetlib import keys, msgs
 from fleetlib.bus import NetConfig, open_session
-from fleetlib.evaluate import tum_lines
 
 from . import mrclam
 
@@ -81,51 +80,6 @@ def world_msg(ds: mrclam.Dataset, t: float) -> msgs.World:
                               for n, r in sorted(ds.robots.items())])
 
 
-class Collector:
-    """What the agents publish: every pose, the last map/merged/stats, the map before the first merge."""
-
-    def __init__(self, names):
-        self.names = set(names)
-        self.lock = threading.Lock()
-        self.poses: dict[str, list] = {n: [] for n in names}
-        self.frames: dict[str, str] = {}
-        self.last: dict[tuple[str, str], dict] = {}
-        self.before_merge: dict[str, dict] = {}
-        self.alive: set[str] = set()
-        self.dropped = 0
-
-    def on_sample(self, sample) -> None:
-        key = str(sample.key_expr)
-        name = keys.robot_of(key)
-        if name not in self.names:
-            return
-        topic = key.split("/")[-1]
-        try:
-            obj = msgs.decode_any(sample.payload.to_bytes())
-        except Exception:  # noqa: BLE001 - a malformed sample is counted and dropped, never fatal
-            self.dropped += 1
-            return
-        with self.lock:
-            if topic == "pose":
-                p = obj.get("pose")
-                if isinstance(p, list) and len(p) == 3:
-                    self.poses[name].append((float(obj.get("stamp", 0.0)), p))
-                    self.frames[name] = str(obj.get("frame", self.frames.get(name, "world")))
-            elif topic in ("map", "merged", "stats"):
-                self.last[(name, topic)] = obj
-                if topic == "map" and (name, "merged") not in self.last:
-                    self.before_merge[name] = obj
-
-    def on_alive(self, sample) -> None:
-        name = keys.robot_of(str(sample.key_expr))
-        if name in self.names:
-            with self.lock:
-                if str(sample.kind).endswith("PUT"):
-                    self.alive.add(name)
-                else:
-                    self.alive.discard(name)
-
-
 def _wait(cond, timeout_s: float, poll_s: float = 0.05) -> bool:
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
@@ -154,12 +108,16 @@ def run_live(run_dir: str, ds: mrclam.Dataset, args, listen: list[str], connect:
     except ImportError as e:
         print(f"fleet dataset: the live agent is not available ({e}); use --offline", file=sys.stderr)
         return 1
+    from fleetlib.recorder import RunRecorder
+
+    from .cli import write_truth
+
     fleet = os.path.join(run_dir, "fleet.toml")
     names = sorted(ds.robots, key=lambda n: ds.robots[n].subject)
-    col = Collector(names)
     session = open_session(NetConfig(listen=tuple(listen), connect=tuple(connect)))
-    subs = [session.declare_subscriber(f"{keys.ROBOT_PREFIX}/*/{t}", col.on_sample) for t in ("pose", "map", "merged", "stats")]
-    subs.append(session.liveliness().declare_subscriber(keys.ALL_ROBOTS_ALIVE, col.on_alive, history=True))
+    rec = RunRecorder(run_dir, robots=names, start_poses={n: list(ds.robots[n].start_pose) for n in names},
+                      camera_hz=0, record_mcap=not getattr(args, "no_mcap", False))
+    rec.attach(session)
     pubs: dict[str, object] = {}
 
     def pub(key):
@@ -178,9 +136,9 @@ def run_live(run_dir: str, ds: mrclam.Dataset, args, listen: list[str], connect:
             for ep in listen:
                 cmd += ["--connect", ep]
             procs[n] = subprocess.Popen(cmd, stdout=lf, stderr=subprocess.STDOUT)
-        if not _wait(lambda: col.alive >= set(names) or any(p.poll() is not None for p in procs.values()),
+        if not _wait(lambda: rec.alive >= set(names) or any(p.poll() is not None for p in procs.values()),
                      args.agent_timeout):
-            log.warning("agents alive after %.0f s: %s", args.agent_timeout, sorted(col.alive))
+            log.warning("agents alive after %.0f s: %s", args.agent_timeout, sorted(rec.alive))
         dead = [n for n, p in procs.items() if p.poll() is not None]
         if dead:
             print(f"fleet dataset: agent(s) {dead} exited early (see {run_dir}/logs)", file=sys.stderr)
@@ -215,55 +173,25 @@ def run_live(run_dir: str, ds: mrclam.Dataset, args, listen: list[str], connect:
         log.info("replayed %d events in %.1f s", n_pub, time.monotonic() - wall0)
 
         def caught_up():
-            with col.lock:
-                return all((n, "map") in col.last and float(col.last[(n, "map")].get("stamp", 0.0)) >= last_scan[n] - 1.0
-                           for n in names)
+            for n in names:
+                mp = rec.robots[n].map if n in rec.robots else None
+                if mp is None or float(mp.get("stamp", 0.0)) < last_scan[n] - 1.0:
+                    return False
+            return True
 
         if not _wait(caught_up, 30.0):
             log.warning("not every agent published a final map")
-        _wait(lambda: all((n, "stats") in col.last for n in names), 3.0)
+        _wait(lambda: all(rec.robots[n].stats is not None for n in names if n in rec.robots), 3.0)
     except KeyboardInterrupt:
         rc = 130
     finally:
         _stop(procs)
-        for s in subs:
-            s.undeclare()
+        rec.flush_queue()
+        rec.close()
         session.close()
         for lf in logs:
             lf.close()
-    write_live(run_dir, col)
+    write_truth(run_dir, ds, ds.duration_s)  # the full-rate groundtruth, not the 10 Hz sim/truth
     if rc == 0:
         print(run_dir)
     return rc
-
-
-def write_live(run_dir: str, col: Collector) -> None:
-    for n in col.names:
-        d = os.path.join(run_dir, "robots", n)
-        os.makedirs(d, exist_ok=True)
-        with col.lock:
-            poses = sorted(col.poses[n], key=lambda p: p[0])
-            if poses:
-                with open(os.path.join(d, "estimate.tum"), "w") as fh:
-                    fh.write(tum_lines([p[0] for p in poses], np.array([p[1] for p in poses])))
-            frame = col.frames.get(n) or (col.last.get((n, "map")) or {}).get("frame")
-            if frame:
-                with open(os.path.join(d, "frame.txt"), "w") as fh:
-                    fh.write(frame + "\n")
-            for topic, fname in (("map", "map.json"), ("merged", "merged.json"), ("stats", "stats.json")):
-                if (n, topic) in col.last:
-                    with open(os.path.join(d, fname), "w") as fh:
-                        json.dump(_jsonable(col.last[(n, topic)]), fh, indent=1)
-            if n in col.before_merge:
-                with open(os.path.join(d, "map_before_merge.json"), "w") as fh:
-                    json.dump(_jsonable(col.before_merge[n]), fh, indent=1)
-
-
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, bytes):
-        return {"bytes": len(obj)}
-    return obj

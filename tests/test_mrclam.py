@@ -155,3 +155,13 @@ def test_pure_cores_import_without_zenoh():
             "import datasets.mrclam, datasets.offline, robot_agent.gating, fleetlib.evaluate\n")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert p.returncode == 0, p.stderr
+
+
+def test_cli_bad_input_exits_2(tmp_path, capsys):
+    from fleetlib import cli
+
+    assert cli.main(["dataset", "mrclam", str(tmp_path / "missing"), "--offline", "--run-dir", str(tmp_path / "r")]) == 2
+    if os.path.isdir(DATASET1):
+        assert cli.main(["dataset", "mrclam", DATASET1, "--offline", "--robots", "9", "--run-dir", str(tmp_path / "r")]) == 2
+        assert cli.main(["dataset", "mrclam", DATASET1, "--offline", "--speed", "0", "--run-dir", str(tmp_path / "r")]) == 2
+        assert cli.main(["dataset", "mrclam", DATASET1, "--offline", "--robots", "a,b", "--run-dir", str(tmp_path / "r")]) == 2

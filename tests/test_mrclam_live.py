@@ -40,6 +40,10 @@ def test_live_replay_two_robots_within_bounds_of_ekf(tmp_path):
     for n in ("robot1", "robot2"):
         for f in ("estimate.tum", "map.json", "stats.json", "truth.tum", "start_pose.json"):
             assert (run / "robots" / n / f).exists(), (n, f)
+    from fleetlib.recorder import read_mcap
+
+    topics = {t for t, _s, _lt, _d in read_mcap(run / "recording.mcap")}
+    assert {"robot/robot1/odom", "robot/robot2/detections", "robot/robot1/map", "sim/truth/robot2"} <= topics
     p = subprocess.run([sys.executable, "-m", "fleetlib.cli", "eval", str(run), "--json"],
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
