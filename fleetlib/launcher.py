@@ -458,13 +458,14 @@ def up_main(argv: list[str] | None = None) -> int:
         print("fleet up: --rtf must be >= 0", file=sys.stderr)
         return 2
     camera_hz = None if args.camera_record_all else (0.0 if args.no_camera_record else args.camera_record_hz)
-    return Run(cfg, args, camera_hz).run()
+    return Run(cfg, args, camera_hz, argv=list(sys.argv[2:] if argv is None else argv)).run()
 
 
 class Run:
     """One `fleet up` run (kept as an object so that replay can reuse its parts)."""
 
-    def __init__(self, cfg: FleetCfg, args, camera_hz: float | None) -> None:
+    def __init__(self, cfg: FleetCfg, args, camera_hz: float | None, argv: list[str] | None = None) -> None:
+        self.argv = list(argv or [])
         self.cfg = cfg
         self.args = args
         self.camera_hz = camera_hz
@@ -505,8 +506,7 @@ class Run:
         extra = list(args.connect or [])
         self.meta = {
             "kind": "sim", "started": _dt.datetime.now().isoformat(timespec="seconds"), "duration_s": self.duration,
-            "robots": self.names, "initial_pose": cfg.slam.initial_pose, "command": ["fleet", "up", *sys.argv[2:]]
-            if sys.argv[1:2] == ["up"] else ["fleet", "up"], "seed": cfg.sim.seed, "status": "starting",
+            "robots": self.names, "initial_pose": cfg.slam.initial_pose, "command": ["fleet", "up", *self.argv], "seed": cfg.sim.seed, "status": "starting",
             "endpoint": sim_ep, "hub": hub_ep, "pid": os.getpid(), "lockstep": bool(args.lockstep) or cfg.sim.lockstep,
             "rtf": cfg.sim.real_time_factor if args.rtf is None else args.rtf,
             "camera_record_hz": self.camera_hz, "fleet": str(Path(args.fleet).resolve()),

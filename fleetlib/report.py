@@ -16,8 +16,10 @@ Everything is computed from the files the recorder wrote; nothing is hard-coded:
   (``state/<name>/checkpoint.npz``).
 - Appendix D (effect of sparsification): the robot's recorded odometry and detections
   (``recording.mcap``) re-run OFFLINE through ``robot_agent.core.AgentCore`` with several
-  ``max_active``; landmark error, non-zero information blocks and time per step for each.
-  This is a re-run of the same filter on the same inputs, not the live agent.
+  ``max_active``, on the schedule ``fleet replay`` plays (a step per detections message and
+  on odometry alone after 0.15 s without one); landmark error, non-zeros of the information
+  matrix and time per step for each. A re-run of the same filter on the same inputs, not
+  the live agent (whose map can differ where it raced its inputs).
 - ``robots/<name>/estimate_world.tum``: the estimate in the world frame, so that
   ``evo_ape tum truth.tum estimate_world.tum`` compares like with like; the ATE (position
   RMSE after associating stamps, no alignment) is in report.json.
@@ -302,23 +304,33 @@ def sparsification_study(run_dir: Path, r: RobotRun, cfg, truth_lms: list[dict],
         from robot_agent.seif import SEIFConfig
     except ImportError:
         return None
-    _odom, dets = _recorded_inputs(run_dir, r.name)
+    odom, dets = _recorded_inputs(run_dir, r.name)
     dets = [d for d in dets if d.odom_pose is not None]
     if len(dets) < 5 or r.start_pose is None:
         return None
+    # the agent's schedule (as fleet replay plays it): in stamp order, a filter step per
+    # detections message, and one on odometry alone when >= 0.15 s passed without a step
+    events = sorted([(o.stamp, 0, o) for o in odom] + [(d.stamp, 1, d) for d in dets], key=lambda e: (e[0], e[1]))
     slam = cfg.slam
     Q = np.diag([slam.range_sigma_m ** 2, slam.bearing_sigma_rad ** 2])
     known = slam.initial_pose == "known"
     frame = "world" if known else f"{r.name}/start"
     T_w_f = np.zeros(3) if known else r.start_pose
     truth = {int(lm["id"]): np.asarray(lm["position"][:2], dtype=float) for lm in truth_lms}
-    out = {"source": "offline re-run of the recorded detections (robot_agent.core.AgentCore)", "runs": []}
+    out = {"source": "offline re-run of the recorded odometry and detections (robot_agent.core.AgentCore)",
+           "runs": []}
     for ma in max_actives:
         core = AgentCore(r.name, frame, r.start_pose if known else np.zeros(3), Q,
                          SEIFConfig(max_active=ma, recovery=slam.recovery, motion_alphas=tuple(slam.motion_alphas)))
         t0 = time.perf_counter()
-        for d in dets:
-            core.on_detections(d.stamp, d.odom_pose, d.detections)
+        last_step = -math.inf
+        for stamp, kind, m in events:
+            if kind == 1:
+                core.on_detections(m.stamp, m.odom_pose, m.detections)
+                last_step = stamp
+            elif stamp - last_step >= 0.15 - 1e-9:
+                core.motion_only(m.stamp, m.pose)
+                last_step = stamp
         elapsed = time.perf_counter() - t0
         f = core.seif
         errs = []
@@ -341,14 +353,30 @@ def sparsification_study(run_dir: Path, r: RobotRun, cfg, truth_lms: list[dict],
 # ---------------------------------------------------------------------------------------------
 
 
-def _ellipse(ax, mean, cov, color, lw=1.0):
+def _ellipse(ax, mean, cov, color, lw=1.0, scale=1.0):
     from matplotlib.patches import Ellipse
 
     vals, vecs = np.linalg.eigh(0.5 * (cov + cov.T))
     vals = np.clip(vals, 0, None)
     angle = math.degrees(math.atan2(vecs[1, 1], vecs[0, 1]))
-    w, h = 2 * np.sqrt(CHI2_2DOF_95 * vals[::-1])
+    w, h = 2 * scale * np.sqrt(CHI2_2DOF_95 * vals[::-1])
     ax.add_patch(Ellipse(mean, w, h, angle=angle, fill=False, edgecolor=color, lw=lw))
+
+
+def ellipse_scale(covs, visible_m: float = 0.4) -> float:
+    """A round factor (1, 2, 5, 10, ...) that makes the median 95 % ellipse ~visible_m across;
+    figures say when they draw ellipses enlarged."""
+    if not covs:
+        return 1.0
+    major = [2 * math.sqrt(CHI2_2DOF_95 * max(float(np.linalg.eigvalsh(0.5 * (c + c.T))[-1]), 0.0)) for c in covs]
+    med = float(np.median(major))
+    if med <= 0 or med >= visible_m:
+        return 1.0
+    need = visible_m / med
+    for f in (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000):
+        if f >= need:
+            return float(f)
+    return 1000.0
 
 
 def _world_extent(ax, world: dict | None, truth_lms: list[dict]):
@@ -365,7 +393,7 @@ def _world_extent(ax, world: dict | None, truth_lms: list[dict]):
         ax.annotate(str(lm["id"]), lm["position"][:2], textcoords="offset points", xytext=(5, 5), fontsize=8)
 
 
-def _panel(ax, title, r: RobotRun, m: dict | None, world, truth_lms, colors):
+def _panel(ax, title, r: RobotRun, m: dict | None, world, truth_lms, colors, scale=1.0):
     _world_extent(ax, world, truth_lms)
     T = r.T_world(m.get("frame", r.frame)) if m else r.T_world(r.frame)
     if len(r.truth):
@@ -375,8 +403,10 @@ def _panel(ax, title, r: RobotRun, m: dict | None, world, truth_lms, colors):
         ax.plot(est[:, 1], est[:, 2], color=colors[0], lw=1.2, ls="--", label="estimated trajectory")
     lms = to_world_landmarks(m, T)
     for i, (lid, (mean, cov)) in enumerate(sorted(lms.items())):
-        ax.plot(*mean, marker="o", color=colors[1], ms=4, label="estimated landmarks (95% ellipses)" if i == 0 else None)
-        _ellipse(ax, mean, cov, colors[1])
+        enlarged = f", drawn x{scale:g}" if scale != 1 else ""
+        ax.plot(*mean, marker="o", color=colors[1], ms=4,
+                label=f"estimated landmarks (95% ellipses{enlarged})" if i == 0 else None)
+        _ellipse(ax, mean, cov, colors[1], scale=scale)
     if m and m.get("pose") is not None and T is not None:
         p = se2.compose(T, m["pose"])
         ax.plot(p[0], p[1], marker=(3, 0, math.degrees(p[2]) - 90), color=colors[0], ms=10)
@@ -401,12 +431,15 @@ def figures(run_dir: Path, robots: list[RobotRun], world, truth_lms, rep: dict) 
         fig, axes = plt.subplots(1, 2, figsize=(12, 5.5))
         c = (palette[(2 * i) % len(palette)], palette[(2 * i + 1) % len(palette)])
         merged_with = ", ".join(r.merged.get("merged_with", [])) if r.merged else ""
-        _panel(axes[0], f"{r.name}: before merging ({len(to_world_landmarks(r.before, np.zeros(3)))} landmarks)",
-               r, r.before, world, truth_lms, c)
+        covs = [cv for mm in (r.before, r.merged) for _m, cv in to_world_landmarks(mm, np.zeros(3)).values()]
+        scale = ellipse_scale(covs)
+        _panel(axes[0], f"{r.name}: own map, before merging ({len(to_world_landmarks(r.before, np.zeros(3)))} landmarks)",
+               r, r.before, world, truth_lms, c, scale)
         _panel(axes[1], f"{r.name}: after merging with {merged_with}" if r.merged else f"{r.name}: never merged",
-               r, r.merged, world, truth_lms, c)
-        if axes[0].get_legend_handles_labels()[0]:
-            axes[0].legend(loc="lower left", fontsize=7)
+               r, r.merged, world, truth_lms, c, scale)
+        for ax in axes:
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(loc="lower left", fontsize=7)
         fig.suptitle(f"True and estimated trajectory and landmarks, world frame (estimate placed with the true start pose)",
                      fontsize=10)
         fig.tight_layout()
@@ -417,6 +450,7 @@ def figures(run_dir: Path, robots: list[RobotRun], world, truth_lms, rep: dict) 
     # all robots after merging
     fig, ax = plt.subplots(figsize=(7, 6))
     _world_extent(ax, world, truth_lms)
+    fleet_scale = ellipse_scale([cv for r in robots for _m, cv in to_world_landmarks(r.merged or r.map, np.zeros(3)).values()])
     for i, r in enumerate(robots):
         col = palette[i % len(palette)]
         if len(r.truth):
@@ -427,12 +461,13 @@ def figures(run_dir: Path, robots: list[RobotRun], world, truth_lms, rep: dict) 
         m = r.merged or r.map
         for mean, cov in to_world_landmarks(m, r.T_world(m.get("frame", r.frame)) if m else None).values():
             ax.plot(*mean, "o", color=col, ms=3)
-            _ellipse(ax, mean, cov, col, lw=0.8)
+            _ellipse(ax, mean, cov, col, lw=0.8, scale=fleet_scale)
     ax.set_aspect("equal")
     ax.grid(True, alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=7, loc="lower left")
-    ax.set_title("All robots: true (solid) and estimated (dashed) trajectories, merged maps", fontsize=10)
+    ax.set_title("All robots: true (solid) and estimated (dashed) trajectories, merged maps"
+                 + (f"\n(95% ellipses drawn x{fleet_scale:g})" if fleet_scale != 1 else ""), fontsize=10)
     fig.tight_layout()
     fig.savefig(figdir / "fleet.png", dpi=110, bbox_inches="tight")
     plt.close(fig)
@@ -492,7 +527,12 @@ def figures(run_dir: Path, robots: list[RobotRun], world, truth_lms, rep: dict) 
             runs = s["runs"]
             labels = [str(r_["max_active"]) if r_["max_active"] is not None else "none" for r_ in runs]
             xs = np.arange(len(runs))
-            axes[0].plot(xs, [r_["landmark_rmse_m"] or np.nan for r_ in runs], "o-", label=name)
+            line, = axes[0].plot(xs, [r_["landmark_rmse_m"] or np.nan for r_ in runs], "o-", label=f"{name} (offline)")
+            live = s.get("live") or {}
+            if live.get("landmark_rmse_m") is not None and live.get("max_active") in [r_["max_active"] for r_ in runs]:
+                i = [r_["max_active"] for r_ in runs].index(live["max_active"])
+                axes[0].plot([xs[i]], [live["landmark_rmse_m"]], "*", ms=12, color=line.get_color(),
+                             label=f"{name}: the live agent's own map")
             axes[1].plot(xs, [r_["omega_nnz"] for r_ in runs], "o-", label=name)
             axes[2].plot(xs, [r_["ms_per_step"] for r_ in runs], "o-", label=name)
             for ax in axes:
@@ -572,6 +612,11 @@ def build(run_dir: str | os.PathLike, *, sparsification: bool = True, make_figur
             except (MrslamError, ValueError, OSError) as e:
                 log.warning("sparsification study of %s failed: %s", r.name, e)
                 rep["sparsification"][r.name] = None
+    for r in robots:   # the live agent's own map beside the offline re-runs, for comparison
+        sp_ = rep["sparsification"].get(r.name)
+        if sp_ and cfg is not None:
+            sp_["live"] = {"max_active": cfg.slam.max_active,
+                           "landmark_rmse_m": rep["landmark_errors"]["summary"][r.name]["before"]["rmse_m"]}
     rep["figures"] = figures(rd, robots, world, truth_lms, rep) if make_figures else []
     write_json_atomic(rd / "report.json", rep)
     return rep
