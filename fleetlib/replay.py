@@ -32,7 +32,6 @@ import argparse
 import datetime as _dt
 import logging
 import math
-import os
 import sys
 import threading
 import time

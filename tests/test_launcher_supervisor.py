@@ -151,3 +151,33 @@ def test_bad_fleet_file_exits_2_before_starting_anything(tmp_path, capsys):
     assert "bad.toml:" in err and "robots[0]" in err
     assert up_main([str(tmp_path / "missing.toml"), "--run-dir", str(rd)]) == 2
     assert up_main(["--rtf", "-1", str(bad)]) == 2
+
+
+def test_progress_view_renders_on_a_terminal_and_as_lines():
+    import io
+
+    from fleetlib.launcher import Progress
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    sup = Supervisor()
+    sup.add(ChildSpec("agent-a", EXIT3, None, restart=True))
+    snap = {"stamp": 12.5, "rtf": 0.98, "status": None, "messages": 10, "bytes": 12345, "alive": {"a"},
+            "stats": {"a": {"landmarks": 4, "merges": 2, "bytes_exchanged": 2048}}}
+    tty = Tty()
+    p = Progress(["a", "b"], 75.0, stream=tty)
+    p.update(snap, sup)
+    p.close()
+    out = tty.getvalue()
+    assert "12.5" in out and "0.98" in out and "alive" in out and "2.0 kB" in out
+    plain = io.StringIO()
+    p = Progress(["a", "b"], 75.0, stream=plain)
+    p.update(snap, sup)
+    p.update(snap, sup)          # within the period: one line only
+    assert plain.getvalue().count("\n") == 1
+    assert "t=12.5s rtf=0.98" in plain.getvalue() and "a: lm=4 merges=2 bytes=2048" in plain.getvalue()
+    quiet = io.StringIO()
+    Progress(["a"], 0.0, enabled=False, stream=quiet).update(snap, sup)
+    assert quiet.getvalue() == ""
