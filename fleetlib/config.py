@@ -116,10 +116,11 @@ class SlamCfg(_Cfg):
     initial_pose: str = "unknown"       # "unknown" | "known"
     max_active: int = 6                 # SEIF active landmarks kept after sparsification
     recovery: str = "block"             # amortized state recovery strategy
-    # Measurement noise of the detector (robot_agent/detect.py measured 0.003-0.005 m and
-    # 0.0005-0.0013 rad on rendered images; these defaults leave margin for occlusion)
-    range_sigma_m: float = 0.02
-    bearing_sigma_rad: float = 0.01
+    # Measurement noise of the detector: robot_agent/detect.py measured sigma 0.003-0.005 m
+    # and 0.0005-0.0013 rad on rendered images (worst unoccluded 0.017 m, 0.0018 rad); these
+    # defaults are 2-3x that, for partial occlusions; gross errors are gated.
+    range_sigma_m: float = 0.01
+    bearing_sigma_rad: float = 0.004
     # Motion noise: "odometry" derives it from sensors.odometry (alphas and rate, the
     # simulator's wheel odometry model); "velocity" uses motion_alphas (PR Table 5.3)
     motion_noise: str = "odometry"

@@ -165,6 +165,24 @@ class PeerBook:
                                        observer_cov=a[1], observed_pose=b[0], observed_cov=b[1], stamp=s.stamp))
         return out
 
+    @staticmethod
+    def _thin(sights: list[_align.Sighting], per_pair: int = 6, min_move_m: float = 0.15) -> list[_align.Sighting]:
+        """The newest sightings per ordered pair, one per distinct configuration: repeated
+        sightings of robots parked in place add no geometry, only correlated copies of the
+        same error (and coincident points)."""
+        out: list[_align.Sighting] = []
+        by_pair: dict = {}
+        for s in reversed(sights):
+            kept = by_pair.setdefault((s.observer, s.observed), [])
+            if len(kept) >= per_pair:
+                continue
+            if any(np.hypot(*(s.observer_pose[:2] - k.observer_pose[:2])) < min_move_m
+                   and np.hypot(*(s.observed_pose[:2] - k.observed_pose[:2])) < min_move_m for k in kept):
+                continue
+            kept.append(s)
+            out.append(s)
+        return out
+
     def merge(self, own: LocalPosterior) -> fusion.FusedMap | None:
         """The fused map of the own posterior and every peer reachable through aligned pairs."""
         posts = {own.robot: own}
@@ -174,12 +192,7 @@ class PeerBook:
         if len(posts) < 2:
             return None
         failures: dict = {}
-        # sightings thinned to keep alignment cheap: the newest few per ordered pair
-        sights = self._align_sightings()
-        by_pair: dict = {}
-        for s in sights:
-            by_pair.setdefault((s.observer, s.observed), []).append(s)
-        sights = [s for v in by_pair.values() for s in v[-6:]]
+        sights = self._thin(self._align_sightings())
         world = [n for n, p in posts.items() if p.frame == "world"]
         if own.frame == "world":
             # known initial poses: frames already agree, no estimate needed

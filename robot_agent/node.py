@@ -245,23 +245,25 @@ class Agent:
         self.token = s.liveliness().declare_token(keys.alive(n))
 
     # ------------------------------------------------------------------ loop
-    def _drive(self) -> None:
+    def _drive(self) -> tuple[float, float] | None:
+        """The behaviour's command from the own estimate; published on cmd_vel."""
         if not self.behaviour.drives:
-            return
+            return None
         with self.lock:
             pose = self.core.seif.pose
         cmd = self.behaviour.command(pose, self.clearance, self.robot_ahead_m)
         if cmd is not None:
             self.pub["cmd"].put(msgs.encode(msgs.CmdVel(stamp=self.stamp, linear=cmd[0], angular=cmd[1])))
+        return cmd
 
-    def _after_step(self, stamp: float) -> None:
+    def _after_step(self, stamp: float) -> tuple[float, float] | None:
         self.stamp = stamp
         self.last_step_stamp = stamp
         with self.lock:
             pose_msg = self.core.pose_msg(stamp)
             self.peers.on_pose(self.name, stamp, pose_msg.pose, pose_msg.pose_cov)
         self.pub["pose"].put(msgs.encode(pose_msg))
-        self._drive()
+        return self._drive()
 
     def _process_camera(self, cam: msgs.Camera) -> None:
         rgb = np.frombuffer(cam.rgb, dtype=np.uint8).reshape(cam.height, cam.width, 3)
@@ -273,19 +275,24 @@ class Agent:
         odom_pose = cam.odom_pose or (self.last_odom.pose if self.last_odom else [0.0, 0.0, 0.0])
         det_msg = msgs.Detections(stamp=cam.stamp, detections=[d.to_msg() for d in dets], odom_pose=list(odom_pose))
         self.pub["det"].put(msgs.encode(det_msg))
-        self._process_detections(det_msg)
-        self.pub["ack"].put(msgs.encode(msgs.FrameAck(stamp=cam.stamp, frame=cam.frame)))
+        cmd = self._process_detections(det_msg)
+        # the command travels with the ack too: in lockstep the simulator applies it before
+        # its next step, which makes a seeded run reproducible (cmd_vel alone may arrive late)
+        ack = msgs.FrameAck(stamp=cam.stamp, frame=cam.frame)
+        if cmd is not None:
+            ack.linear, ack.angular = float(cmd[0]), float(cmd[1])
+        self.pub["ack"].put(msgs.encode(ack))
 
-    def _process_detections(self, m: msgs.Detections) -> None:
+    def _process_detections(self, m: msgs.Detections) -> tuple[float, float] | None:
         odom_pose = m.odom_pose or (self.last_odom.pose if self.last_odom else None)
         if odom_pose is None:
-            return
+            return None
         with self.lock:
             self.core.on_detections(m.stamp, odom_pose, m.detections)
             for s in list(self.core.sightings):
                 self.peers.on_sighting(s.stamp, self.name, s.robot, s.range_m, s.bearing_rad)
             self.core.sightings.clear()
-        self._after_step(m.stamp)
+        return self._after_step(m.stamp)
 
     def _drain_odom(self) -> None:
         while True:
@@ -335,7 +342,7 @@ class Agent:
             steps = list(st.step_s)
             msg = msgs.AgentStats(
                 stamp=self.stamp, robot=self.name, steps=st.steps, landmarks=self.core.seif.n_landmarks,
-                detections=st.detections, dropped=dict(self.drops.counts),
+                detections=st.detections, gated=st.gated, odom_resets=st.odom_resets, dropped=dict(self.drops.counts),
                 update_ms_per_measurement=self.core.update_ms_per_measurement(),
                 step_ms_median=float(np.median(steps) * 1e3) if steps else 0.0,
                 merges=self.peers.merges, merge_rejections=self.peers.rejections,
@@ -381,7 +388,14 @@ class Agent:
                 fused = self.peers.merge(own)
                 stamp = self.stamp
                 nbytes = self.peers.bytes_received + self.bytes_sent
+            if fused is None:
+                with self.lock:
+                    why = dict(self.peers.last_failures)
+                if why and why != getattr(self, "_last_why", None):
+                    log.info("no merge this round: %s", "; ".join(f"{k}: {v}" for k, v in why.items()))
+                    self._last_why = why
             if fused is not None:
+                self._last_why = None
                 self.merged_with = list(fused.merged_with)
                 self.pub["merged"].put(msgs.encode(to_merged_msg(fused, stamp=stamp, bytes_exchanged=nbytes)))
 
@@ -415,7 +429,10 @@ class Agent:
                     worked = True
                 except queue.Empty:
                     pass
-            if not worked:
+            if not worked and not self.camera_on:
+                # no camera (a dataset replay): odometry alone advances the estimate between
+                # detections. With a camera every frame is a step, so steps (and commands)
+                # happen at frame instants only, as lockstep reproducibility needs.
                 self._motion_only_if_stale()
             now = time.monotonic()
             if now - t_map >= map_period:

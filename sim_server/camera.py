@@ -56,7 +56,13 @@ def far_m(cam: CameraCfg) -> float:
 def projection_matrix(p, client, cam: CameraCfg):
     """OpenGL projection for the intrinsics above (square pixels)."""
     vfov_deg = 2.0 * math.degrees(math.atan(math.tan(math.radians(cam.hfov_deg) / 2.0) * cam.height / cam.width))
-    return p.computeProjectionMatrixFOV(vfov_deg, cam.width / cam.height, NEAR_M, far_m(cam), physicsClientId=client)
+    proj = list(p.computeProjectionMatrixFOV(vfov_deg, cam.width / cam.height, NEAR_M, far_m(cam), physicsClientId=client))
+    # TinyRenderer samples column i at u = i and row j at v = j + 1; the convention puts pixel
+    # centres at i + 0.5: shift the image half a pixel left and down (measured on a ball on the
+    # optical axis; without this every bearing is biased by -0.5/fx = -0.0032 rad at 160 px).
+    proj[8] += 1.0 / cam.width    # column-major index 8 = P02
+    proj[9] += 1.0 / cam.height   # index 9 = P12 (v grows down)
+    return proj
 
 
 def view_matrix(p, client, x: float, y: float, yaw: float, height_m: float):

@@ -25,6 +25,7 @@ follows ``sim.real_time_factor`` (0 = as fast as the machine allows) or ``--rtf`
 from __future__ import annotations
 
 import argparse
+import math
 import logging
 import os
 import signal
@@ -106,6 +107,7 @@ class SimNode:
             session.liveliness().declare_subscriber(keys.ALL_ROBOTS_ALIVE, self._on_alive, history=True)
         )
         self._world_bytes = msgs.encode(world_msg(sim, sim.t))
+        self._ack_cmd_stamp: dict[str, float] = {}
         self._queryable = session.declare_queryable(keys.SIM_WORLD, self._on_world_query)
         self._token = None
 
@@ -125,6 +127,10 @@ class SimNode:
                 self.drops.drop(key, sender_of(sample), str(e))
                 return
             with self._lock:
+                # a cmd_vel older than a command already applied with a frame_ack is stale
+                # (Zenoh keeps no order across keys): ignore it
+                if cmd.stamp < self._ack_cmd_stamp.get(name, -math.inf):
+                    return
                 self._pending_cmds[name] = (cmd.linear, cmd.angular)
 
         return handler
@@ -145,6 +151,7 @@ class SimNode:
             with self._lock:
                 if ack.linear is not None:          # applied with the ack: before the next step
                     self._pending_cmds[name] = (ack.linear, ack.angular)
+                    self._ack_cmd_stamp[name] = ack.stamp
                 self._acked[name] = max(self._acked[name], ack.frame)
                 self._lock.notify_all()
 
