@@ -22,8 +22,10 @@ which an idle agent steps alone (>= 0.15 s since its last step), the playback wa
 that robot's agent has published the pose of that step (``robot/<name>/pose`` with the
 stamp; ``frame_ack`` in camera mode), so no agent drops, reorders or races an input,
 whatever the machine's load.
-The same recording, seed and parameters then give the same maps (the merged maps also
-depend on when peers exchanged posteriors, which is wall-clock timing).
+The same recording, seed and parameters then give the same maps, to within the agent's
+own timing: its measurement gate uses marginals refreshed on a wall-clock timer, which
+moves landmarks by ~0.1 mm between replays; the merged maps also depend on when peers
+exchanged posteriors.
 """
 
 from __future__ import annotations
