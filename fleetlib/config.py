@@ -114,7 +114,7 @@ class RobotCfg(_Cfg):
 
 class SlamCfg(_Cfg):
     initial_pose: str = "unknown"       # "unknown" | "known"
-    max_active: int = 6                 # SEIF active landmarks kept after sparsification
+    max_active: int = 8                 # SEIF active landmarks kept after sparsification (see README: consistency study)
     recovery: str = "block"             # amortized state recovery strategy
     # Measurement noise of the detector: robot_agent/detect.py measured sigma 0.003-0.005 m
     # and 0.0005-0.0013 rad on rendered images (worst unoccluded 0.017 m, 0.0018 rad); these

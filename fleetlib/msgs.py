@@ -112,6 +112,7 @@ class AgentStats(Msg, kw_only=True):
     detections: int = 0
     gated: int = 0                      # measurements rejected by the Mahalanobis gate
     odom_resets: int = 0
+    out_of_order: int = 0               # detections older than the odometry already used
     dropped: dict[str, int] = {}
     update_ms_per_measurement: dict[str, float] = {}  # landmark id -> mean update time (Table 4.3)
     step_ms_median: float = 0.0

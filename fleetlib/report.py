@@ -300,8 +300,7 @@ def sparsification_study(run_dir: Path, r: RobotRun, cfg, truth_lms: list[dict],
     import time
 
     try:
-        from robot_agent.core import AgentCore
-        from robot_agent.seif import SEIFConfig
+        from robot_agent.core import AgentCore, seif_config, uses_motion_only_steps
     except ImportError:
         return None
     odom, dets = _recorded_inputs(run_dir, r.name)
@@ -319,16 +318,16 @@ def sparsification_study(run_dir: Path, r: RobotRun, cfg, truth_lms: list[dict],
     truth = {int(lm["id"]): np.asarray(lm["position"][:2], dtype=float) for lm in truth_lms}
     out = {"source": "offline re-run of the recorded odometry and detections (robot_agent.core.AgentCore)",
            "runs": []}
+    motion_only = uses_motion_only_steps(cfg)
     for ma in max_actives:
-        core = AgentCore(r.name, frame, r.start_pose if known else np.zeros(3), Q,
-                         SEIFConfig(max_active=ma, recovery=slam.recovery, motion_alphas=tuple(slam.motion_alphas)))
+        core = AgentCore(r.name, frame, r.start_pose if known else np.zeros(3), Q, seif_config(cfg, max_active=ma))
         t0 = time.perf_counter()
         last_step = -math.inf
         for stamp, kind, m in events:
             if kind == 1:
                 core.on_detections(m.stamp, m.odom_pose, m.detections)
                 last_step = stamp
-            elif stamp - last_step >= 0.15 - 1e-9:
+            elif motion_only and stamp - last_step >= 0.15 - 1e-9:
                 core.motion_only(m.stamp, m.pose)
                 last_step = stamp
         elapsed = time.perf_counter() - t0

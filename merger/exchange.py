@@ -34,6 +34,9 @@ from .posterior import LocalPosterior
 
 log = logging.getLogger(__name__)
 
+WORLD_CONSISTENCY_M = 1.0     # known initial poses: a peer's map this far off the own is not fused
+WORLD_CONSISTENCY_RAD = 0.35
+
 
 @dataclass
 class PoseHistory:
@@ -195,8 +198,23 @@ class PeerBook:
         sights = self._thin(self._align_sightings())
         world = [n for n, p in posts.items() if p.frame == "world"]
         if own.frame == "world":
-            # known initial poses: frames already agree, no estimate needed
-            peers = [(posts[n], np.zeros(3)) for n in world if n != own.robot]
+            # known initial poses: frames already agree, no estimate needed. A peer whose map
+            # is nonetheless far off the own one (a diverged filter) is left out: check with an
+            # alignment where the data allow one (WORLD_CONSISTENCY_M / _RAD).
+            peers = []
+            for n in world:
+                if n == own.robot:
+                    continue
+                try:
+                    al = _align.align_posteriors(own, posts[n], sights, rng=np.random.default_rng(0))
+                except (GeometryError, ValueError, np.linalg.LinAlgError):
+                    al = None
+                if al is not None and (np.hypot(*al.T_self_peer[:2]) > WORLD_CONSISTENCY_M
+                                       or abs(al.T_self_peer[2]) > WORLD_CONSISTENCY_RAD):
+                    failures[(own.robot, n)] = (f"world-frame map of {n} is off by "
+                                                f"{np.round(al.T_self_peer, 3).tolist()}: not fused")
+                    continue
+                peers.append((posts[n], np.zeros(3)))
         else:
             try:
                 als = graph.pairwise_alignments(posts, sights, failures=failures,

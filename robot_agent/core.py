@@ -29,10 +29,12 @@ import numpy as np
 from fleetlib import msgs
 from fleetlib.se2 import inverse, compose, wrap_angle
 
-from . import models
+from . import gating, models
 from .seif import SEIF, SEIFConfig
 
-GATE_CHI2 = 13.82  # chi-square 2 dof, 99.9 %
+GATE_CHI2 = gating.CHI2_2_999  # chi-square 2 dof, 99.9 %
+RESTART_JUMP_S = 2.0           # time going back further than this means a simulator restart
+MARGINAL_EVERY = 10            # filter steps between refreshes of the cached marginals
 
 
 def odom_to_control(p0, p1, dt: float) -> tuple[float, float]:
@@ -55,6 +57,28 @@ def odom_to_control(p0, p1, dt: float) -> tuple[float, float]:
     return v, dth / dt
 
 
+def seif_config(cfg, **overrides) -> SEIFConfig:
+    """The SEIF configuration an agent uses for a fleet file (``fleetlib.config.FleetCfg``).
+
+    ``slam.motion_noise = "odometry"`` takes the motion noise from the robot's own wheel
+    odometry model (``sensors.odometry`` alphas and rate); "velocity" uses ``slam.motion_alphas``.
+    """
+    slam, odo = cfg.slam, cfg.sensors.odometry
+    kw = dict(max_active=slam.max_active, recovery=slam.recovery)
+    if slam.motion_noise == "odometry":
+        kw.update(motion_noise="odometry", motion_alphas=tuple(odo.alphas), odom_rate_hz=odo.rate_hz)
+    else:
+        kw.update(motion_alphas=tuple(slam.motion_alphas))
+    kw.update(overrides)
+    return SEIFConfig(**kw)
+
+
+def uses_motion_only_steps(cfg) -> bool:
+    """With a camera every frame is a filter step; without one (a dataset replay) odometry
+    alone also advances the estimate between detections."""
+    return not cfg.sensors.camera.enabled
+
+
 @dataclass
 class Sighting:
     """This robot saw another robot's marker."""
@@ -73,6 +97,7 @@ class CoreStats:
     detections: int = 0
     gated: int = 0
     odom_resets: int = 0
+    out_of_order: int = 0
     update_s: dict = field(default_factory=dict)  # landmark id -> [total seconds, count]
     step_s: deque = field(default_factory=lambda: deque(maxlen=500))
 
@@ -101,12 +126,17 @@ class AgentCore:
             self.last_odom, self.last_stamp = odom_pose, stamp
             return None
         dt = stamp - self.last_stamp
-        if dt < 0:
-            # simulated time went backwards: the simulator (and its odometry) restarted.
-            # Re-anchor the odometry; the map is kept, the robot's motion across the restart is lost.
+        if dt < -RESTART_JUMP_S:
+            # simulated time jumped back: the simulator (and its odometry) restarted. Re-anchor
+            # the odometry; the map is kept, the robot's motion across the restart is lost.
             self.stats.odom_resets += 1
             self.last_odom, self.last_stamp = odom_pose, stamp
             return None
+        if dt < 0:
+            # out of order by a little (clock jitter, a detection that arrived after newer
+            # odometry): no motion for this step, and the anchor stays at the newer pose
+            self.stats.out_of_order += 1
+            return 0.0, 0.0, 0.0
         v, w = odom_to_control(self.last_odom, odom_pose, dt)
         self.last_odom, self.last_stamp = odom_pose, stamp
         return v, w, dt
@@ -148,11 +178,15 @@ class AgentCore:
             tot[1] += 1
         if set(self.seif.ids) != ids_before:
             self.version += 1
+        if self.stats.steps % MARGINAL_EVERY == 0 or set(self.seif.ids) != ids_before:
+            self.refresh_marginals()
         for d in seen_robots:
             self.sightings.append(Sighting(stamp, d.robot, float(d.range), float(d.bearing), self.seif.pose, self.pose_cov.copy()))
         return [j for j, _, _ in z]
 
     def _gate(self, j: int, r: float, b: float, u, dt: float) -> bool:
+        """Mahalanobis gate (robot_agent.gating) at the motion-predicted pose, with the
+        marginals cached every ``marginal_every`` steps (deterministic in steps, not time)."""
         Sm = self._marg_lm.get(j)
         if Sm is None or self._marg_pose is None:
             return True
@@ -160,14 +194,9 @@ class AgentCore:
         if dt > 0:
             delta, _, _ = models.motion(pose, u, dt)
             pose = pose + delta
-        m = self.seif.landmark_mean(j)
-        try:
-            z_hat, H_x, H_m = models.observe(pose, m)
-        except ValueError:
-            return False
-        nu = np.array([r - z_hat[0], wrap_angle(b - z_hat[1])])
-        S = H_x @ self._marg_pose @ H_x.T + H_m @ Sm @ H_m.T + self.seif.Q
-        return float(nu @ np.linalg.solve(S, nu)) <= self.gate_chi2
+        accept, _ = gating.mahalanobis_gate(pose, self._marg_pose, self.seif.landmark_mean(j), Sm, (r, b),
+                                            self.seif.Q, self.gate_chi2)
+        return accept
 
     # ----------------------------------------------------------------- outputs
     def refresh_marginals(self) -> None:
@@ -180,7 +209,9 @@ class AgentCore:
         self.pose_cov = Sxx
 
     def map_msg(self, stamp: float) -> msgs.Map:
-        self.refresh_marginals()
+        """The map with the marginals of the last refresh (every MARGINAL_EVERY steps)."""
+        if set(self._marg_lm) != set(self.seif.ids):
+            self.refresh_marginals()
         lms = [msgs.LandmarkEstimate(id=j, mean=self.seif.landmark_mean(j).tolist(), cov=self._marg_lm[j].tolist())
                for j in self.seif.ids]
         return msgs.Map(stamp=stamp, frame=self.frame, pose=self.seif.pose.tolist(),

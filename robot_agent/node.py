@@ -36,8 +36,7 @@ from fleetlib.bus import DropCounter, NetConfig, net_from_args, open_session, pa
 from fleetlib.errors import ConfigError, MergeError, MessageError
 
 from . import behaviour, checkpoint, detect
-from .core import AgentCore
-from .seif import SEIFConfig
+from .core import AgentCore, seif_config, uses_motion_only_steps
 
 log = logging.getLogger("robot_agent")
 
@@ -74,13 +73,7 @@ class Agent:
         self.frame = "world" if self.known else f"{name}/start"
         start = np.asarray(self.rcfg.pose, dtype=float)
         Q = np.diag([slam.range_sigma_m**2, slam.bearing_sigma_rad**2])
-        odo = cfg.sensors.odometry
-        if slam.motion_noise == "odometry":  # the robot's own wheel-odometry noise model
-            seif_cfg = SEIFConfig(max_active=slam.max_active, recovery=slam.recovery, motion_noise="odometry",
-                                  motion_alphas=tuple(odo.alphas), odom_rate_hz=odo.rate_hz)
-        else:
-            seif_cfg = SEIFConfig(max_active=slam.max_active, recovery=slam.recovery,
-                                  motion_alphas=tuple(slam.motion_alphas))
+        seif_cfg = seif_config(cfg)
         self.core = AgentCore(name, self.frame, start if self.known else np.zeros(3), Q, seif_cfg)
         self.camera_on = cfg.sensors.camera.enabled
         self.targets = detect.targets_from_fleet(cfg, name)
@@ -342,7 +335,7 @@ class Agent:
             steps = list(st.step_s)
             msg = msgs.AgentStats(
                 stamp=self.stamp, robot=self.name, steps=st.steps, landmarks=self.core.seif.n_landmarks,
-                detections=st.detections, gated=st.gated, odom_resets=st.odom_resets, dropped=dict(self.drops.counts),
+                detections=st.detections, gated=st.gated, odom_resets=st.odom_resets, out_of_order=st.out_of_order, dropped=dict(self.drops.counts),
                 update_ms_per_measurement=self.core.update_ms_per_measurement(),
                 step_ms_median=float(np.median(steps) * 1e3) if steps else 0.0,
                 merges=self.peers.merges, merge_rejections=self.peers.rejections,
@@ -429,7 +422,7 @@ class Agent:
                     worked = True
                 except queue.Empty:
                     pass
-            if not worked and not self.camera_on:
+            if not worked and uses_motion_only_steps(self.cfg):
                 # no camera (a dataset replay): odometry alone advances the estimate between
                 # detections. With a camera every frame is a step, so steps (and commands)
                 # happen at frame instants only, as lockstep reproducibility needs.

@@ -59,7 +59,7 @@ RECOVERY_STRATEGIES = ("block", "gauss_seidel", "cg", "exact")
 class SEIFConfig:
     """Tuning of the filter. ``max_active=None`` disables sparsification."""
 
-    max_active: int | None = 6
+    max_active: int | None = 8
     recovery: str = "block"
     sweeps: int = 1                # Gauss-Seidel sweeps (gauss_seidel) or CG iterations (cg)
     passive_per_step: int = 4      # passive landmarks refreshed per step (one block, round robin)
