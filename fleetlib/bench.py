@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="fleet bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("what", choices=["seif", "consistency", "sim"])
     ap.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    ap.add_argument("--counts", default="10,100,1000,10000", help="seif: landmark counts")
+    ap.add_argument("--counts", default="10,100,1000,2000,10000", help="seif: landmark counts (the EKF runs up to --ekf-max)")
     ap.add_argument("--ekf-max", type=int, default=2000, help="seif: largest map for the EKF")
     ap.add_argument("--max-active", type=int, default=None, help="SEIF active landmarks (default: the filter's)")
     ap.add_argument("--runs", type=int, default=20, help="consistency: Monte-Carlo runs")

@@ -105,7 +105,7 @@ def _deep_copy_filter(f):
     return copy.deepcopy(f)
 
 
-def run(counts=(10, 100, 1000, 10000), ekf_max: int = 2000, obs_per_step: int = 4, timed_steps: int = 200,
+def run(counts=(10, 100, 1000, 2000, 10000), ekf_max: int = 2000, obs_per_step: int = 4, timed_steps: int = 200,
         max_active: int = 8, seed: int = 0, progress=None) -> dict:
     """The benchmark JSON: {"seif": {N: {...}}, "ekf": {N: {...}}, "ratios": {...}, "setup": {...}}."""
     result: dict = {"seif": {}, "ekf": {}}
