@@ -141,6 +141,11 @@ class AgentCore:
         self.last_odom, self.last_stamp = odom_pose, stamp
         return v, w, dt
 
+    def reset_odometry(self) -> None:
+        """The odometry source restarted (a new simulator): the next step re-anchors, the map stays."""
+        self.stats.odom_resets += 1
+        self.last_odom, self.last_stamp = None, None
+
     def motion_only(self, stamp: float, odom_pose) -> None:
         c = self._control(stamp, odom_pose)
         if c is not None and c[2] > 0:

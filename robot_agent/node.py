@@ -259,6 +259,12 @@ class Agent:
         return self._drive()
 
     def _process_camera(self, cam: msgs.Camera) -> None:
+        if cam.frame < getattr(self, "_last_frame", -1):
+            with self.lock:  # frame numbers went back: the simulator restarted
+                self.core.reset_odometry()
+            log.info("camera frames restarted (%d after %d): simulator restart, odometry re-anchored",
+                     cam.frame, self._last_frame)
+        self._last_frame = cam.frame
         rgb = np.frombuffer(cam.rgb, dtype=np.uint8).reshape(cam.height, cam.width, 3)
         depth = np.frombuffer(cam.depth, dtype=np.float32).reshape(cam.height, cam.width)
         dets = detect.detect(rgb, depth, cam.fx, cam.fy, cam.cx, cam.cy, self.targets, self.det_cfg)

@@ -88,3 +88,25 @@ def test_seed_experiment_known_initial_poses(tmp_path):
         assert set(errs) == {1, 2, 3, 4, 5, 6} and max(errs.values()) < 0.10, (name, errs)
         peer = next(iter(merged["T_self_peer"]))
         assert np.allclose(merged["T_self_peer"][peer], 0.0)  # frames already agree: no estimate
+
+
+def test_three_robots_every_merged_map_covers_the_union(tmp_path):
+    """turtlebot2 and turtlebot3 share one landmark only: they merge through turtlebot1 (a chain),
+    and every merged map holds the union of all robots' landmarks, each origin counted once."""
+    exp = Experiment(ROOT / "examples" / "three_turtlebots.toml", tmp_path, sim_args=["--duration", "40"])
+    exp.start()
+    try:
+        assert exp.wait_sim() == 0, exp.log("sim")[-3000:]
+    finally:
+        exp.stop()
+    print("\n" + table_4_2(exp))
+    names = [r.name for r in exp.cfg.robots]
+    union = set().union(*({l["id"] for l in exp.obs.maps[n]["landmarks"]} for n in names))
+    assert len(union) >= 7
+    for n in names:
+        merged = exp.obs.merged[n]
+        assert sorted(merged["merged_with"]) == sorted(set(names) - {n}), (n, merged["merged_with"])
+        errs = exp.landmark_errors(merged, n)
+        assert set(errs) == union, (n, sorted(errs), sorted(union))
+        assert max(errs.values()) < 0.15, (n, errs)
+        assert len(merged["landmarks"]) == len(union)  # each landmark once: common ones collapsed

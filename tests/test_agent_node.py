@@ -1,0 +1,229 @@
+"""`fleet agent` as a real process: malformed and hostile input is counted and dropped with
+the map intact, a hostile peer posterior is rejected, a simulator restart loses nothing,
+SIGTERM stops it cleanly (143), and a killed agent restores its map from its checkpoint."""
+
+from __future__ import annotations
+
+import math
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import msgpack
+import pytest
+
+from e2e_util import fleet_cmd, free_port
+from fleetlib import bus, keys, msgs
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.slow
+
+FLEET = """
+[sim]
+seed = 3
+[slam]
+initial_pose = "known"
+[sensors.camera]
+enabled = false
+[[world.landmarks]]
+id = 1
+color = [1.0, 0.0, 0.0]
+position = [2.0, 0.5]
+[[world.landmarks]]
+id = 2
+color = [0.0, 1.0, 0.0]
+position = [2.0, -0.5]
+[[world.landmarks]]
+id = 3
+color = [0.0, 0.0, 1.0]
+position = [3.0, 1.5]
+[[robots]]
+name = "r1"
+pose = [0.0, 0.0, 0.0]
+behavior = "teleop"
+[[robots]]
+name = "r2"
+pose = [-1.0, -1.0, 0.0]
+behavior = "teleop"
+"""
+
+
+class Bench:
+    """The test process plays the simulator side: it listens, the agent connects."""
+
+    def __init__(self, tmp_path: Path):
+        self.port = free_port()
+        self.ep = f"tcp/127.0.0.1:{self.port}"
+        self.fleet = tmp_path / "fleet.toml"
+        self.fleet.write_text(FLEET)
+        self.state = tmp_path / "state"
+        self.log = tmp_path / "agent.log"
+        self.session = bus.open_session(bus.NetConfig(listen=(self.ep,)))
+        self.stats: list[dict] = []
+        self.maps: list[dict] = []
+        self.subs = [self.session.declare_subscriber(keys.stats("r1"), lambda s: self.stats.append(msgpack.unpackb(s.payload.to_bytes()))),
+                     self.session.declare_subscriber(keys.map_("r1"), lambda s: self.maps.append(msgpack.unpackb(s.payload.to_bytes())))]
+        self.t = 0.0
+        self.x = 0.0
+
+    def start_agent(self) -> subprocess.Popen:
+        self.proc = subprocess.Popen(fleet_cmd("agent", str(self.fleet), "--robot", "r1", "--connect", self.ep,
+                                               "--state-dir", str(self.state), "--checkpoint-s", "0.5"),
+                                     stdout=open(self.log, "a"), stderr=subprocess.STDOUT)
+        return self.proc
+
+    def wait(self, cond, timeout=60.0, what="condition"):
+        end = time.time() + timeout
+        while time.time() < end:
+            v = cond()
+            if v:
+                return v
+            if self.proc.poll() is not None:
+                raise AssertionError(f"agent exited ({self.proc.returncode}) waiting for {what}:\n" + self.log.read_text()[-3000:])
+            time.sleep(0.1)
+        raise AssertionError(f"timed out waiting for {what}:\n" + self.log.read_text()[-3000:])
+
+    def drive_step(self, n=1, v=0.1):
+        """Publish odometry and detections of r1 moving along x at v m/s (10 Hz)."""
+        for _ in range(n):
+            self.t += 0.1
+            self.x += v * 0.1
+            pose = [self.x, 0.0, 0.0]
+            self.session.put(keys.odom("r1"), msgs.encode(msgs.Odom(stamp=self.t, pose=pose, twist=[v, 0.0])))
+            dets = []
+            for lid, (lx, ly) in ((1, (2.0, 0.5)), (2, (2.0, -0.5))):
+                dx, dy = lx - self.x, ly
+                dets.append(msgs.Detection(id=lid, range=math.hypot(dx, dy), bearing=math.atan2(dy, dx)))
+            self.session.put(keys.detections("r1"), msgs.encode(msgs.Detections(stamp=self.t, detections=dets, odom_pose=pose)))
+            time.sleep(0.02)
+
+    def last_stats(self):
+        return self.stats[-1] if self.stats else None
+
+    def close(self):
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(10)
+        self.session.close()
+
+
+@pytest.fixture
+def bench(tmp_path):
+    b = Bench(tmp_path)
+    b.start_agent()
+    yield b
+    b.close()
+
+
+def test_malformed_and_hostile_input_is_dropped_and_the_map_survives(bench):
+    bench.wait(lambda: bench.proc.poll() is None and bench.stats, 30, "first stats")
+    bench.drive_step(20)
+    st = bench.wait(lambda: (s := bench.last_stats()) and s["landmarks"] == 2 and s, 30, "two landmarks")
+    steps_before = st["steps"]
+    s = bench.session
+    garbage = [b"\x00\xff not msgpack", msgpack.packb([1, 2, 3]), msgpack.packb({"schema": "Odom/1", "pose": "x"}),
+               msgs.encode(msgs.Odom(stamp=1.0, pose=[float("nan"), 0.0, 0.0], twist=[0.0, 0.0])),
+               msgpack.packb({"schema": "Odom/1", "stamp": 1.0, "pose": [0, 0], "twist": [0, 0]})]
+    for g in garbage:
+        s.put(keys.odom("r1"), g)
+        s.put(keys.detections("r1"), g)
+        s.put(keys.landmarks("r2"), g)
+        s.put(keys.pose("r2"), g)
+    s.put(keys.detections("r1"), msgpack.packb({"schema": "Detections/1", "stamp": 3.0,
+                                                "detections": [{"id": 1, "range": -1.0, "bearing": 0.0}]}))
+    bench.drive_step(10)
+    st = bench.wait(lambda: (s := bench.last_stats()) and sum(s["dropped"].values()) >= 15 and s["steps"] > steps_before and s,
+                    30, "drops counted and steps continuing")
+    assert st["landmarks"] == 2
+    assert set(st["dropped"]) >= {keys.odom("r1"), keys.detections("r1"), keys.landmarks("r2"), keys.pose("r2")}
+    m = bench.wait(lambda: bench.maps and bench.maps[-1]["stamp"] >= bench.t - 0.5 and bench.maps[-1], 20, "a fresh map")
+    for l in m["landmarks"]:
+        truth = {1: (2.0, 0.5), 2: (2.0, -0.5)}[l["id"]]
+        assert math.dist(l["mean"], truth) < 0.05
+
+    # a hostile peer: shares both landmarks, answers the posterior query with NaN
+    def hostile(query):
+        bad = msgs.Posterior(stamp=1.0, frame="world", robot="r2", ids=[1, 2],
+                             omega=msgs.SparseMatrix(rows=[0], cols=[0], vals=[1.0], shape=[7, 7]),
+                             xi=[float("nan")] * 7, mu=[0.0] * 7)
+        query.reply(keys.posterior("r2"), msgs.encode(bad))
+
+    q = s.declare_queryable(keys.posterior("r2"), hostile)
+    s.put(keys.landmarks("r2"), msgs.encode(msgs.Landmarks(stamp=1.0, ids=[1, 2], version=1, frame="world")))
+    bench.drive_step(5)
+    st = bench.wait(lambda: (x := bench.last_stats()) and x["merge_rejections"] >= 1 and x, 30, "the hostile posterior rejected")
+    assert st["merges"] == 0 and st["landmarks"] == 2
+    q.undeclare()
+    # still alive and mapping; SIGTERM ends it cleanly with 143
+    assert bench.proc.poll() is None
+    bench.proc.send_signal(signal.SIGTERM)
+    assert bench.proc.wait(20) == 143
+
+
+def test_killed_agent_restores_its_map_from_the_checkpoint(bench):
+    bench.wait(lambda: bench.stats, 30, "first stats")
+    bench.drive_step(20)
+    bench.wait(lambda: (s := bench.last_stats()) and s["landmarks"] == 2, 30, "two landmarks")
+    time.sleep(1.2)  # at least one checkpoint
+    bench.proc.kill()
+    bench.proc.wait(10)
+    bench.stats.clear()
+    bench.start_agent()
+    st = bench.wait(lambda: (s := bench.last_stats()) and s, 30, "stats after restart")
+    assert st["restored_from_checkpoint"] is True and st["landmarks"] == 2
+    bench.drive_step(5)
+    st = bench.wait(lambda: (s := bench.last_stats()) and s["steps"] > 0 and s, 30, "steps after restart")
+    assert st["landmarks"] == 2
+
+
+def test_agent_survives_a_simulator_restart(tmp_path):
+    """Real `fleet sim` killed and started again on the same port: the agent reconnects, keeps
+    its map, re-anchors its odometry (the new simulator's time starts at 0) and maps on."""
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    log = open(tmp_path / "agent.log", "w")
+    agent = subprocess.Popen(fleet_cmd("agent", str(ROOT / "fleet.toml"), "--robot", "turtlebot2", "--connect", ep),
+                             stdout=log, stderr=subprocess.STDOUT)
+    obs = bus.open_session(bus.NetConfig(connect=(ep,)))
+    stats: list[dict] = []
+    sub = obs.declare_subscriber(keys.stats("turtlebot2"), lambda s: stats.append(msgpack.unpackb(s.payload.to_bytes())))
+    sims = []
+
+    def start_sim():
+        p = subprocess.Popen(fleet_cmd("sim", str(ROOT / "fleet.toml"), "--listen", ep, "--duration", "0"),
+                             stdout=open(tmp_path / f"sim{len(sims)}.log", "w"), stderr=subprocess.STDOUT)
+        sims.append(p)
+        return p
+
+    def wait(cond, timeout, what):
+        end = time.time() + timeout
+        while time.time() < end:
+            v = cond()
+            if v:
+                return v
+            assert agent.poll() is None, (tmp_path / "agent.log").read_text()[-3000:]
+            time.sleep(0.2)
+        raise AssertionError(f"timed out: {what}\n" + (tmp_path / "agent.log").read_text()[-3000:])
+
+    try:
+        start_sim()
+        st = wait(lambda: stats and stats[-1]["landmarks"] >= 2 and stats[-1]["steps"] > 40 and stats[-1], 60,
+                  "landmarks before the restart")
+        n_before, steps_before = st["landmarks"], st["steps"]
+        sims[0].kill()
+        sims[0].wait(10)
+        time.sleep(1.0)
+        start_sim()
+        st = wait(lambda: stats and stats[-1]["odom_resets"] >= 1 and stats[-1]["steps"] > steps_before + 20 and stats[-1],
+                  60, "steps after the restart")
+        assert st["landmarks"] >= n_before
+        assert agent.poll() is None
+    finally:
+        for p in sims:
+            if p.poll() is None:
+                p.terminate()
+                p.wait(10)
+        agent.terminate()
+        agent.wait(15)
+        obs.close()
