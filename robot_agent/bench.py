@@ -93,6 +93,17 @@ def run_one(kind: str, n: int, obs_per_step: int = 4, timed_steps: int = 200, ma
     tracemalloc.stop()
     del clone, base
     out["bytes_per_landmark"] = float(size / max(1, f.n_landmarks))
+    # the fixed part (an empty filter: Python objects, config, noise matrices) and the slope
+    gc.collect()
+    tracemalloc.start()
+    e0 = tracemalloc.get_traced_memory()[0]
+    empty = _deep_copy_filter(SEIF(pose0=pose0, Q=Q, config=SEIFConfig(max_active=max_active)) if kind == "seif"
+                              else EKF(pose0=pose0, Q=Q))
+    fixed = tracemalloc.get_traced_memory()[0] - e0
+    tracemalloc.stop()
+    del empty
+    out["fixed_bytes"] = int(fixed)
+    out["bytes_per_landmark_marginal"] = float((size - fixed) / max(1, f.n_landmarks))
     if kind == "seif":
         out["stored_blocks"] = int(f.nnz_blocks())
         out["active"] = len(f.active_ids)

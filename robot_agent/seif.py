@@ -92,7 +92,7 @@ class SEIF:
         Q: np.ndarray | None = None,
         config: SEIFConfig | None = None,
         R: np.ndarray | None = None,
-        capacity: int = 16,
+        capacity: int = 4,
     ) -> None:
         """Start at ``pose0`` with covariance ``pose_cov0`` (default: tiny, i.e. the frame's origin).
 
@@ -126,7 +126,7 @@ class SEIF:
         # robot-landmark links: slot -> 3x2 block Omega[x, m_slot] (the active set)
         self._Oxm: dict[int, np.ndarray] = {}
         # landmark-landmark links: 2x2 blocks Omega[i, j] with i < j in a pool; adjacency table
-        self._pool = np.zeros((4 * cap, 2, 2))
+        self._pool = np.zeros((2 * cap, 2, 2))
         self._npool = 0
         self._free: list[int] = []
         self._D = 8
