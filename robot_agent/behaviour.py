@@ -29,6 +29,9 @@ class DriveLimits:
     robot_clearance_m: float = 0.75
     reach_m: float = 0.08
     turn_in_place_rad: float = 0.12
+    # turning in place at a moderate rate: wheel-odometry heading noise grows with the turn
+    # rate (sigma_w proportional to |w| per sample), so a slower turn drifts less per radian
+    turn_in_place_rps: float = 0.8
 
 
 def depth_clearance(depth: np.ndarray, band: float = 0.4) -> tuple[float, float, float]:
@@ -124,13 +127,14 @@ class Waypoints(Behaviour):
                     return 0.0, 0.0
             return self.command(pose, clearance, robot_ahead_m)
         err = wrap_angle(math.atan2(d[1], d[0]) - pose[2])
+        w_turn = min(lim.max_turn_rps, lim.turn_in_place_rps)
         if self.turning:
             if abs(err) > 0.5 * lim.turn_in_place_rad:
-                return self._safe(0.0, float(np.clip(2.5 * err, -lim.max_turn_rps, lim.max_turn_rps)), clearance, robot_ahead_m)
+                return self._safe(0.0, float(np.clip(2.5 * err, -w_turn, w_turn)), clearance, robot_ahead_m)
             self.turning = False
         if abs(err) > 4 * lim.turn_in_place_rad and dist > 3 * lim.reach_m:
             self.turning = True
-            return self._safe(0.0, float(np.clip(2.5 * err, -lim.max_turn_rps, lim.max_turn_rps)), clearance, robot_ahead_m)
+            return self._safe(0.0, float(np.clip(2.5 * err, -w_turn, w_turn)), clearance, robot_ahead_m)
         v = min(lim.max_speed_mps, 0.8 * dist + 0.05)
         return self._safe(v, 2.0 * err, clearance, robot_ahead_m)
 
