@@ -178,28 +178,24 @@ class Agent:
                 except queue.Full:
                     self.drops.drop(keys.detections(n), "self", "detections queue full")
 
-        def on_peer_landmarks(sample):
-            key, m = dec_lm(sample)
-            peer = keys.robot_of(key)
-            if m is not None and peer and peer != n:
-                with self.lock:
-                    self.peers.on_landmarks(peer, m.ids, m.version, m.frame)
+        def from_peer(decoder, apply):
+            """A callback for a peer's agent key: decode, then apply(peer, msg) under the lock."""
+            def callback(sample):
+                key, m = decoder(sample)
+                peer = keys.robot_of(key)
+                if m is not None and peer and peer != n:
+                    with self.lock:
+                        apply(peer, m)
+            return callback
 
-        def on_peer_pose(sample):
-            key, m = dec_pose(sample)
-            peer = keys.robot_of(key)
-            if m is not None and peer and peer != n:
-                with self.lock:
-                    self.peers.on_pose(peer, m.stamp, m.pose, m.pose_cov)
+        def sightings_of_self(peer, m):
+            for d in m.detections:
+                if d.robot == n:
+                    self.peers.on_sighting(m.stamp, peer, n, d.range, d.bearing)
 
-        def on_peer_detections(sample):
-            key, m = dec_det(sample)
-            peer = keys.robot_of(key)
-            if m is not None and peer and peer != n:
-                with self.lock:
-                    for d in m.detections:
-                        if d.robot == n:
-                            self.peers.on_sighting(m.stamp, peer, n, d.range, d.bearing)
+        on_peer_landmarks = from_peer(dec_lm, lambda peer, m: self.peers.on_landmarks(peer, m.ids, m.version, m.frame))
+        on_peer_pose = from_peer(dec_pose, lambda peer, m: self.peers.on_pose(peer, m.stamp, m.pose, m.pose_cov))
+        on_peer_detections = from_peer(dec_det, sightings_of_self)
 
         def on_query(query):
             with self.lock:
