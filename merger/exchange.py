@@ -93,7 +93,7 @@ class PeerState:
 
 class PeerBook:
     def __init__(self, self_name: str, Q_sighting: np.ndarray, min_common: int = 2,
-                 min_interval_s: float = 1.0, refresh_s: float = 4.0, max_sightings: int = 400) -> None:
+                 min_interval_s: float = 1.0, refresh_s: float = 2.0, max_sightings: int = 400) -> None:
         self.self_name = self_name
         self.Q_sighting = np.asarray(Q_sighting, dtype=float)
         self.min_common = min_common

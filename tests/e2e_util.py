@@ -65,7 +65,8 @@ class Experiment:
     def __init__(self, fleet: Path, workdir: Path, lockstep: bool = True, agent_args=(), sim_args=()) -> None:
         self.fleet, self.workdir = Path(fleet), Path(workdir)
         self.cfg = config.load(self.fleet)
-        self.ep = f"tcp/127.0.0.1:{free_port()}"
+        self.ep = f"tcp/127.0.0.1:{free_port()}"    # where the simulator listens
+        self.hub = f"tcp/127.0.0.1:{free_port()}"   # where this observer listens (agents connect here too)
         self.lockstep, self.agent_args, self.sim_args = lockstep, list(agent_args), list(sim_args)
         self.obs = Observed()
         self.procs: dict[str, subprocess.Popen] = {}
@@ -73,7 +74,7 @@ class Experiment:
         self.logs.mkdir(parents=True, exist_ok=True)
 
     def start_agent(self, name: str, state_dir: Path | None = None) -> subprocess.Popen:
-        args = ["agent", str(self.fleet), "--robot", name, "--connect", self.ep, *self.agent_args]
+        args = ["agent", str(self.fleet), "--robot", name, "--connect", self.ep, "--connect", self.hub, *self.agent_args]
         if state_dir is not None:
             args += ["--state-dir", str(state_dir)]
         p = subprocess.Popen(fleet_cmd(*args), stdout=open(self.logs / f"{name}.log", "a"), stderr=subprocess.STDOUT)
@@ -81,20 +82,34 @@ class Experiment:
         return p
 
     def start(self) -> None:
-        self.session = bus.open_session(bus.NetConfig(connect=(self.ep,)))
+        self.session = bus.open_session(bus.NetConfig(listen=(self.hub,), connect=(self.ep,)))
         self.subs = [self.session.declare_subscriber(k, self.obs.on_sample)
                      for k in ("robot/*/map", "robot/*/merged", "robot/*/stats", "sim/truth/*", keys.SIM_CLOCK)]
         for r in self.cfg.robots:
             self.start_agent(r.name, self.workdir / "state" / r.name)
-        time.sleep(1.0)
-        sim = ["sim", str(self.fleet), "--listen", self.ep, *self.sim_args]
+        self.wait_alive({r.name for r in self.cfg.robots})
+        sim = ["sim", str(self.fleet), "--listen", self.ep, "--connect", self.hub, *self.sim_args]
         if self.lockstep:
             sim += ["--lockstep", "--rtf", "0"]
         self.procs["sim"] = subprocess.Popen(fleet_cmd(*sim), stdout=open(self.logs / "sim.log", "w"), stderr=subprocess.STDOUT)
 
+    def wait_alive(self, names: set[str], timeout_s: float = 60.0) -> None:
+        """Until every agent's liveliness token is up: a lockstep simulator started then paces
+        all of them from t = 0, which makes the run reproducible."""
+        end = time.time() + timeout_s
+        while time.time() < end:
+            alive = {keys.robot_of(str(r.ok.key_expr)) for r in self.session.liveliness().get(keys.ALL_ROBOTS_ALIVE, timeout=1.0)
+                     if r.ok is not None}
+            if names <= alive:
+                return
+            for n in names:
+                assert self.procs[n].poll() is None, self.log(n)[-3000:]
+            time.sleep(0.2)
+        raise AssertionError(f"agents not alive after {timeout_s} s: {names}")
+
     def wait_sim(self, timeout_s: float = 400.0) -> int:
         rc = self.procs["sim"].wait(timeout=timeout_s)
-        time.sleep(2.0)  # the agents' last map and merge rounds
+        time.sleep(5.0)  # the agents' last map and merge rounds, on the final posteriors
         return rc
 
     def stop(self) -> None:
