@@ -32,6 +32,15 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def parse_args(parser, argv):
+    """``parser.parse_args(argv)``, or the exit status instead of raising SystemExit:
+    0 after ``--help``, 2 for bad arguments (the contract's status for bad input)."""
+    try:
+        return parser.parse_args(argv)
+    except SystemExit as e:
+        return 2 if e.code else 0
+
+
 def _usage() -> str:
     lines = ["usage: fleet COMMAND [ARGS...]", "", "commands:"]
     for name, (_, summary) in COMMANDS.items():

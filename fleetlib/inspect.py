@@ -24,6 +24,7 @@ from collections import defaultdict
 from . import keys, msgs
 from .bus import NetConfig, open_session, payload_bytes
 from .errors import ConfigError, MessageError
+from .cli import parse_args
 
 log = logging.getLogger(__name__)
 
@@ -60,10 +61,8 @@ def _open(args) -> object:
 
 
 def _parse(ap: argparse.ArgumentParser, argv):
-    try:
-        return ap.parse_args(argv), 0
-    except SystemExit as e:
-        return None, (2 if e.code else 0)
+    args = parse_args(ap, argv)
+    return (None, args) if isinstance(args, int) else (args, 0)
 
 
 class _Interrupt:

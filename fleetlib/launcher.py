@@ -43,6 +43,7 @@ from .bus import NetConfig, open_session
 from .config import FleetCfg, load
 from .errors import ConfigError, MrslamError
 from .recorder import DEFAULT_CAMERA_HZ, RunRecorder, write_json_atomic
+from .cli import parse_args
 
 log = logging.getLogger("fleetlib.launcher")
 
@@ -439,10 +440,9 @@ class _Signals:
 
 def up_main(argv: list[str] | None = None) -> int:
     ap = _parser()
-    try:
-        args = ap.parse_args(argv)
-    except SystemExit as e:
-        return int(e.code or 0) and 2
+    args = parse_args(ap, argv)
+    if isinstance(args, int):
+        return args
     try:
         cfg = load(args.fleet)
     except ConfigError as e:

@@ -47,6 +47,7 @@ from .config import FleetCfg, load
 from .errors import ConfigError, MrslamError
 from .launcher import ChildSpec, Progress, Supervisor, _Signals, _cli, _fetch_posteriors, free_port
 from .recorder import RunRecorder, read_mcap, write_json_atomic
+from .cli import parse_args
 
 log = logging.getLogger("fleetlib.replay")
 
@@ -183,10 +184,9 @@ class _Waiter:
 
 def main(argv: list[str] | None = None) -> int:
     ap = _parser()
-    try:
-        args = ap.parse_args(argv)
-    except SystemExit as e:
-        return int(e.code or 0) and 2
+    args = parse_args(ap, argv)
+    if isinstance(args, int):
+        return args
     rec_path = Path(args.recording)
     if rec_path.is_dir():
         rec_path = rec_path / "recording.mcap"

@@ -42,6 +42,7 @@ import numpy as np
 
 from . import se2
 from .errors import MrslamError
+from .cli import parse_args
 
 log = logging.getLogger("fleetlib.report")
 
@@ -626,10 +627,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("run_dir", help="a run directory written by `fleet up`, `fleet replay` or `fleet dataset`")
     ap.add_argument("--no-sparsification", action="store_true", help="skip the offline sparsification re-runs")
     ap.add_argument("--json", action="store_true", help="print report.json on stdout instead of the table")
-    try:
-        args = ap.parse_args(argv)
-    except SystemExit as e:
-        return int(e.code or 0) and 2
+    args = parse_args(ap, argv)
+    if isinstance(args, int):
+        return args
     try:
         rep = build(args.run_dir, sparsification=not args.no_sparsification)
     except ReportError as e:

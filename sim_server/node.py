@@ -40,6 +40,7 @@ from fleetlib.errors import MessageError, SimError
 
 from .robot import KOBUKI, within_limits
 from .sim import Simulator, StepOutput
+from fleetlib.cli import parse_args
 
 log = logging.getLogger("sim_server")
 
@@ -338,10 +339,9 @@ def main(argv: list[str] | None = None) -> int:
     import zenoh
 
     ap = _parser()
-    try:
-        args = ap.parse_args(argv)
-    except SystemExit as e:
-        return int(e.code or 0) and 2
+    args = parse_args(ap, argv)
+    if isinstance(args, int):
+        return args
     cfg = load(args.fleet)
     if args.rtf is not None and args.rtf < 0:
         print("fleet sim: --rtf must be >= 0", file=sys.stderr)
