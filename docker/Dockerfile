@@ -8,6 +8,7 @@ WORKDIR /opt/mrslam
 # The project and nothing else (see .dockerignore-free COPY list below).
 COPY pyproject.toml README.md ./
 COPY fleetlib ./fleetlib
+COPY fleet ./fleet
 COPY sim_server ./sim_server
 COPY robot_agent ./robot_agent
 COPY merger ./merger

@@ -3,7 +3,7 @@
 - ``waypoints``: world-frame waypoints converted once into the map frame with the start
   pose from the fleet file (the only use of the start pose); turn in place towards the
   next waypoint, then drive straight to it with heading correction; stop at the last one
-  (or loop). This is the motion that ``fleetlib.visibility.planned_poses`` assumes.
+  (or loop). This is the motion that ``fleet.visibility.planned_poses`` assumes.
 - ``spin``: turn in place. ``wander``: drive forward, turn away from obstacles seen in the
   depth image. ``teleop``: publish nothing.
 - Safety, for every behaviour that drives: stop forward motion when the depth image

@@ -40,7 +40,7 @@ from fleetlib.errors import MessageError, SimError
 
 from .robot import KOBUKI, within_limits
 from .sim import Simulator, StepOutput
-from fleetlib.cli import parse_args
+from fleetlib.cliargs import parse_args
 
 log = logging.getLogger("sim_server")
 

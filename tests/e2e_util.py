@@ -24,7 +24,7 @@ def free_port() -> int:
 
 
 def fleet_cmd(*args: str) -> list[str]:
-    return [sys.executable, "-m", "fleetlib.cli", *args]
+    return [sys.executable, "-m", "fleet", *args]
 
 
 @dataclass

@@ -18,7 +18,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from fleetlib import cli, config
+from fleetlib import config
+
+from fleet import cli
 from fleetlib.config import (
     MARKER_COLOR_MIN_DIST,
     MARKER_MARKER_MIN_DIST,
@@ -470,5 +472,5 @@ def test_checks_are_pure_functions_on_structs():
 
 def test_config_modules_are_pure():
     code = ("import sys; sys.modules['zenoh'] = None; sys.modules['pybullet'] = None; "
-            "import fleetlib.config, fleetlib.visibility, fleetlib.config_cli")
+            "import fleetlib.config, fleet.visibility, fleet.new, fleet.check")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=pathlib.Path(__file__).resolve().parent.parent)

@@ -1,6 +1,6 @@
 """The default fleet.toml is the seed's world and its robots see what the seed says.
 
-Each robot's planned path (``fleetlib.visibility.planned_poses``: start pose, turn in place
+Each robot's planned path (``fleet.visibility.planned_poses``: start pose, turn in place
 to face each waypoint, straight lines between them) is sampled, and at every sample:
 - "surely visible": the centre of the target inside a cone 6 deg narrower than the
   camera's, 0.6 .. 4.7 m deep, with every occluder grown by 5 cm (other robots included,
@@ -21,9 +21,11 @@ import tomllib
 import msgspec
 import pytest
 
-from fleetlib import cli, config
-from fleetlib.config_cli import SEED_WORLD_TOML
-from fleetlib.visibility import Seen, planned_poses, pose_at, visible
+from fleetlib import config
+
+from fleet import cli
+from fleet.new import SEED_WORLD_TOML
+from fleet.visibility import Seen, planned_poses, pose_at, visible
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 FLEET = ROOT / "fleet.toml"

@@ -1,4 +1,4 @@
-"""fleetlib.evaluate: metrics on synthetic trajectories and maps with known answers."""
+"""fleet.evaluate: metrics on synthetic trajectories and maps with known answers."""
 
 import json
 import math
@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 
-from fleetlib import evaluate as ev
+from fleet import evaluate as ev
 from fleetlib.se2 import compose, inverse, rot, transform_points
 
 

@@ -89,7 +89,7 @@ def test_fleet_up_three_robots_survives_a_killed_agent(tmp_path):
     ep = f"tcp/127.0.0.1:{free_port()}"
     out = open(tmp_path / "up.out", "w")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "fleetlib.cli", "up", str(THREE), "--duration", "40", "--run-dir", str(rd),
+        [sys.executable, "-m", "fleet", "up", str(THREE), "--duration", "40", "--run-dir", str(rd),
          "--listen", ep, "--no-progress", "--grace", "15"],
         stdout=out, stderr=subprocess.STDOUT, cwd=tmp_path,
     )
@@ -187,7 +187,7 @@ def _start_up(tmp_path: Path, name: str):
     rd = tmp_path / name
     out = open(tmp_path / f"{name}.out", "w")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "fleetlib.cli", "up", str(fleet_file), "--run-dir", str(rd), "--listen",
+        [sys.executable, "-m", "fleet", "up", str(fleet_file), "--run-dir", str(rd), "--listen",
          f"tcp/127.0.0.1:{free_port()}", "--no-progress", "--grace", "10"],
         stdout=out, stderr=subprocess.STDOUT, cwd=tmp_path)
     return proc, rd, out

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fleetlib import replay
+from fleet import replay
 from fleetlib.config import load, loads
 
 pytestmark = pytest.mark.slow
@@ -34,7 +34,7 @@ def free_port() -> int:
 
 
 def fleet(*args: str, cwd: Path, timeout: float = 240) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "fleetlib.cli", *args], cwd=cwd, capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "fleet", *args], cwd=cwd, capture_output=True, text=True,
                           timeout=timeout)
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from fleetlib import config
-from fleetlib.launcher import ChildSpec, Supervisor, choose_listen, port_taken, split_tcp, up_main
+from fleet.launcher import ChildSpec, Supervisor, choose_listen, port_taken, split_tcp, up_main
 
 PY = sys.executable
 EXIT3 = [PY, "-c", "import sys; sys.exit(3)"]
@@ -156,7 +156,7 @@ def test_bad_fleet_file_exits_2_before_starting_anything(tmp_path, capsys):
 def test_progress_view_renders_on_a_terminal_and_as_lines():
     import io
 
-    from fleetlib.launcher import Progress
+    from fleet.launcher import Progress
 
     class Tty(io.StringIO):
         def isatty(self):

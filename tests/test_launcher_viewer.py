@@ -15,7 +15,7 @@ from fleetlib.bus import NetConfig, open_session
 
 foxglove = pytest.importorskip("foxglove", reason="foxglove-sdk is not installed (pip install 'mrslam[viewer]')")
 
-from fleetlib.viewer import LiveViewer, ellipse_points  # noqa: E402
+from fleet.viewer import LiveViewer, ellipse_points  # noqa: E402
 
 
 def free_port() -> int:

@@ -152,13 +152,13 @@ def test_pure_cores_import_without_zenoh():
     import sys
 
     code = ("import sys; sys.modules['zenoh'] = None\n"
-            "import datasets.mrclam, datasets.offline, robot_agent.gating, fleetlib.evaluate\n")
+            "import datasets.mrclam, datasets.offline, robot_agent.gating, fleet.evaluate\n")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert p.returncode == 0, p.stderr
 
 
 def test_cli_bad_input_exits_2(tmp_path, capsys):
-    from fleetlib import cli
+    from fleet import cli
 
     assert cli.main(["dataset", "mrclam", str(tmp_path / "missing"), "--offline", "--run-dir", str(tmp_path / "r")]) == 2
     if os.path.isdir(DATASET1):

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from datasets import mrclam, offline
-from fleetlib import evaluate as ev
+from fleet import evaluate as ev
 
 from test_mrclam import DATASET1, need_data
 
@@ -37,18 +37,18 @@ DURATION_S = 180.0
 
 def test_live_replay_two_robots_within_bounds_of_ekf(tmp_path):
     run = tmp_path / "run"
-    cmd = [sys.executable, "-m", "fleetlib.cli", "dataset", "mrclam", DATASET1, "--robots", "1,2",
+    cmd = [sys.executable, "-m", "fleet", "dataset", "mrclam", DATASET1, "--robots", "1,2",
            "--duration", str(DURATION_S), "--speed", "10", "--initial-pose", "known", "--run-dir", str(run)]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert p.returncode == 0, p.stderr[-3000:]
     for n in ("robot1", "robot2"):
         for f in ("estimate.tum", "map.json", "stats.json", "truth.tum", "start_pose.json"):
             assert (run / "robots" / n / f).exists(), (n, f)
-    from fleetlib.recorder import read_mcap
+    from fleet.recorder import read_mcap
 
     topics = {t for t, _s, _lt, _d in read_mcap(run / "recording.mcap")}
     assert {"robot/robot1/odom", "robot/robot2/detections", "robot/robot1/map", "sim/truth/robot2"} <= topics
-    p = subprocess.run([sys.executable, "-m", "fleetlib.cli", "eval", str(run), "--json"],
+    p = subprocess.run([sys.executable, "-m", "fleet", "eval", str(run), "--json"],
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
     live = json.loads(p.stdout)

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from datasets import mrclam, offline
-from fleetlib import evaluate as ev
+from fleet import evaluate as ev
 from fleetlib.se2 import between, wrap_angle
 
 from test_mrclam import DATASET1, need_data
@@ -115,7 +115,7 @@ def test_gate_rejects_injected_gross_outliers(ds300):
 def test_cli_offline_then_eval_json_contract(tmp_path):
     run = tmp_path / "run"
     env = dict(os.environ)
-    cmd = [sys.executable, "-m", "fleetlib.cli", "dataset", "mrclam", DATASET1, "--offline", "--robots", "1,2",
+    cmd = [sys.executable, "-m", "fleet", "dataset", "mrclam", DATASET1, "--offline", "--robots", "1,2",
            "--duration", "60", "--filters", "seif,ekf", "--no-batch", "--initial-pose", "unknown",
            "--run-dir", str(run)]
     p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
@@ -130,7 +130,7 @@ def test_cli_offline_then_eval_json_contract(tmp_path):
     assert [r.name for r in cfg.robots] == ["robot1", "robot2"] and cfg.sensors.camera.enabled is False
     assert {lm.id for lm in cfg.world.landmarks} == set(range(6, 21))
     assert json.loads((run / "run.json").read_text())["kind"] == "mrclam"
-    p = subprocess.run([sys.executable, "-m", "fleetlib.cli", "eval", str(run), "--truth", DATASET1, "--json"],
+    p = subprocess.run([sys.executable, "-m", "fleet", "eval", str(run), "--truth", DATASET1, "--json"],
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)

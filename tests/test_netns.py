@@ -154,10 +154,10 @@ def test_sim_and_agents_in_separate_network_namespaces(tmp_path):
             return p
 
         start(router_ns, "router", "-c", ROUTER, *[f"tcp/10.200.{k}.1:{PORT}" for k in leaf_ns])
-        start(leaf_ns[4], "sim", "-m", "fleetlib.cli", "sim", str(fleet), "--listen", f"tcp/10.200.4.2:{PORT}",
+        start(leaf_ns[4], "sim", "-m", "fleet", "sim", str(fleet), "--listen", f"tcp/10.200.4.2:{PORT}",
               "--connect", f"tcp/10.200.4.1:{PORT}", "--duration", "0")
         for k, name in zip((1, 2), ROBOTS):
-            start(leaf_ns[k], f"agent-{name}", "-m", "fleetlib.cli", "agent", str(fleet), "--robot", name,
+            start(leaf_ns[k], f"agent-{name}", "-m", "fleet", "agent", str(fleet), "--robot", name,
                   "--listen", f"tcp/10.200.{k}.2:0", "--connect", f"tcp/10.200.{k}.1:{PORT}")
         obs = subprocess.run(
             ["ip", "netns", "exec", leaf_ns[3], sys.executable, "-c", OBSERVER, "tcp/10.200.3.2:0",

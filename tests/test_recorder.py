@@ -10,8 +10,8 @@ import numpy as np
 from mcap.reader import make_reader
 
 from fleetlib import keys, msgs
-from fleetlib.recorder import RunRecorder, read_mcap, tum_line
-from fleetlib.report import read_tum
+from fleet.recorder import RunRecorder, read_mcap, tum_line
+from fleet.report import read_tum
 
 
 def _camera(stamp: float, frame: int) -> bytes:

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from fleetlib import report
-from fleetlib.recorder import tum_line
+from fleet import report
+from fleet.recorder import tum_line
 
 FLEET = """
 [[world.walls]]

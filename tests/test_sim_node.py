@@ -70,7 +70,7 @@ def wait_for(cond, timeout_s: float = DEADLINE_S, what: str = "condition", poll_
 
 
 def fleet(*args) -> list[str]:
-    return [sys.executable, "-m", "fleetlib.cli", *args]
+    return [sys.executable, "-m", "fleet", *args]
 
 
 class SimProc:

@@ -11,34 +11,25 @@ import importlib
 import logging
 import sys
 
-from .errors import ConfigError
+from fleetlib.errors import ConfigError
 
 # name -> (module, summary). Modules are imported lazily so `fleet check` stays fast.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "check": ("fleetlib.config_cli:check_main", "validate a fleet file (exit 2 with every error)"),
-    "new": ("fleetlib.config_cli:new_main", "write a fleet file for N robots"),
-    "up": ("fleetlib.launcher:up_main", "start the simulator and one agent per robot; write the run directory"),
+    "check": ("fleet.check:check_main", "validate a fleet file (exit 2 with every error)"),
+    "new": ("fleet.new:new_main", "write a fleet file for N robots"),
+    "up": ("fleet.launcher:up_main", "start the simulator and one agent per robot; write the run directory"),
     "sim": ("sim_server.node:main", "run the pybullet simulator server for a fleet file"),
     "agent": ("robot_agent.node:main", "run one robot's agent: perception, SEIF, merging"),
-    "keys": ("fleetlib.inspect:keys_main", "list live key expressions with rate and size"),
-    "echo": ("fleetlib.inspect:echo_main", "print decoded messages of a key expression"),
-    "drive": ("fleetlib.inspect:drive_main", "drive one robot: fleet drive NAME V W"),
-    "report": ("fleetlib.report:main", "rebuild the figures and tables of a run directory"),
-    "replay": ("fleetlib.replay:main", "play a recording's sensor keys back into fresh agents"),
-    "dataset": ("datasets.cli:main", "replay a real dataset (mrclam) through the agents"),
-    "eval": ("fleetlib.evaluate:main", "errors against ground truth for a run directory"),
-    "bench": ("fleetlib.bench:main", "benchmarks (seif, consistency, sim); one JSON object on stdout"),
-    "demo": ("fleetlib.demo:main", "SEIF demo on a simulated landmark world, with figures"),
+    "keys": ("fleet.inspect:keys_main", "list live key expressions with rate and size"),
+    "echo": ("fleet.inspect:echo_main", "print decoded messages of a key expression"),
+    "drive": ("fleet.inspect:drive_main", "drive one robot: fleet drive NAME V W"),
+    "report": ("fleet.report:main", "rebuild the figures and tables of a run directory"),
+    "replay": ("fleet.replay:main", "play a recording's sensor keys back into fresh agents"),
+    "dataset": ("fleet.dataset:main", "replay a real dataset (mrclam) through the agents"),
+    "eval": ("fleet.evaluate:main", "errors against ground truth for a run directory"),
+    "bench": ("fleet.bench:main", "benchmarks (seif, consistency, sim); one JSON object on stdout"),
+    "demo": ("fleet.demo:main", "SEIF demo on a simulated landmark world, with figures"),
 }
-
-
-def parse_args(parser, argv):
-    """``parser.parse_args(argv)``, or the exit status instead of raising SystemExit:
-    0 after ``--help``, 2 for bad arguments (the contract's status for bad input)."""
-    try:
-        return parser.parse_args(argv)
-    except SystemExit as e:
-        return 2 if e.code else 0
 
 
 def _usage() -> str:

@@ -24,10 +24,10 @@ from collections import defaultdict
 
 import numpy as np
 
-from . import keys, msgs, se2
-from .errors import MessageError
+from fleetlib import keys, msgs, se2
+from fleetlib.errors import MessageError
 
-log = logging.getLogger("fleetlib.viewer")
+log = logging.getLogger("fleet.viewer")
 
 CHI2_2DOF_95 = 5.991464547107979
 CAMERA_HZ = 2.0

@@ -41,15 +41,15 @@ from pathlib import Path
 
 import msgspec
 
-from . import keys, msgs
-from .bus import NetConfig, open_session
-from .config import FleetCfg, load
-from .errors import ConfigError, MrslamError
+from fleetlib import keys, msgs
+from fleetlib.bus import NetConfig, open_session
+from fleetlib.config import FleetCfg, load
+from fleetlib.errors import ConfigError, MrslamError
 from .launcher import ChildSpec, Progress, Supervisor, _Signals, _cli, _fetch_posteriors, free_port
 from .recorder import RunRecorder, read_mcap, write_json_atomic
-from .cli import parse_args
+from fleetlib.cliargs import parse_args
 
-log = logging.getLogger("fleetlib.replay")
+log = logging.getLogger("fleet.replay")
 
 STEP_TIMEOUT_S = 10.0
 STALE_S = 0.15    # robot_agent.node: an idle agent steps on odometry alone after this much simulated time

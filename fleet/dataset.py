@@ -23,10 +23,10 @@ import numpy as np
 
 from fleetlib import config as fconfig
 from fleetlib.errors import ConfigError
-from fleetlib.evaluate import tum_lines
+from .evaluate import tum_lines
 from fleetlib.se2 import compose, inverse, rot, transform_points
 
-from . import mrclam
+from datasets import mrclam
 
 log = logging.getLogger("datasets")
 
@@ -247,7 +247,7 @@ def main(argv: list[str] | None = None) -> int:
     duration_s = ds.duration_s
     run_dir = args.run_dir or os.path.join("runs", time.strftime("mrclam-%Y%m%d-%H%M%S"))
     os.makedirs(os.path.join(run_dir, "logs"), exist_ok=True)
-    from .offline import NoiseModel
+    from datasets.offline import NoiseModel
 
     noise = NoiseModel()
     listen = args.listen or [f"tcp/127.0.0.1:{free_port()}"]
@@ -262,13 +262,13 @@ def main(argv: list[str] | None = None) -> int:
                  name, st["scans"], st["landmark_measurements"], st["robot_measurements"], st["unknown_barcode_rows"])
     if args.offline:
         return run_offline(run_dir, ds, args, noise)
-    from . import replay
+    from . import dataset_replay as replay
 
     return replay.run_live(run_dir, ds, args, listen, connect)
 
 
 def run_offline(run_dir: str, ds: mrclam.Dataset, args, noise) -> int:
-    from . import offline
+    from datasets import offline
 
     kinds = [k.strip() for k in args.filters.split(",") if k.strip()]
     bad = [k for k in kinds if k not in offline.KINDS]

@@ -32,10 +32,10 @@ from typing import Any, Iterable
 
 import msgspec
 
-from . import keys, msgs
-from .errors import MessageError
+from fleetlib import keys, msgs
+from fleetlib.errors import MessageError
 
-log = logging.getLogger("fleetlib.recorder")
+log = logging.getLogger("fleet.recorder")
 
 DEFAULT_CAMERA_HZ = 2.0
 LIVELINESS_SCHEMA = "Liveliness/1"
@@ -144,7 +144,7 @@ class RunRecorder:
 
             self._mcap_file = open(self.run_dir / mcap_name, "wb")
             self._writer = Writer(self._mcap_file)
-            self._writer.start(profile="", library="mrslam fleetlib.recorder")
+            self._writer.start(profile="", library="mrslam fleet.recorder")
         self._thread = threading.Thread(target=self._drain, name="recorder", daemon=True)
         self._closed = False
         self._thread.start()

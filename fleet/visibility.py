@@ -18,7 +18,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
-from .config import ROBOT_RADIUS_M, FleetCfg
+from fleetlib.config import ROBOT_RADIUS_M, FleetCfg
 
 Point = tuple[float, float]
 

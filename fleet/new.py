@@ -1,7 +1,5 @@
-"""``fleet check`` and ``fleet new``: the fleet file's command-line shell.
+"""``fleet new``: write a fleet file.
 
-``fleet check [FLEET]`` loads a fleet file (``fleetlib.config.load``) and prints every
-problem as ``FILE:LINE: path.to.field: message`` (exit 2), or a one-line summary (exit 0).
 ``fleet new -n N`` writes a fleet file for N robots (the seed's MATLAB dialogue, section
 4.1): names, a layout (grid, circle or line) and a spacing, in the seed's walled world or
 an empty one. It refuses layouts whose robots would overlap or leave the world: the file is
@@ -16,9 +14,10 @@ import os
 import shlex
 import sys
 
-from . import config
-from .errors import ConfigError
-from .keys import is_valid_chunk
+from fleetlib import config
+from fleetlib.cliargs import parse_args
+from fleetlib.errors import ConfigError
+from fleetlib.keys import is_valid_chunk
 
 # The world of the default fleet.toml (the seed's section 3.6.1, Table 3.1), for `fleet new
 # --world default`. tests/test_default_world.py checks that it matches fleet.toml.
@@ -81,64 +80,6 @@ position = [1.8, -2.6]
 
 LAYOUTS = ("grid", "circle", "line")
 WORLDS = ("default", "empty")
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse that returns status 2 instead of exiting (the caller prints and returns)."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.print_usage(sys.stderr)
-        raise ConfigError([("<command line>", 0, self.prog, message)])
-
-
-def _parse(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespace | int:
-    try:
-        return parser.parse_args(argv)
-    except SystemExit as e:   # --help
-        return int(e.code or 0)
-    except ConfigError as e:
-        print(f"{parser.prog}: error: {e.problems[0][3]}", file=sys.stderr)
-        return 2
-
-
-# ---------------------------------------------------------------------------
-# fleet check
-# ---------------------------------------------------------------------------
-
-def summary(cfg: config.FleetCfg) -> str:
-    """One line about a valid fleet: robots, world, duration."""
-    (x0, y0), (x1, y1) = config.world_bounds(cfg)
-    names = ", ".join(r.name for r in cfg.robots)
-    return (f"{len(cfg.robots)} robot{'s' if len(cfg.robots) != 1 else ''} ({names}); "
-            f"{len(cfg.world.landmarks)} landmarks, {len(cfg.world.walls)} walls, "
-            f"{len(cfg.world.obstacles)} obstacles in [{x0:g}, {x1:g}] x [{y0:g}, {y1:g}] m; "
-            f"{cfg.sim.duration_s:g} s simulated, initial_pose {cfg.slam.initial_pose}")
-
-
-def check_main(argv: list[str]) -> int:
-    """``fleet check [FLEET]``: exit 0 with a summary, or 2 with every problem on stderr."""
-    p = _Parser(prog="fleet check", description="Validate a fleet file; print every problem as "
-                "FILE:LINE: path.to.field: message.")
-    p.add_argument("fleet", nargs="?", default="fleet.toml", help="the fleet file (default: ./fleet.toml)")
-    p.add_argument("-q", "--quiet", action="store_true", help="print nothing when the file is valid")
-    ns = _parse(p, argv)
-    if isinstance(ns, int):
-        return ns
-    if not os.path.exists(ns.fleet):
-        hint = " (FLEET defaults to ./fleet.toml; `fleet new -n N` writes one)" if ns.fleet == "fleet.toml" else ""
-        print(f"fleet check: no such fleet file: {ns.fleet}{hint}", file=sys.stderr)
-        return 2
-    try:
-        cfg = config.load(ns.fleet)
-    except ConfigError as e:
-        for f, line, path, msg in e.problems:
-            print(f"{f}:{line}: {path}: {msg}", file=sys.stderr)
-        n = len(e.problems)
-        print(f"fleet check: {n} problem{'s' if n != 1 else ''} in {ns.fleet}", file=sys.stderr)
-        return 2
-    if not ns.quiet:
-        print(f"{ns.fleet}: OK: {summary(cfg)}")
-    return 0
 
 
 # ---------------------------------------------------------------------------
@@ -225,7 +166,7 @@ def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
 
 def new_main(argv: list[str]) -> int:
     """``fleet new -n N [--names a,b] [--layout grid|circle|line] [--spacing M] [-o FILE]``."""
-    p = _Parser(prog="fleet new", description="Write a fleet file for N robots. It is checked like "
+    p = argparse.ArgumentParser(prog="fleet new", description="Write a fleet file for N robots. It is checked like "
                 "`fleet check` before it is written; layouts that overlap or leave the world are refused.")
     p.add_argument("-n", "--count", type=int, help="number of robots (default: the number of --names)")
     p.add_argument("--names", help="comma-separated robot names (default: turtlebot1..turtlebotN)")
@@ -245,7 +186,7 @@ def new_main(argv: list[str]) -> int:
     p.add_argument("--duration", type=float, default=120.0, metavar="S", help="simulated seconds (default: 120)")
     p.add_argument("-o", "--output", default="fleet.toml", help="output file, '-' for stdout (default: ./fleet.toml)")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
-    ns = _parse(p, argv)
+    ns = parse_args(p, argv)
     if isinstance(ns, int):
         return ns
 

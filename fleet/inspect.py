@@ -21,10 +21,10 @@ import threading
 import time
 from collections import defaultdict
 
-from . import keys, msgs
-from .bus import NetConfig, open_session, payload_bytes
-from .errors import ConfigError, MessageError
-from .cli import parse_args
+from fleetlib import keys, msgs
+from fleetlib.bus import NetConfig, open_session, payload_bytes
+from fleetlib.errors import ConfigError, MessageError
+from fleetlib.cliargs import parse_args
 
 log = logging.getLogger(__name__)
 
@@ -36,7 +36,7 @@ def default_connect() -> list[str]:
     """The sim's endpoint: ./fleet.toml's network.listen, else tcp/127.0.0.1:7447."""
     if os.path.exists("fleet.toml"):
         try:
-            from .config import load
+            from fleetlib.config import load
 
             listen = [ep for ep in load("fleet.toml").network.listen if not ep.endswith(":0")]
             if listen:

@@ -7,11 +7,11 @@ Publishes, in recorded-time order and scaled by ``--speed`` (recorded seconds si
   robots as ``robot: "robotK"``, with ``odom_pose`` = the odometry pose at the scan instant;
 - ``sim/clock`` (msgs.Clock, 10 Hz recorded), ``sim/truth/robotN`` (10 Hz, evaluation only) and
   ``sim/world`` (landmark truth and the robots' true start poses, once a second).
-It starts the agents as subprocesses (``python -m fleetlib.cli agent FLEET --robot robotN
+It starts the agents as subprocesses (``python -m fleet agent FLEET --robot robotN
 --connect EP``), waits for their liveliness tokens, replays, waits for each agent's map to
 catch up with the last scan, stops them (SIGINT, then SIGKILL after a grace period). The run
 directory (recording.mcap of every key expression, and robot/*/pose, map, merged, stats as
-files) is written by fleetlib.recorder.RunRecorder, as for ``fleet up``; truth.tum is then
+files) is written by fleet.recorder.RunRecorder, as for ``fleet up``; truth.tum is then
 rewritten from the dataset's full-rate groundtruth.
 """
 
@@ -30,9 +30,9 @@ import numpy as np
 from fleetlib import keys, msgs
 from fleetlib.bus import NetConfig, open_session
 
-from . import mrclam
+from datasets import mrclam
 
-log = logging.getLogger("datasets.replay")
+log = logging.getLogger("fleet.dataset_replay")
 
 CLOCK_HZ = 10.0
 TRUTH_HZ = 10.0
@@ -108,9 +108,9 @@ def run_live(run_dir: str, ds: mrclam.Dataset, args, listen: list[str], connect:
     except ImportError as e:
         print(f"fleet dataset: the live agent is not available ({e}); use --offline", file=sys.stderr)
         return 1
-    from fleetlib.recorder import RunRecorder
+    from .recorder import RunRecorder
 
-    from .cli import write_truth
+    from .dataset import write_truth
 
     fleet = os.path.join(run_dir, "fleet.toml")
     names = sorted(ds.robots, key=lambda n: ds.robots[n].subject)
@@ -132,7 +132,7 @@ def run_live(run_dir: str, ds: mrclam.Dataset, args, listen: list[str], connect:
         for n in names:
             lf = open(os.path.join(run_dir, "logs", f"agent-{n}.log"), "w")
             logs.append(lf)
-            cmd = [sys.executable, "-m", "fleetlib.cli", "agent", fleet, "--robot", n]
+            cmd = [sys.executable, "-m", "fleet", "agent", fleet, "--robot", n]
             for ep in listen:
                 cmd += ["--connect", ep]
             procs[n] = subprocess.Popen(cmd, stdout=lf, stderr=subprocess.STDOUT)

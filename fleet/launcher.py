@@ -2,7 +2,7 @@
 a progress view, and at the end a complete run directory (docs/run_dir.md).
 
 Process model (honcho/uvicorn style, plus restarts):
-- every child is ``sys.executable -m fleetlib.cli ...`` started without a shell, in its own
+- every child is ``sys.executable -m fleet ...`` started without a shell, in its own
   session (so a terminal Ctrl-C reaches only the launcher, which then stops the children
   in order), stdout and stderr to ``RUN_DIR/logs/<name>.log``;
 - an agent that exits (non-zero status or a signal) is restarted after an exponential
@@ -39,13 +39,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
 
-from .bus import NetConfig, open_session
-from .config import FleetCfg, load
-from .errors import ConfigError, MrslamError
+from fleetlib.bus import NetConfig, open_session
+from fleetlib.config import FleetCfg, load
+from fleetlib.errors import ConfigError, MrslamError
 from .recorder import DEFAULT_CAMERA_HZ, RunRecorder, write_json_atomic
-from .cli import parse_args
+from fleetlib.cliargs import parse_args
 
-log = logging.getLogger("fleetlib.launcher")
+log = logging.getLogger("fleet.launcher")
 
 BACKOFF_INITIAL_S = 0.5
 BACKOFF_MAX_S = 10.0
@@ -405,7 +405,7 @@ def default_run_dir(fleet_path: str, now: _dt.datetime | None = None) -> Path:
 
 
 def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "fleetlib.cli", *args]
+    return [sys.executable, "-m", "fleet", *args]
 
 
 class _Signals:
@@ -616,7 +616,7 @@ class Run:
 
 def _fetch_posteriors(session, names: list[str], rd: Path, timeout_s: float = 3.0) -> None:
     """Ask each agent's queryable ``robot/<name>/posterior`` and keep it in the run dir."""
-    from . import keys, msgs
+    from fleetlib import keys, msgs
 
     for n in names:
         try:

@@ -28,7 +28,7 @@ import sys
 
 import numpy as np
 
-from .se2 import compose, rot, transform_points, wrap_angle
+from fleetlib.se2 import compose, rot, transform_points, wrap_angle
 
 # ----------------------------------------------------------------------------- pure metrics
 

@@ -40,11 +40,11 @@ from typing import Any
 
 import numpy as np
 
-from . import se2
-from .errors import MrslamError
-from .cli import parse_args
+from fleetlib import se2
+from fleetlib.errors import MrslamError
+from fleetlib.cliargs import parse_args
 
-log = logging.getLogger("fleetlib.report")
+log = logging.getLogger("fleet.report")
 
 CHI2_2DOF_95 = 5.991464547107979
 
@@ -277,7 +277,7 @@ def information_matrix(r: RobotRun):
 
 def _recorded_inputs(run_dir: Path, name: str):
     """The robot's recorded odometry and detections, in recording order."""
-    from . import keys, msgs
+    from fleetlib import keys, msgs
     from .recorder import read_mcap
 
     path = run_dir / "recording.mcap"
@@ -573,7 +573,7 @@ def build(run_dir: str | os.PathLike, *, sparsification: bool = True, make_figur
     robots = [RobotRun(rd, n) for n in names]
     cfg = None
     if (rd / "fleet.toml").exists():
-        from .config import load
+        from fleetlib.config import load
 
         try:
             cfg = load(rd / "fleet.toml")
