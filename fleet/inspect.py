@@ -25,10 +25,11 @@ from fleetlib import keys, msgs
 from fleetlib.bus import NetConfig, open_session, payload_bytes
 from fleetlib.errors import ConfigError, MessageError
 from fleetlib.cliargs import parse_args
+from fleetlib.constants import DEFAULT_ENDPOINT
 
 log = logging.getLogger(__name__)
 
-FALLBACK_CONNECT = "tcp/127.0.0.1:7447"
+FALLBACK_CONNECT = DEFAULT_ENDPOINT
 BYTES_SHOWN = 32             # byte fields longer than this print as <N bytes>
 
 

@@ -44,6 +44,7 @@ from fleetlib.config import FleetCfg, load
 from fleetlib.errors import ConfigError, MrslamError
 from .recorder import DEFAULT_CAMERA_HZ, RunRecorder, write_json_atomic
 from fleetlib.cliargs import parse_args
+from fleetlib.constants import DEFAULT_ENDPOINT
 
 log = logging.getLogger("fleet.launcher")
 
@@ -280,7 +281,7 @@ def choose_listen(cfg: FleetCfg, listen: Sequence[str] | None) -> tuple[str, str
     """The simulator's endpoint, and a note when the fleet file's default port was taken."""
     if listen:
         return listen[0], None
-    ep = cfg.network.listen[0] if cfg.network.listen else "tcp/127.0.0.1:7447"
+    ep = cfg.network.listen[0] if cfg.network.listen else DEFAULT_ENDPOINT
     hp = split_tcp(ep)
     if hp is not None and hp[0] in ("127.0.0.1", "localhost") and (hp[1] == 0 or port_taken("127.0.0.1", hp[1])):
         new = f"tcp/127.0.0.1:{free_port()}"

@@ -16,6 +16,7 @@ import sys
 
 from fleetlib import config
 from fleetlib.cliargs import parse_args
+from fleetlib.constants import DEFAULT_ENDPOINT
 from fleetlib.errors import ConfigError
 from fleetlib.keys import is_valid_chunk
 
@@ -150,7 +151,7 @@ def render(names: list[str], poses: list[tuple[float, float, float]], *, world: 
             fx, fy = x + forward_m * math.cos(th), y + forward_m * math.sin(th)
             lines.append(f"waypoints = [[{_fmt(fx)}, {_fmt(fy)}], [{_fmt(x)}, {_fmt(y)}]]   # out and back")
         lines.append("")
-    lines += ["[network]", 'listen = ["tcp/127.0.0.1:7447"]  # where the simulator listens; agents connect there', ""]
+    lines += ["[network]", f'listen = ["{DEFAULT_ENDPOINT}"]  # where the simulator listens; agents connect there', ""]
     return "\n".join(lines)
 
 

@@ -261,7 +261,7 @@ class RunRecorder:
         if name is None:
             return
         topic = key.rsplit("/", 1)[1]
-        if key.startswith("sim/truth/"):
+        if keys.is_truth(key):
             m = self._decode(key, data, msgs.Truth)
             if m is None:
                 return

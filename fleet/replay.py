@@ -234,8 +234,8 @@ def main(argv: list[str] | None = None) -> int:
     rec = RunRecorder(rd, robots=names, start_poses={r.name: list(r.pose) for r in cfg.robots}, camera_hz=None)
     rec.attach(session)
     waiter = _Waiter()
-    subs = [session.declare_subscriber("robot/*/pose", waiter.on_pose),
-            session.declare_subscriber("robot/*/frame_ack", waiter.on_ack)]
+    subs = [session.declare_subscriber(keys.ALL_ROBOTS_POSE, waiter.on_pose),
+            session.declare_subscriber(keys.ALL_ROBOTS_FRAME_ACK, waiter.on_ack)]
     import zenoh
 
     pubs: dict[str, object] = {}
@@ -280,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
             put(topic, data)
             played += 1
             n = keys.robot_of(topic)
-            if n in last_step and not topic.startswith("sim/"):
+            if n in last_step and not keys.is_sim(topic):
                 kind = topic.rsplit("/", 1)[1]
                 ok = True
                 if kind == "odom" and not args.camera and stamp - last_step[n] >= STALE_S - 1e-9:

@@ -70,9 +70,9 @@ class LiveViewer:
         self._subs = [
             session.declare_subscriber(keys.SIM_WORLD, self._on_world),
             session.declare_subscriber(keys.ALL_TRUTH, self._on_truth),
-            session.declare_subscriber("robot/*/map", self._on_map),
-            session.declare_subscriber("robot/*/merged", self._on_map),
-            session.declare_subscriber("robot/*/camera", self._on_camera),
+            session.declare_subscriber(keys.ALL_ROBOTS_MAP, self._on_map),
+            session.declare_subscriber(keys.ALL_ROBOTS_MERGED, self._on_map),
+            session.declare_subscriber(keys.ALL_ROBOTS_CAMERA, self._on_camera),
         ]
         self._world_sent = 0.0
 

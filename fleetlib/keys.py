@@ -1,6 +1,6 @@
 """Every key expression of the project is built here, and nowhere else.
 
-The contract is ``shared/interfaces.md``: ``robot/<name>/<topic>`` per robot and
+The contract is docs/interfaces.md ("Keys"): ``robot/<name>/<topic>`` per robot and
 ``sim/...`` for evaluation. Robot names are single key chunks.
 """
 
@@ -79,16 +79,43 @@ def frame_ack(name: str) -> str:
     return _robot(name, "frame_ack")
 
 
+SIM_PREFIX = "sim"
+TRUTH_PREFIX = f"{SIM_PREFIX}/truth"
+
+
 def truth(name: str) -> str:
     if not is_valid_chunk(name):
         raise ValueError(f"robot name {name!r} is not a single key chunk")
-    return f"sim/truth/{name}"
+    return f"{TRUTH_PREFIX}/{name}"
 
 
-ALL_ROBOTS_LANDMARKS = f"{ROBOT_PREFIX}/*/landmarks"
-ALL_ROBOTS_ALIVE = f"{ROBOT_PREFIX}/*/alive"
-ALL_TRUTH = "sim/truth/*"
+def all_robots(topic: str) -> str:
+    """``robot/*/<topic>``: the key expression of one topic of every robot."""
+    if not is_valid_chunk(topic):
+        raise ValueError(f"topic {topic!r} is not a single key chunk")
+    return f"{ROBOT_PREFIX}/*/{topic}"
+
+
+ALL_ROBOTS_LANDMARKS = all_robots("landmarks")
+ALL_ROBOTS_ALIVE = all_robots("alive")
+ALL_ROBOTS_POSE = all_robots("pose")
+ALL_ROBOTS_DETECTIONS = all_robots("detections")
+ALL_ROBOTS_FRAME_ACK = all_robots("frame_ack")
+ALL_ROBOTS_MAP = all_robots("map")
+ALL_ROBOTS_MERGED = all_robots("merged")
+ALL_ROBOTS_CAMERA = all_robots("camera")
+ALL_TRUTH = f"{TRUTH_PREFIX}/*"
 EVERYTHING = "**"
+
+
+def is_truth(key: str) -> bool:
+    """True for ``sim/truth/<name>``."""
+    return str(key).startswith(f"{TRUTH_PREFIX}/")
+
+
+def is_sim(key: str) -> bool:
+    """True for the simulator's evaluation keys ``sim/...``."""
+    return str(key).startswith(f"{SIM_PREFIX}/")
 
 
 def robot_of(key: str) -> str | None:
@@ -96,6 +123,6 @@ def robot_of(key: str) -> str | None:
     parts = str(key).split("/")
     if len(parts) >= 3 and parts[0] == ROBOT_PREFIX:
         return parts[1]
-    if len(parts) == 3 and parts[0] == "sim" and parts[1] == "truth":
+    if len(parts) == 3 and f"{parts[0]}/{parts[1]}" == TRUTH_PREFIX:
         return parts[2]
     return None

@@ -83,9 +83,10 @@ import cv2
 import numpy as np
 
 from fleetlib import msgs
+from fleetlib.constants import ROBOT_RADIUS_M
 from fleetlib.errors import AgentError
 
-ROBOT_BODY_RADIUS_M = 0.177
+ROBOT_BODY_RADIUS_M = ROBOT_RADIUS_M
 MIN_TARGET_SATURATION = 0.35
 MIN_CHROMA_SEPARATION = 0.1         # targets closer than this in the hue-saturation disk are ambiguous
 

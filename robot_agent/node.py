@@ -210,13 +210,13 @@ class Agent:
         self.subs = [
             s.declare_subscriber(keys.odom(n), on_odom),
             s.declare_subscriber(keys.ALL_ROBOTS_LANDMARKS, on_peer_landmarks),
-            s.declare_subscriber("robot/*/pose", on_peer_pose),
+            s.declare_subscriber(keys.ALL_ROBOTS_POSE, on_peer_pose),
         ]
         if self.camera_on:
             self.subs.append(s.declare_subscriber(keys.camera(n), on_camera))
-            self.subs.append(s.declare_subscriber("robot/*/detections", on_peer_detections))
+            self.subs.append(s.declare_subscriber(keys.ALL_ROBOTS_DETECTIONS, on_peer_detections))
         else:
-            self.subs.append(s.declare_subscriber("robot/*/detections",
+            self.subs.append(s.declare_subscriber(keys.ALL_ROBOTS_DETECTIONS,
                                                   lambda smp: (on_own_detections(smp) if keys.robot_of(str(smp.key_expr)) == n
                                                                else on_peer_detections(smp))))
         self.queryable = s.declare_queryable(keys.posterior(n), on_query)

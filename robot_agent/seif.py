@@ -48,12 +48,10 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from fleetlib.constants import MOTION_NOISE_MODELS, RECOVERY_STRATEGIES
 from fleetlib.se2 import wrap_angle
 
 from . import models
-
-RECOVERY_STRATEGIES = ("block", "gauss_seidel", "cg", "exact")
-
 
 @dataclass(frozen=True)
 class SEIFConfig:
@@ -78,7 +76,7 @@ class SEIFConfig:
             raise ValueError("sweeps must be >= 1, passive_per_step and exact_every >= 0")
         if len(self.motion_alphas) != 4 or any((not math.isfinite(a)) or a < 0 for a in self.motion_alphas):
             raise ValueError("motion_alphas must be four finite numbers >= 0")
-        if self.motion_noise not in ("velocity", "odometry") or not self.odom_rate_hz > 0:
+        if self.motion_noise not in MOTION_NOISE_MODELS or not self.odom_rate_hz > 0:
             raise ValueError("motion_noise must be 'velocity' or 'odometry', odom_rate_hz > 0")
 
 

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleetlib.config import ROBOT_RADIUS_M  # noqa: F401 - the Kobuki base radius, re-exported
+from fleetlib.constants import ROBOT_RADIUS_M  # noqa: F401 - the Kobuki base radius, re-exported
 from fleetlib.se2 import wrap_angle
 
 ROBOT_HEIGHT_M = 0.40        # base plus plates, TurtleBot2-like stack

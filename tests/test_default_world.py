@@ -144,9 +144,9 @@ def _clearance(cfg, robot) -> float:
     gap = math.inf
     for _, x, y, _ in planned_poses(robot):
         for w in cfg.world.walls:
-            gap = min(gap, config._seg_point_dist((x, y), tuple(w.from_), tuple(w.to)) - w.thickness_m / 2)
+            gap = min(gap, config.seg_point_dist((x, y), tuple(w.from_), tuple(w.to)) - w.thickness_m / 2)
         for o in cfg.world.obstacles:
-            gap = min(gap, config._box_point_dist((x, y), tuple(o.center), tuple(o.size)))
+            gap = min(gap, config.box_point_dist((x, y), tuple(o.center), tuple(o.size)))
         for lm in cfg.world.landmarks:
             gap = min(gap, math.dist((x, y), lm.position) - lm.radius_m)
     return gap - config.ROBOT_RADIUS_M

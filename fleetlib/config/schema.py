@@ -1,0 +1,127 @@
+"""The fleet file's schema: typed, frozen config structs with their defaults.
+
+A file with only the contract's fields (docs/interfaces.md, "Fleet file") is valid; every
+other field has a default here. Defaults that depend on the whole file are functions
+(``fleetlib.config.world_bounds``, ``robot_marker_color(s)``): the structs stay frozen.
+"""
+
+from __future__ import annotations
+
+import msgspec
+
+from fleetlib.constants import DEFAULT_ENDPOINT
+
+Problem = tuple[str, int, str, str]     # (file, line, path, message)
+PathProblem = tuple[str, str]           # (path, message) before line numbers are attached
+
+
+class _Cfg(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    pass
+
+
+class SimCfg(_Cfg):
+    seed: int = 7
+    duration_s: float = 120.0
+    physics_hz: float = 200.0           # fixed pybullet time step = 1 / physics_hz
+    real_time_factor: float = 1.0       # 0 = as fast as the machine allows
+    lockstep: bool = False              # advance only when every agent consumed its camera frames
+    cmd_timeout_s: float = 0.5          # robots stop when cmd_vel stops arriving this long
+
+
+class CameraCfg(_Cfg):
+    enabled: bool = True
+    width: int = 160
+    height: int = 120
+    hfov_deg: float = 57.0              # Kinect-like horizontal field of view
+    rate_hz: float = 10.0
+    depth_min_m: float = 0.5
+    depth_max_m: float = 5.0
+    mount_height_m: float = 0.30
+    depth_noise_m: float = 0.005        # per-pixel depth noise sigma (scaled by range^2 / 4 m^2)
+
+
+class OdometryCfg(_Cfg):
+    rate_hz: float = 50.0
+    # Wheel odometry noise, Probabilistic Robotics-style alphas on the measured twist:
+    # sigma_v = alpha[0]*|v| + alpha[1]*|w|, sigma_w = alpha[2]*|v| + alpha[3]*|w| (per sample)
+    alphas: list[float] = msgspec.field(default_factory=lambda: [0.05, 0.01, 0.02, 0.05])
+
+
+class SensorsCfg(_Cfg):
+    camera: CameraCfg = msgspec.field(default_factory=CameraCfg)
+    odometry: OdometryCfg = msgspec.field(default_factory=OdometryCfg)
+
+
+class WallCfg(_Cfg, rename={"from_": "from"}):
+    from_: list[float]
+    to: list[float]
+    thickness_m: float = 0.1
+    height_m: float = 0.6
+    color: list[float] = msgspec.field(default_factory=lambda: [0.5, 0.5, 0.5])
+
+
+class ObstacleCfg(_Cfg):
+    center: list[float]
+    size: list[float]
+    height_m: float = 0.6
+    color: list[float] = msgspec.field(default_factory=lambda: [0.35, 0.25, 0.2])
+
+
+class LandmarkCfg(_Cfg):
+    id: int
+    color: list[float]
+    position: list[float]
+    radius_m: float = 0.10              # the ball
+    height_m: float = 0.30              # height of the ball's centre (on a bar)
+
+
+class WorldCfg(_Cfg):
+    # [[xmin, ymin], [xmax, ymax]]; default: the walls' bounding box (or +-5 m without walls)
+    bounds: list[list[float]] | None = None
+    walls: list[WallCfg] = msgspec.field(default_factory=list)
+    obstacles: list[ObstacleCfg] = msgspec.field(default_factory=list)
+    landmarks: list[LandmarkCfg] = msgspec.field(default_factory=list)
+
+
+class RobotCfg(_Cfg):
+    name: str
+    pose: list[float]                   # x m, y m, heading rad, world frame
+    behavior: str = "waypoints"         # "waypoints" | "spin" | "wander" | "teleop"
+    waypoints: list[list[float]] = msgspec.field(default_factory=list)
+    marker_color: list[float] | None = None   # colour band for robot-to-robot sightings
+    max_speed_mps: float = 0.3
+    max_turn_rps: float = 1.5
+    loop: bool = False                  # repeat the waypoints
+
+
+class SlamCfg(_Cfg):
+    initial_pose: str = "unknown"       # "unknown" | "known"
+    max_active: int = 8                 # SEIF active landmarks kept after sparsification (see README: consistency study)
+    recovery: str = "block"             # amortized state recovery strategy
+    # Measurement noise of the detector: robot_agent/detect.py measured sigma 0.003-0.005 m
+    # and 0.0005-0.0013 rad on rendered images (worst unoccluded 0.017 m, 0.0018 rad); these
+    # defaults are 2-3x that, for partial occlusions; gross errors are gated.
+    range_sigma_m: float = 0.01
+    bearing_sigma_rad: float = 0.004
+    # Motion noise: "odometry" derives it from sensors.odometry (alphas and rate, the
+    # simulator's wheel odometry model); "velocity" uses motion_alphas (PR Table 5.3)
+    motion_noise: str = "odometry"
+    motion_alphas: list[float] = msgspec.field(default_factory=lambda: [0.1, 0.02, 0.05, 0.1])
+    map_rate_hz: float = 2.0
+
+
+class NetworkCfg(_Cfg):
+    mode: str = "peer"                  # "peer" | "client"
+    listen: list[str] = msgspec.field(default_factory=lambda: [DEFAULT_ENDPOINT])
+    connect: list[str] = msgspec.field(default_factory=list)
+    multicast: bool = False
+
+
+class FleetCfg(_Cfg):
+    sim: SimCfg = msgspec.field(default_factory=SimCfg)
+    world: WorldCfg = msgspec.field(default_factory=WorldCfg)
+    robots: list[RobotCfg] = msgspec.field(default_factory=list)
+    sensors: SensorsCfg = msgspec.field(default_factory=SensorsCfg)
+    slam: SlamCfg = msgspec.field(default_factory=SlamCfg)
+    network: NetworkCfg = msgspec.field(default_factory=NetworkCfg)
+

@@ -1,0 +1,24 @@
+"""Constants that more than one package needs, in one place.
+
+The fleet file's checks, the simulator, the perception and the filter read these; nothing
+else defines them again.
+"""
+
+from __future__ import annotations
+
+# The robot: a Kobuki base (TurtleBot2), radius 0.177 m, diameter 0.354 m.
+ROBOT_RADIUS_M = 0.177
+
+# Where the simulator listens unless the fleet file's network.listen says otherwise, and where
+# `fleet keys` / `echo` / `drive` connect without a fleet file (always loopback).
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+# The words some fleet-file fields take (docs/interfaces.md, "Fleet file").
+BEHAVIORS = ("waypoints", "spin", "wander", "teleop")
+INITIAL_POSES = ("known", "unknown")
+NETWORK_MODES = ("peer", "client")
+# slam.motion_noise: "odometry" derives the motion noise from sensors.odometry (the
+# simulator's wheel odometry model); "velocity" uses slam.motion_alphas (book Table 5.3).
+MOTION_NOISE_MODELS = ("odometry", "velocity")
+# slam.recovery: the SEIF's amortized mean recovery (docs/seif.md, "Mean recovery").
+RECOVERY_STRATEGIES = ("block", "gauss_seidel", "cg", "exact")
