@@ -11,66 +11,24 @@ from __future__ import annotations
 import json
 import math
 import signal
-import socket
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
 import msgspec
 import pytest
+from testkit import ROOT, fleet_cmd, fleet_toml, free_port, wait_for, write_fleet
 
 from fleetlib import keys, msgs
 from fleetlib.bus import NetConfig, open_session
 
 pytestmark = pytest.mark.slow
 
-ROOT = Path(__file__).resolve().parents[1]
 FIVE = ROOT / "examples" / "five_turtlebots.toml"
-FIVE_TEXT = """
-[[world.walls]]
-from = [-4.2, -3.5]
-to = [4.2, -3.5]
-[[world.walls]]
-from = [4.2, -3.5]
-to = [4.2, 3.8]
-[[world.walls]]
-from = [4.2, 3.8]
-to = [-4.2, 3.8]
-[[world.walls]]
-from = [-4.2, 3.8]
-to = [-4.2, -3.5]
-[[world.landmarks]]
-id = 1
-color = [1.0, 0.0, 0.0]
-position = [3.5, 0.2]
-""" + "".join(
-    f'[[robots]]\nname = "turtlebot{i + 1}"\npose = [{x}, {y}, 0.0]\n'
-    for i, (x, y) in enumerate([(0, 0), (2, 2), (-2, 2), (-2, -2), (2, -2)])
-)
 NAMES = [f"turtlebot{i}" for i in range(1, 6)]
 DEADLINE_S = 60.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(cond, timeout_s: float = DEADLINE_S, what: str = "condition", poll_s: float = 0.02):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        v = cond()
-        if v:
-            return v
-        time.sleep(poll_s)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
-def fleet(*args) -> list[str]:
-    return [sys.executable, "-m", "fleet", *args]
+fleet = fleet_cmd
 
 
 class SimProc:
@@ -146,11 +104,7 @@ def dist(a, b) -> float:
 @pytest.fixture(scope="module")
 def five(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("sim5")
-    path = FIVE
-    if not path.exists():
-        path = tmp / "five.toml"
-        path.write_text(FIVE_TEXT)
-    sim = SimProc(path, tmp, "--duration", "0", "--rtf", "2")
+    sim = SimProc(FIVE, tmp, "--duration", "0", "--rtf", "2")
     bus = Listener(sim.ep)
     try:
         for n in NAMES:
@@ -314,9 +268,7 @@ def test_inspection_commands_against_a_running_sim(five, tmp_path):
     assert out.returncode == 0 and "<57600 bytes>" in out.stdout and "<76800 bytes>" in out.stdout
 
     # without --connect: the endpoint comes from ./fleet.toml's network.listen
-    (tmp_path / "fleet.toml").write_text(
-        f'[[robots]]\nname = "x"\npose = [0.0, 0.0, 0.0]\n[network]\nlisten = ["{sim.ep}"]\n'
-    )
+    write_fleet(tmp_path / "fleet.toml", [("x", [0.0, 0.0, 0.0])], tables={"network": {"listen": [sim.ep]}})
     out = subprocess.run(fleet("echo", keys.SIM_CLOCK, "--count", "1"), capture_output=True, text=True, timeout=60,
                          cwd=tmp_path)
     assert out.returncode == 0 and '"schema": "Clock/1"' in out.stdout, out.stderr
@@ -331,20 +283,8 @@ def test_inspection_commands_against_a_running_sim(five, tmp_path):
 
 
 # -- lockstep and exit statuses (a two-robot world) ---------------------------------------------
-TWO_TEXT = """
-[sim]
-seed = 11
-[[world.landmarks]]
-id = 1
-color = [1.0, 0.0, 0.0]
-position = [2.0, 0.0]
-[[robots]]
-name = "a"
-pose = [0.0, 0.0, 0.0]
-[[robots]]
-name = "b"
-pose = [0.0, 1.5, 0.0]
-"""
+TWO_TEXT = fleet_toml([("a", [0.0, 0.0, 0.0]), ("b", [0.0, 1.5, 0.0])], [(1, [1.0, 0.0, 0.0], [2.0, 0.0])],
+                      tables={"sim": {"seed": 11}})
 
 
 @pytest.fixture

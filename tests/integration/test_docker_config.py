@@ -8,8 +8,8 @@ import sys
 from pathlib import Path
 
 import pytest
+from testkit import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
 sys.path.insert(0, str(DOCKER))
 

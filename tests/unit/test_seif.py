@@ -8,11 +8,10 @@ import numpy as np
 import pytest
 
 from fleetlib.se2 import compose, transform_points, wrap_angle
-from robot_agent import models
+from robot_agent.bench import _measurements, corridor
 from robot_agent.eif import EIF
 from robot_agent.ekf import EKF
 from robot_agent.seif import SEIF, SEIFConfig
-from robot_agent.bench import corridor, _measurements
 from robot_agent.simworld import LandmarkWorld, circle_controls, ring_world
 
 ALPHAS = (0.01, 0.002, 0.005, 0.01)

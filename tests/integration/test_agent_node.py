@@ -12,41 +12,17 @@ from pathlib import Path
 
 import msgpack
 import pytest
+from testkit import ROOT, fleet_cmd, fleet_toml, free_port, wait_for
 
-from e2e_util import fleet_cmd, free_port
 from fleetlib import bus, keys, msgs
 
-ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
 
-FLEET = """
-[sim]
-seed = 3
-[slam]
-initial_pose = "known"
-[sensors.camera]
-enabled = false
-[[world.landmarks]]
-id = 1
-color = [1.0, 0.0, 0.0]
-position = [2.0, 0.5]
-[[world.landmarks]]
-id = 2
-color = [0.0, 1.0, 0.0]
-position = [2.0, -0.5]
-[[world.landmarks]]
-id = 3
-color = [0.0, 0.0, 1.0]
-position = [3.0, 1.5]
-[[robots]]
-name = "r1"
-pose = [0.0, 0.0, 0.0]
-behavior = "teleop"
-[[robots]]
-name = "r2"
-pose = [-1.0, -1.0, 0.0]
-behavior = "teleop"
-"""
+FLEET = fleet_toml(
+    [{"name": "r1", "pose": [0.0, 0.0, 0.0], "behavior": "teleop"},
+     {"name": "r2", "pose": [-1.0, -1.0, 0.0], "behavior": "teleop"}],
+    [(1, [1.0, 0.0, 0.0], [2.0, 0.5]), (2, [0.0, 1.0, 0.0], [2.0, -0.5]), (3, [0.0, 0.0, 1.0], [3.0, 1.5])],
+    tables={"sim": {"seed": 3}, "slam": {"initial_pose": "known"}, "sensors.camera": {"enabled": False}})
 
 
 class Bench:
@@ -74,15 +50,8 @@ class Bench:
         return self.proc
 
     def wait(self, cond, timeout=60.0, what="condition"):
-        end = time.time() + timeout
-        while time.time() < end:
-            v = cond()
-            if v:
-                return v
-            if self.proc.poll() is not None:
-                raise AssertionError(f"agent exited ({self.proc.returncode}) waiting for {what}:\n" + self.log.read_text()[-3000:])
-            time.sleep(0.1)
-        raise AssertionError(f"timed out waiting for {what}:\n" + self.log.read_text()[-3000:])
+        return wait_for(cond, timeout, f"the agent: {what}", proc=self.proc, poll_s=0.1,
+                        detail=lambda: self.log.read_text()[-3000:])
 
     def drive_step(self, n=1, v=0.1):
         """Publish odometry and detections of r1 moving along x at v m/s (10 Hz)."""
@@ -197,14 +166,8 @@ def test_agent_survives_a_simulator_restart(tmp_path):
         return p
 
     def wait(cond, timeout, what):
-        end = time.time() + timeout
-        while time.time() < end:
-            v = cond()
-            if v:
-                return v
-            assert agent.poll() is None, (tmp_path / "agent.log").read_text()[-3000:]
-            time.sleep(0.2)
-        raise AssertionError(f"timed out: {what}\n" + (tmp_path / "agent.log").read_text()[-3000:])
+        return wait_for(cond, timeout, f"the agent: {what}", proc=agent, poll_s=0.2,
+                        detail=lambda: (tmp_path / "agent.log").read_text()[-3000:])
 
     try:
         start_sim()

@@ -19,7 +19,6 @@ from merger import fusion as F
 from merger import graph as G
 from merger import posterior as P
 
-
 # ------------------------------------------------------------------------------------------------
 # A linear-Gaussian world (seif.md 11.2): the robot knows its heading, observes landmarks as
 # relative positions in its body frame, z = R(theta)^T (m - x) + v; odometry in the body frame.

@@ -5,10 +5,10 @@ from __future__ import annotations
 import base64
 import os
 import socket
-import time
 
 import numpy as np
 import pytest
+from testkit import free_port, wait_for
 
 from fleetlib import keys, msgs
 from fleetlib.bus import NetConfig, open_session
@@ -16,21 +16,6 @@ from fleetlib.bus import NetConfig, open_session
 foxglove = pytest.importorskip("foxglove", reason="foxglove-sdk is not installed (pip install 'mrslam[viewer]')")
 
 from fleet.viewer import LiveViewer, ellipse_points  # noqa: E402
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(cond, timeout_s=30.0, what="condition"):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if cond():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def test_ellipse_points_lie_on_the_95_percent_contour():

@@ -15,19 +15,17 @@ from __future__ import annotations
 
 import itertools
 import math
-import pathlib
 import tomllib
 
 import msgspec
 import pytest
-
-from fleetlib import config
+from testkit import ROOT
 
 from fleet import cli
 from fleet.new import SEED_WORLD_TOML
 from fleet.visibility import Seen, planned_poses, pose_at, visible
+from fleetlib import config
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
 FLEET = ROOT / "fleet.toml"
 EXAMPLES = [ROOT / "examples" / "five_turtlebots.toml", ROOT / "examples" / "three_turtlebots.toml"]
 

@@ -9,29 +9,24 @@ from __future__ import annotations
 import signal
 import socket
 import sys
-import time
-from pathlib import Path
 
-import pytest
+from testkit import wait_for
 
+from fleet.launcher import (
+    ChildSpec,
+    Supervisor,
+    choose_listen,
+    port_taken,
+    split_tcp,
+    up_main,
+)
 from fleetlib import config
-from fleet.launcher import ChildSpec, Supervisor, choose_listen, port_taken, split_tcp, up_main
 
 PY = sys.executable
 EXIT3 = [PY, "-c", "import sys; sys.exit(3)"]
 SLEEPER = [PY, "-c", "import time, sys\nprint('up', flush=True)\ntime.sleep(60)"]
 STUBBORN = [PY, "-c", "import signal, time\nsignal.signal(signal.SIGINT, signal.SIG_IGN)\n"
                       "signal.signal(signal.SIGTERM, signal.SIG_IGN)\nprint('up', flush=True)\ntime.sleep(60)"]
-
-
-def wait_for(cond, timeout_s=20.0, what="condition"):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        v = cond()
-        if v:
-            return v
-        time.sleep(0.01)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 class FakeClock:

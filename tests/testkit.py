@@ -1,31 +1,129 @@
-"""Helpers for multi-process end-to-end tests: real `fleet sim` and `fleet agent` processes
-on a free loopback port, and an observer session that records what they publish."""
+"""Helpers every test may use (imported as ``testkit``; tests/conftest.py puts tests/ on the path
+and wraps the common ones in fixtures).
+
+- ``free_port``, ``fleet_cmd``, ``wait_for``: loopback ports, ``python -m fleet ...``, bounded waits
+  that name what was missing;
+- ``num_jac``: central-difference Jacobians;
+- ``fleet_toml`` / ``write_fleet``: the one fleet-file builder (robots, landmarks, walls, tables);
+- ``DATASET1`` / ``need_data``: the real MR.CLAM Dataset 1, when present;
+- ``Experiment``: a running fleet (real ``fleet sim`` and ``fleet agent`` processes on free loopback
+  ports) and an observer session that records what they publish; ``table_4_2``.
+"""
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import pytest
 
 from fleetlib import bus, config, keys, msgs, se2
 
+ROOT = Path(__file__).resolve().parents[1]
+DATASET1 = os.environ.get("MRCLAM_DATASET1", str(ROOT.parent / "shared" / "data" / "mrclam" / "Dataset1"))
+need_data = pytest.mark.skipif(not os.path.isdir(DATASET1), reason="MR.CLAM Dataset 1 not present")
+
 
 def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
 def fleet_cmd(*args: str) -> list[str]:
+    """``python -m fleet ARGS...`` with this interpreter (children run the code under test)."""
     return [sys.executable, "-m", "fleet", *args]
 
+
+def wait_for(cond: Callable[[], Any], timeout_s: float = 60.0, what: str = "condition", proc=None,
+             poll_s: float = 0.02, detail: Callable[[], str] | None = None):
+    """``cond()``'s first truthy value within ``timeout_s``; AssertionError naming ``what`` on
+    timeout, or as soon as ``proc`` (a Popen) exits. ``detail()`` (e.g. a log's tail) is
+    appended to the message."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        v = cond()
+        if v:
+            return v
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"the process exited ({proc.returncode}) while waiting for {what}"
+                                 + (":\n" + detail() if detail else ""))
+        time.sleep(poll_s)
+    raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}" + (":\n" + detail() if detail else ""))
+
+
+def num_jac(f: Callable[[np.ndarray], np.ndarray], x, eps: float = 1e-6) -> np.ndarray:
+    """The Jacobian of ``f`` at ``x`` by central differences (columns: d f / d x_i)."""
+    x = np.asarray(x, dtype=float)
+    cols = []
+    for i in range(len(x)):
+        d = np.zeros_like(x)
+        d[i] = eps
+        cols.append((np.asarray(f(x + d)) - np.asarray(f(x - d))) / (2 * eps))
+    return np.column_stack(cols)
+
+
+# ----------------------------------------------------------------------------- fleet files
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"no TOML form for {v!r}")
+
+
+def _entry(header: str, fields: Mapping[str, Any]) -> list[str]:
+    return [header, *(f"{k} = {_toml_value(v)}" for k, v in fields.items() if v is not None)]
+
+
+def fleet_toml(robots: Sequence[Mapping[str, Any] | tuple] = (), landmarks: Sequence[Mapping[str, Any] | tuple] = (),
+               *, walls: Sequence[Mapping[str, Any] | tuple] = (), obstacles: Sequence[Mapping[str, Any] | tuple] = (),
+               tables: Mapping[str, Mapping[str, Any]] | None = None, blank_lines: bool = False) -> str:
+    """A fleet file's text. ``robots``: ``(name, pose)`` or tables (``{"name": .., "pose": ..,
+    "behavior": ..}``); ``landmarks``: ``(id, color, position)`` or tables; ``walls``:
+    ``(from, to)`` or tables; ``obstacles``: ``(center, size)`` or tables; ``tables``: plain
+    tables by dotted name (``{"sim": {"duration_s": 600.0}, "sensors.camera": {"enabled": False}}``),
+    written first. ``blank_lines`` puts an empty line after every table."""
+    sep = [""] if blank_lines else []
+    out: list[str] = []
+    for name, fields in (tables or {}).items():
+        out += _entry(f"[{name}]", fields) + sep
+    for w in walls:
+        out += _entry("[[world.walls]]", w if isinstance(w, Mapping) else {"from": w[0], "to": w[1]}) + sep
+    for o in obstacles:
+        out += _entry("[[world.obstacles]]", o if isinstance(o, Mapping) else {"center": o[0], "size": o[1]}) + sep
+    for lm in landmarks:
+        lm = lm if isinstance(lm, Mapping) else {"id": lm[0], "color": lm[1], "position": lm[2]}
+        out += _entry("[[world.landmarks]]", lm) + sep
+    for r in robots:
+        out += _entry("[[robots]]", r if isinstance(r, Mapping) else {"name": r[0], "pose": r[1]}) + sep
+    return "\n".join(out).rstrip("\n") + "\n"
+
+
+def write_fleet(path: Path, *args, **kwargs) -> Path:
+    """``fleet_toml(*args, **kwargs)`` written to ``path``; returns the path."""
+    path = Path(path)
+    path.write_text(fleet_toml(*args, **kwargs))
+    return path
+
+
+# ----------------------------------------------------------------------------- running fleets
 
 @dataclass
 class Observed:
@@ -53,7 +151,7 @@ class Observed:
                 self.merged[r] = d
             elif k.endswith("/stats"):
                 self.stats[r] = d
-            elif k.startswith("sim/truth/"):
+            elif keys.is_truth(k):
                 self.truth.setdefault(r, []).append((d["stamp"], d["pose"]))
             elif k == keys.SIM_CLOCK:
                 self.clock = d["stamp"]
@@ -84,7 +182,8 @@ class Experiment:
     def start(self) -> None:
         self.session = bus.open_session(bus.NetConfig(listen=(self.hub,), connect=(self.ep,)))
         self.subs = [self.session.declare_subscriber(k, self.obs.on_sample)
-                     for k in ("robot/*/map", "robot/*/merged", "robot/*/stats", "sim/truth/*", keys.SIM_CLOCK)]
+                     for k in (keys.ALL_ROBOTS_MAP, keys.ALL_ROBOTS_MERGED, keys.all_robots("stats"), keys.ALL_TRUTH,
+                               keys.SIM_CLOCK)]
         for r in self.cfg.robots:
             self.start_agent(r.name, self.workdir / "state" / r.name)
         self.wait_alive({r.name for r in self.cfg.robots})

@@ -6,24 +6,13 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from testkit import num_jac
 
 from fleetlib.se2 import wrap_angle
 from robot_agent import models
 
 finite = st.floats(-5, 5, allow_nan=False)
 angle = st.floats(-math.pi, math.pi, allow_nan=False)
-
-
-def num_jac(f, x, eps=1e-6):
-    x = np.asarray(x, dtype=float)
-    cols = []
-    for i in range(len(x)):
-        d = np.zeros_like(x)
-        d[i] = eps
-        a, b = f(x + d), f(x - d)
-        diff = a - b
-        cols.append(diff / (2 * eps))
-    return np.array(cols).T
 
 
 def g(pose, u, dt):

@@ -10,15 +10,24 @@ import sys
 
 import numpy as np
 import pytest
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
 import render_util as ru  # noqa: E402
+from testkit import ROOT
 
 from fleetlib import msgs  # noqa: E402
 from robot_agent.detect import (  # noqa: E402
-    DetectError, DetectorConfig, Target, backproject, check_targets, color_hsv, detect,
-    detect_all, fit_center, hue_distance_deg, pixel_bearing, segment, targets_from_fleet,
+    DetectError,
+    DetectorConfig,
+    Target,
+    backproject,
+    check_targets,
+    color_hsv,
+    detect,
+    detect_all,
+    fit_center,
+    hue_distance_deg,
+    pixel_bearing,
+    segment,
+    targets_from_fleet,
 )
 
 HALF_FOV_RAD = math.radians(57.0) / 2.0
@@ -125,7 +134,7 @@ def test_check_targets_rejects_achromatic_and_ambiguous_colours():
 
 def test_targets_of_the_example_fleets_are_detectable():
     from fleetlib import config
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    root = str(ROOT)
     for name in ("fleet.toml", "examples/three_turtlebots.toml", "examples/five_turtlebots.toml"):
         path = os.path.join(root, name)
         if os.path.exists(path):
@@ -159,7 +168,7 @@ def test_core_imports_no_zenoh_or_pybullet():
     code = ("import sys; sys.modules['zenoh'] = None; sys.modules['pybullet'] = None; "
             "import robot_agent.detect")
     subprocess.run([sys.executable, "-c", code], check=True,
-                   cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+                   cwd=ROOT)
 
 
 def test_detection_to_msg_roundtrips():

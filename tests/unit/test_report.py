@@ -7,26 +7,14 @@ import math
 
 import numpy as np
 import pytest
+from testkit import fleet_toml
 
 from fleet import report
 from fleet.recorder import tum_line
 
-FLEET = """
-[[world.walls]]
-from = [-4.0, -4.0]
-to = [4.0, -4.0]
-[[world.landmarks]]
-id = 1
-color = [1.0, 0.0, 0.0]
-position = [1.0, 3.1]
-[[world.landmarks]]
-id = 2
-color = [0.0, 1.0, 0.0]
-position = [-2.0, 0.0]
-[[robots]]
-name = "a"
-pose = [1.0, 2.0, 1.5707963267948966]
-"""
+FLEET = fleet_toml([("a", [1.0, 2.0, 1.5707963267948966])],
+                   [(1, [1.0, 0.0, 0.0], [1.0, 3.1]), (2, [0.0, 1.0, 0.0], [-2.0, 0.0])],
+                   walls=[([-4.0, -4.0], [4.0, -4.0])])
 
 
 def _lm(i, mean, var=0.01):

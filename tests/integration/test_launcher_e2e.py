@@ -13,42 +13,22 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
+from testkit import ROOT, fleet_cmd, fleet_toml, free_port, wait_for
 
 from fleetlib import keys, msgs
 from fleetlib.bus import NetConfig, open_session
 
 pytestmark = pytest.mark.slow
 
-ROOT = Path(__file__).resolve().parents[1]
 THREE = ROOT / "examples" / "three_turtlebots.toml"
 VICTIM = "turtlebot2"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(cond, timeout_s: float, what: str, proc=None):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        v = cond()
-        if v:
-            return v
-        if proc is not None and proc.poll() is not None:
-            raise AssertionError(f"fleet up exited ({proc.returncode}) while waiting for {what}")
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def run_json(rd: Path) -> dict:
@@ -89,8 +69,8 @@ def test_fleet_up_three_robots_survives_a_killed_agent(tmp_path):
     ep = f"tcp/127.0.0.1:{free_port()}"
     out = open(tmp_path / "up.out", "w")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "fleet", "up", str(THREE), "--duration", "40", "--run-dir", str(rd),
-         "--listen", ep, "--no-progress", "--grace", "15"],
+        fleet_cmd("up", str(THREE), "--duration", "40", "--run-dir", str(rd),
+         "--listen", ep, "--no-progress", "--grace", "15"),
         stdout=out, stderr=subprocess.STDOUT, cwd=tmp_path,
     )
     follower = None
@@ -167,18 +147,8 @@ def test_fleet_up_three_robots_survives_a_killed_agent(tmp_path):
     assert summary.statistics.message_count > 1000
 
 
-ONE = """
-[sim]
-duration_s = 600.0
-[[world.landmarks]]
-id = 1
-color = [1.0, 0.0, 0.0]
-position = [2.0, 0.0]
-[[robots]]
-name = "solo"
-pose = [0.0, 0.0, 0.0]
-behavior = "spin"
-"""
+ONE = fleet_toml([{"name": "solo", "pose": [0.0, 0.0, 0.0], "behavior": "spin"}], [(1, [1.0, 0.0, 0.0], [2.0, 0.0])],
+                 tables={"sim": {"duration_s": 600.0}})
 
 
 def _start_up(tmp_path: Path, name: str):
@@ -187,8 +157,8 @@ def _start_up(tmp_path: Path, name: str):
     rd = tmp_path / name
     out = open(tmp_path / f"{name}.out", "w")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "fleet", "up", str(fleet_file), "--run-dir", str(rd), "--listen",
-         f"tcp/127.0.0.1:{free_port()}", "--no-progress", "--grace", "10"],
+        fleet_cmd("up", str(fleet_file), "--run-dir", str(rd), "--listen",
+         f"tcp/127.0.0.1:{free_port()}", "--no-progress", "--grace", "10"),
         stdout=out, stderr=subprocess.STDOUT, cwd=tmp_path)
     return proc, rd, out
 

@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.stats import chi2 as chi2_dist
+from testkit import num_jac
 
 from fleetlib.errors import GeometryError
 from fleetlib.se2 import compose, rot, transform_points, wrap_angle
@@ -29,16 +30,6 @@ def pairs_from(p_peer, T, cov_self=None, cov_peer=None, ids=None):
 def assert_T_close(T_est, T_true, atol):
     assert abs(T_est[0] - T_true[0]) < atol and abs(T_est[1] - T_true[1]) < atol
     assert abs(wrap_angle(T_est[2] - T_true[2])) < atol
-
-
-def num_jac(f, x, eps=1e-6):
-    x = np.asarray(x, float)
-    cols = []
-    for i in range(len(x)):
-        d = np.zeros_like(x)
-        d[i] = eps
-        cols.append((f(x + d) - f(x - d)) / (2 * eps))
-    return np.column_stack(cols)
 
 
 # ---------------------------------------------------------------- Jacobians (central differences)

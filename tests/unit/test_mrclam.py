@@ -1,17 +1,13 @@
 """datasets.mrclam: parsing of the real Dataset 1 files and of a synthetic directory."""
 
-import math
 import os
 
 import numpy as np
 import pytest
+from testkit import DATASET1, ROOT, need_data
 
 from datasets import mrclam
-from fleetlib.se2 import between, wrap_angle
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-DATASET1 = os.environ.get("MRCLAM_DATASET1", os.path.join(ROOT, "..", "shared", "data", "mrclam", "Dataset1"))
-need_data = pytest.mark.skipif(not os.path.isdir(DATASET1), reason="MR.CLAM Dataset 1 not present")
+from fleetlib.se2 import between
 
 
 @pytest.fixture(scope="module")

@@ -9,32 +9,24 @@ differences are ~0.1 mm.
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from testkit import ROOT, fleet_cmd, free_port
 
 from fleet import replay
 from fleetlib.config import load, loads
 
 pytestmark = pytest.mark.slow
 
-ROOT = Path(__file__).resolve().parents[1]
 FLEET = ROOT / "fleet.toml"
 NAMES = ["turtlebot1", "turtlebot2"]
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def fleet(*args: str, cwd: Path, timeout: float = 240) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "fleet", *args], cwd=cwd, capture_output=True, text=True,
+    return subprocess.run(fleet_cmd(*args), cwd=cwd, capture_output=True, text=True,
                           timeout=timeout)
 
 

@@ -16,15 +16,12 @@ load, so its bound is wider: twice the EKF's plus 30 cm (observed: 0.3-0.8 m vs 
 import importlib.util
 import json
 import subprocess
-import sys
 
-import numpy as np
 import pytest
+from testkit import DATASET1, fleet_cmd, need_data
 
 from datasets import mrclam, offline
 from fleet import evaluate as ev
-
-from test_mrclam import DATASET1, need_data
 
 pytestmark = [
     need_data,
@@ -37,8 +34,8 @@ DURATION_S = 180.0
 
 def test_live_replay_two_robots_within_bounds_of_ekf(tmp_path):
     run = tmp_path / "run"
-    cmd = [sys.executable, "-m", "fleet", "dataset", "mrclam", DATASET1, "--robots", "1,2",
-           "--duration", str(DURATION_S), "--speed", "10", "--initial-pose", "known", "--run-dir", str(run)]
+    cmd = fleet_cmd("dataset", "mrclam", DATASET1, "--robots", "1,2",
+           "--duration", str(DURATION_S), "--speed", "10", "--initial-pose", "known", "--run-dir", str(run))
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert p.returncode == 0, p.stderr[-3000:]
     for n in ("robot1", "robot2"):
@@ -48,7 +45,7 @@ def test_live_replay_two_robots_within_bounds_of_ekf(tmp_path):
 
     topics = {t for t, _s, _lt, _d in read_mcap(run / "recording.mcap")}
     assert {"robot/robot1/odom", "robot/robot2/detections", "robot/robot1/map", "sim/truth/robot2"} <= topics
-    p = subprocess.run([sys.executable, "-m", "fleet", "eval", str(run), "--json"],
+    p = subprocess.run(fleet_cmd("eval", str(run), "--json"),
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
     live = json.loads(p.stdout)

@@ -33,10 +33,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from testkit import ROOT
 
 pytestmark = pytest.mark.slow
 
-ROOT = Path(__file__).resolve().parents[1]
 FLEET = ROOT / "fleet.toml"
 ROBOTS = ["turtlebot1", "turtlebot2"]
 PORT = 7447

@@ -1,14 +1,12 @@
 """fleet.evaluate: metrics on synthetic trajectories and maps with known answers."""
 
 import json
-import math
-import os
 
 import numpy as np
 import pytest
 
 from fleet import evaluate as ev
-from fleetlib.se2 import compose, inverse, rot, transform_points
+from fleetlib.se2 import inverse, rot, transform_points
 
 
 def _track(n=200):

@@ -14,16 +14,14 @@ import dataclasses
 import json
 import os
 import subprocess
-import sys
 
 import numpy as np
 import pytest
+from testkit import DATASET1, fleet_cmd, need_data
 
 from datasets import mrclam, offline
 from fleet import evaluate as ev
 from fleetlib.se2 import between, wrap_angle
-
-from test_mrclam import DATASET1, need_data
 
 pytestmark = [need_data, pytest.mark.slow]
 
@@ -115,9 +113,9 @@ def test_gate_rejects_injected_gross_outliers(ds300):
 def test_cli_offline_then_eval_json_contract(tmp_path):
     run = tmp_path / "run"
     env = dict(os.environ)
-    cmd = [sys.executable, "-m", "fleet", "dataset", "mrclam", DATASET1, "--offline", "--robots", "1,2",
+    cmd = fleet_cmd("dataset", "mrclam", DATASET1, "--offline", "--robots", "1,2",
            "--duration", "60", "--filters", "seif,ekf", "--no-batch", "--initial-pose", "unknown",
-           "--run-dir", str(run)]
+           "--run-dir", str(run))
     p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert p.returncode == 0, p.stderr
     for f in ("fleet.toml", "run.json", "truth/landmarks.json", "robots/robot1/estimate.tum",
@@ -130,7 +128,7 @@ def test_cli_offline_then_eval_json_contract(tmp_path):
     assert [r.name for r in cfg.robots] == ["robot1", "robot2"] and cfg.sensors.camera.enabled is False
     assert {lm.id for lm in cfg.world.landmarks} == set(range(6, 21))
     assert json.loads((run / "run.json").read_text())["kind"] == "mrclam"
-    p = subprocess.run([sys.executable, "-m", "fleet", "eval", str(run), "--truth", DATASET1, "--json"],
+    p = subprocess.run(fleet_cmd("eval", str(run), "--truth", DATASET1, "--json"),
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)

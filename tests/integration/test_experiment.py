@@ -8,10 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from testkit import ROOT, Experiment, table_4_2
 
-from e2e_util import Experiment, table_4_2
-
-ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
 
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import itertools
 import math
-import pathlib
 import subprocess
 import sys
 
@@ -17,10 +16,10 @@ import msgspec
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-from fleetlib import config
+from testkit import ROOT, fleet_toml
 
 from fleet import cli
+from fleetlib import config
 from fleetlib.config import (
     MARKER_COLOR_MIN_DIST,
     MARKER_MARKER_MIN_DIST,
@@ -32,47 +31,15 @@ from fleetlib.config import (
 )
 from fleetlib.errors import ConfigError
 
-# Only the fields of the contract (shared/interfaces.md), with a second landmark and robot.
-BASE = """\
-[sim]
-seed = 7
-duration_s = 120.0
-
-[slam]
-initial_pose = "unknown"
-
-[[world.walls]]
-from = [-4.0, -3.5]
-to = [4.0, -3.5]
-
-[[world.obstacles]]
-center = [0.5, 1.2]
-size = [0.6, 0.6]
-
-[[world.landmarks]]
-id = 1
-color = [1.0, 0.0, 0.0]
-position = [3.5, 0.2]
-
-[[world.landmarks]]
-id = 2
-color = [0.0, 1.0, 0.0]
-position = [1.8, 3.0]
-
-[[robots]]
-name = "turtlebot1"
-pose = [-1.0, 0.0, 0.0]
-behavior = "waypoints"
-waypoints = [[0.0, 1.5], [-2.0, 1.5]]
-
-[[robots]]
-name = "turtlebot2"
-pose = [2.0, -1.0, 0.0]
-behavior = "spin"
-
-[network]
-listen = ["tcp/127.0.0.1:7447"]
-"""
+# Only the fields of the contract (docs/interfaces.md, "Fleet file"), with a second landmark and robot.
+BASE = fleet_toml(
+    [{"name": "turtlebot1", "pose": [-1.0, 0.0, 0.0], "behavior": "waypoints", "waypoints": [[0.0, 1.5], [-2.0, 1.5]]},
+     {"name": "turtlebot2", "pose": [2.0, -1.0, 0.0], "behavior": "spin"}],
+    [(1, [1.0, 0.0, 0.0], [3.5, 0.2]), (2, [0.0, 1.0, 0.0], [1.8, 3.0])],
+    walls=[([-4.0, -3.5], [4.0, -3.5])], obstacles=[([0.5, 1.2], [0.6, 0.6])],
+    tables={"sim": {"seed": 7, "duration_s": 120.0}, "slam": {"initial_pose": "unknown"},
+            "network": {"listen": ["tcp/127.0.0.1:7447"]}},
+    blank_lines=True)
 
 BOUNDS = '[world]\nbounds = [[-4.0, -4.0], [4.0, 4.0]]\n\n[[world.walls]]'
 
@@ -473,4 +440,4 @@ def test_checks_are_pure_functions_on_structs():
 def test_config_modules_are_pure():
     code = ("import sys; sys.modules['zenoh'] = None; sys.modules['pybullet'] = None; "
             "import fleetlib.config, fleet.visibility, fleet.new, fleet.check")
-    subprocess.run([sys.executable, "-c", code], check=True, cwd=pathlib.Path(__file__).resolve().parent.parent)
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)

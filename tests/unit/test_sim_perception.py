@@ -8,10 +8,10 @@ range and bearing the ground truth says.
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
+from testkit import ROOT
 
 from fleetlib.config import load
 from fleetlib.se2 import wrap_angle
@@ -19,7 +19,7 @@ from sim_server.sim import Simulator
 
 detect = pytest.importorskip("robot_agent.detect")
 
-FIVE = Path(__file__).resolve().parents[1] / "examples" / "five_turtlebots.toml"
+FIVE = ROOT / "examples" / "five_turtlebots.toml"
 
 
 @pytest.mark.skipif(not FIVE.exists(), reason="examples/five_turtlebots.toml not there")

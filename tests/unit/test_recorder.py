@@ -9,9 +9,9 @@ import msgspec
 import numpy as np
 from mcap.reader import make_reader
 
-from fleetlib import keys, msgs
 from fleet.recorder import RunRecorder, read_mcap, tum_line
 from fleet.report import read_tum
+from fleetlib import keys, msgs
 
 
 def _camera(stamp: float, frame: int) -> bytes:

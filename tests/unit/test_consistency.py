@@ -8,7 +8,6 @@ recovery make SEIF overconfident (Eustice, Walter & Leonard 2005; shared/referen
 study with every recovery strategy is `fleet bench consistency --json` (README).
 """
 
-import numpy as np
 import pytest
 
 from robot_agent.study import chi2_band, run_study, summarize
