@@ -2,7 +2,7 @@
 
 Each subcommand lives in its own module with ``main(argv) -> int``; this file only
 dispatches. Exit status: 0 success, 2 bad input, 1 other failure, 130/143 on
-SIGINT/SIGTERM (shared/interfaces.md).
+SIGINT/SIGTERM (docs/interfaces.md, "Exit status").
 """
 
 from __future__ import annotations

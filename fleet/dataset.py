@@ -1,40 +1,33 @@
 """``fleet dataset mrclam DIR ...``: replay UTIAS MR.CLAM through the agents (or offline).
 
-Thin shell: argument parsing, the generated fleet file, and the run directory (layout of the
-shared notes' rundir.md). The live replay (Zenoh, agent subprocesses) is datasets/replay.py;
-``--offline`` runs datasets/offline.py in this process instead and writes the same run
-directory (SEIF as the main result, EIF, EKF and, when gtsam is importable, the batch
+Thin shell: argument parsing and the generated fleet file; the run directory (docs/run_dir.md)
+is written by ``fleet.dataset_files``. The live replay (Zenoh, agent subprocesses) is
+``fleet.dataset_replay``; ``--offline`` runs ``datasets.offline`` in this process instead and
+writes the same run directory (SEIF as the main result, EIF, EKF and, when gtsam is importable, the batch
 reference under ``baselines/<kind>/``).
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
 import json
 import logging
 import math
 import os
-import socket
 import sys
 import time
 
 import numpy as np
 
+from datasets import mrclam
 from fleetlib import config as fconfig
 from fleetlib.errors import ConfigError
-from .evaluate import tum_lines
-from fleetlib.se2 import compose, inverse, rot, transform_points
 
-from datasets import mrclam
+from .dataset_files import write_offline, write_run_json, write_truth
+from .endpoints import free_port
+from .rundir import write_text
 
 log = logging.getLogger("datasets")
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _landmark_color(k: int) -> list[float]:
@@ -100,113 +93,6 @@ def fleet_toml(ds: mrclam.Dataset, initial_pose: str, listen: list[str], connect
     return "\n".join(lines)
 
 
-# ------------------------------------------------------------------------------ run directory
-
-
-def _write(path: str, text: str) -> None:
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    with open(path, "w") as fh:
-        fh.write(text)
-
-
-def _wjson(path: str, obj) -> None:
-    _write(path, json.dumps(obj, indent=1))
-
-
-def write_truth(run_dir: str, ds: mrclam.Dataset, t_end: float) -> None:
-    _wjson(os.path.join(run_dir, "truth", "landmarks.json"),
-           [{"id": int(j), "position": [float(p[0]), float(p[1])]} for j, p in sorted(ds.landmarks.items())])
-    for name, r in ds.robots.items():
-        d = os.path.join(run_dir, "robots", name)
-        keep = (r.gt_t >= r.t_start - 1.0) & (r.gt_t <= t_end + 1.0)
-        _write(os.path.join(d, "truth.tum"), tum_lines(r.gt_t[keep], r.gt_pose[keep]))
-        _wjson(os.path.join(d, "start_pose.json"), {"pose": [float(v) for v in r.start_pose],
-                                                     "stamp": r.t_start})
-
-
-def _lm_json(landmarks: dict) -> list[dict]:
-    return [{"id": int(j), "mean": [float(v) for v in m], "cov": np.asarray(C, dtype=float).tolist()}
-            for j, (m, C) in sorted(landmarks.items())]
-
-
-def map_payload(frame: str, pose, pose_cov, landmarks: dict, stamp: float) -> dict:
-    """The JSON form of a robot/<name>/map payload (msgs.Map)."""
-    return {"schema": "Map/1", "stamp": float(stamp), "frame": frame, "pose": [float(v) for v in pose],
-            "pose_cov": np.asarray(pose_cov, dtype=float).tolist(), "landmarks": _lm_json(landmarks)}
-
-
-def merged_payload(frame: str, pose, pose_cov, landmarks: dict, stamp: float, merged_with, T_self_peer: dict,
-                   bytes_exchanged: int) -> dict:
-    p = map_payload(frame, pose, pose_cov, landmarks, stamp)
-    p.update({"schema": "Merged/1", "merged_with": sorted(merged_with),
-              "T_self_peer": {k: [float(v) for v in T] for k, T in T_self_peer.items()},
-              "bytes_exchanged": int(bytes_exchanged)})
-    return p
-
-
-def write_offline(run_dir: str, ds: mrclam.Dataset, results: dict, batch: dict | None) -> None:
-    """robots/<name>/... for the SEIF, baselines/<kind>/robots/<name>/... for the others."""
-    for kind, r in results.items():
-        base = run_dir if kind == "seif" else os.path.join(run_dir, "baselines", kind)
-        for name, run in r["runs"].items():
-            d = os.path.join(base, "robots", name)
-            _write(os.path.join(d, "estimate.tum"), tum_lines(run.stamps, run.poses))
-            _write(os.path.join(d, "frame.txt"), run.frame + "\n")
-            mp = map_payload(run.frame, run.poses[-1], run.pose_cov, run.landmarks, run.stamps[-1])
-            _wjson(os.path.join(d, "map.json"), mp)
-            _wjson(os.path.join(d, "map_before_merge.json"), mp)
-            m = r["merged"].get(name)
-            nbytes = 0
-            if m is not None:
-                f = m.fused
-                nbytes = m.bytes_exchanged
-                _wjson(os.path.join(d, "merged.json"),
-                       merged_payload(f.frame, f.pose, f.pose_cov, f.landmarks, run.stamps[-1], f.merged_with,
-                                      f.T_self_peer, nbytes))
-            _wjson(os.path.join(d, "stats.json"), {
-                "schema": "AgentStats/1", "stamp": float(run.stamps[-1]), "robot": name, "steps": run.stats["steps"],
-                "landmarks": len(run.landmarks), "detections": run.stats["accepted"] + run.stats["rejected"]
-                + run.stats["initialised"], "dropped": {"gated": run.stats["rejected"]},
-                "merges": len(m.fused.merged_with) if m is not None else 0,
-                "merge_rejections": len(m.failed) if m is not None else 0, "bytes_exchanged": nbytes,
-                "filter": kind, "gate": run.stats})
-    if batch:
-        base = os.path.join(run_dir, "baselines", "gtsam")
-        joint = batch.get("joint")
-        for name, b in batch["robots"].items():
-            d = os.path.join(base, "robots", name)
-            ts, P = b.poses[name]
-            _write(os.path.join(d, "estimate.tum"), tum_lines(ts, P))
-            _write(os.path.join(d, "frame.txt"), b.frame + "\n")
-            _wjson(os.path.join(d, "map.json"), map_payload(b.frame, P[-1], np.eye(3) * np.nan, b.landmarks, ts[-1]))
-            _wjson(os.path.join(d, "stats.json"), {"schema": "AgentStats/1", "robot": name, "bytes_exchanged": 0,
-                                                   "batch": b.stats})
-            if joint is not None and name in joint.poses:
-                jts, JP = joint.poses[name]
-                if joint.frame == "world":
-                    frame, lms, T = "world", joint.landmarks, np.zeros(3)
-                else:  # the joint map is in the first robot's start frame: re-express it in this robot's
-                    frame = f"{name}/start"
-                    T = inverse(JP[0])  # T_name_ref
-                    R = rot(float(T[2]))
-                    lms = {j: (transform_points(T, m), R @ C @ R.T) for j, (m, C) in joint.landmarks.items()}
-                _wjson(os.path.join(d, "merged.json"),
-                       merged_payload(frame, compose(T, JP[-1]), np.eye(3) * np.nan, lms, jts[-1],
-                                      [n for n in joint.poses if n != name], {}, 0))
-
-
-def write_run_json(run_dir: str, ds: mrclam.Dataset, args, duration_s: float, argv: list[str]) -> None:
-    _wjson(os.path.join(run_dir, "run.json"), {
-        "kind": "mrclam", "started": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "duration_s": float(duration_s), "robots": sorted(ds.robots, key=lambda n: ds.robots[n].subject),
-        "initial_pose": args.initial_pose, "command": ["fleet", "dataset"] + list(argv), "seed": 0,
-        "dataset": os.path.abspath(ds.path), "offline": bool(args.offline), "speed": args.speed,
-        "preprocessing": ds.stats})
-
-
-# ------------------------------------------------------------------------------ main
-
-
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="fleet dataset", description="replay a real dataset through the agents")
     ap.add_argument("kind", choices=["mrclam"], help="the dataset format (UTIAS MR.CLAM)")
@@ -254,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     connect = args.connect or []
     text = fleet_toml(ds, args.initial_pose, listen, connect, noise, duration_s)
     fconfig.loads(text, os.path.join(run_dir, "fleet.toml"))  # raises ConfigError: a bug here, not the user's
-    _write(os.path.join(run_dir, "fleet.toml"), text)
+    write_text(os.path.join(run_dir, "fleet.toml"), text)
     write_truth(run_dir, ds, duration_s)
     write_run_json(run_dir, ds, args, duration_s, argv)
     for name, st in ds.stats["robots"].items():
@@ -296,7 +182,7 @@ def run_offline(run_dir: str, ds: mrclam.Dataset, args, noise) -> int:
     elif not args.no_batch:
         log.info("offline: gtsam not importable (pip install 'mrslam[batch]'): no batch reference")
     write_offline(run_dir, ds, results, batch)
-    _write(os.path.join(run_dir, "logs", "offline.log"),
+    write_text(os.path.join(run_dir, "logs", "offline.log"),
            json.dumps({"seconds": time.monotonic() - t0, "kinds": kinds, "batch": batch is not None,
                        "gate": {k: {n: run.stats for n, run in r["runs"].items()} for k, r in results.items()}},
                       indent=1))

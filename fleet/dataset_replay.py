@@ -25,12 +25,12 @@ import subprocess
 import sys
 import time
 
-import numpy as np
-
+from datasets import mrclam
 from fleetlib import keys, msgs
 from fleetlib.bus import NetConfig, open_session
 
-from datasets import mrclam
+from .dataset_files import write_truth
+from .supervisor import fleet_argv
 
 log = logging.getLogger("fleet.dataset_replay")
 
@@ -110,8 +110,6 @@ def run_live(run_dir: str, ds: mrclam.Dataset, args, listen: list[str], connect:
         return 1
     from .recorder import RunRecorder
 
-    from .dataset import write_truth
-
     fleet = os.path.join(run_dir, "fleet.toml")
     names = sorted(ds.robots, key=lambda n: ds.robots[n].subject)
     session = open_session(NetConfig(listen=tuple(listen), connect=tuple(connect)))
@@ -132,7 +130,7 @@ def run_live(run_dir: str, ds: mrclam.Dataset, args, listen: list[str], connect:
         for n in names:
             lf = open(os.path.join(run_dir, "logs", f"agent-{n}.log"), "w")
             logs.append(lf)
-            cmd = [sys.executable, "-m", "fleet", "agent", fleet, "--robot", n]
+            cmd = fleet_argv("agent", fleet, "--robot", n)
             for ep in listen:
                 cmd += ["--connect", ep]
             procs[n] = subprocess.Popen(cmd, stdout=lf, stderr=subprocess.STDOUT)

@@ -1,11 +1,11 @@
 """Errors against ground truth: landmark RMSE, ATE, NEES, map size, bytes; ``fleet eval``.
 
 The metrics (top of the module) are pure functions on arrays. ``main`` is the thin shell: it
-reads a run directory (shared notes: rundir.md), and the truth either from the run directory
+reads a run directory (docs/run_dir.md), and the truth either from the run directory
 (``truth/landmarks.json``, ``robots/<name>/truth.tum``) or, with ``--truth DIR`` naming a
 MR.CLAM dataset directory, from the dataset; it prints a table (rich) or, with ``--json``, one
 JSON object ``{"robots": {name: {...}}, "merged": {name: {...}}, ...}`` whose entries carry at
-least ``landmark_rmse_m``, ``ate_m`` and ``landmarks`` (shared/interfaces.md), and writes
+least ``landmark_rmse_m``, ``ate_m`` and ``landmarks`` (docs/interfaces.md, ``fleet eval``), and writes
 ``eval.json`` and figures (matplotlib Agg) into the run directory.
 
 Frames. A map or trajectory in ``world`` is compared as is (``landmark_rmse_m``, ``ate_m``)
@@ -29,6 +29,8 @@ import sys
 import numpy as np
 
 from fleetlib.se2 import compose, rot, transform_points, wrap_angle
+
+from .rundir import read_json, read_track
 
 # ----------------------------------------------------------------------------- pure metrics
 
@@ -131,37 +133,6 @@ def landmark_errors(est: dict[int, tuple], truth: dict[int, np.ndarray], T_world
 # ----------------------------------------------------------------------------- run directory I/O
 
 
-def read_tum(path: str) -> tuple[np.ndarray, np.ndarray]:
-    """(stamps, (N, 3) x, y, yaw) from a TUM file (stamp x y z qx qy qz qw)."""
-    rows = []
-    with open(path) as fh:
-        for line in fh:
-            s = line.strip()
-            if not s or s.startswith("#"):
-                continue
-            v = [float(a) for a in s.split()]
-            if len(v) < 8:
-                continue
-            qx, qy, qz, qw = v[4:8]
-            yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-            rows.append((v[0], v[1], v[2], yaw))
-    a = np.array(rows).reshape(-1, 4)
-    return a[:, 0], a[:, 1:4]
-
-
-def tum_lines(stamps, poses) -> str:
-    """TUM text for planar poses (z = 0, rotation about z)."""
-    out = []
-    for t, (x, y, th) in zip(stamps, np.asarray(poses, dtype=float).reshape(-1, 3)):
-        out.append(f"{t:.6f} {x:.6f} {y:.6f} 0 0 0 {math.sin(th / 2):.9f} {math.cos(th / 2):.9f}")
-    return "\n".join(out) + ("\n" if out else "")
-
-
-def _json(path: str):
-    with open(path) as fh:
-        return json.load(fh)
-
-
 def map_landmarks(payload: dict) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     return {int(lm["id"]): (np.asarray(lm["mean"], dtype=float),
                             np.asarray(lm["cov"], dtype=float) if lm.get("cov") is not None else None)
@@ -194,21 +165,21 @@ def evaluate_dir(run_dir: str, truth_dir: str | None = None, sub: str = "") -> d
         t0 = None
         rj = os.path.join(run_dir, "run.json")
         if os.path.exists(rj):
-            t0 = (_json(rj).get("preprocessing") or {}).get("t0_unix")
+            t0 = (read_json(rj).get("preprocessing") or {}).get("t0_unix")
         lms_truth, tracks, starts = _truth_from_dataset(truth_dir, names, t0)
     else:
         tdir = truth_dir or os.path.join(run_dir, "truth")
         p = os.path.join(tdir, "landmarks.json")
         if os.path.exists(p):
-            lms_truth = {int(d["id"]): np.asarray(d["position"], dtype=float) for d in _json(p)}
+            lms_truth = {int(d["id"]): np.asarray(d["position"], dtype=float) for d in read_json(p)}
         for n in names:
             tp = os.path.join(run_dir, "robots", n, "truth.tum")
             if os.path.exists(tp):
-                tracks[n] = read_tum(tp)
+                tracks[n] = read_track(tp)
     for n in names:
         sp = os.path.join(run_dir, "robots", n, "start_pose.json")
         if n not in starts and os.path.exists(sp):
-            starts[n] = np.asarray(_json(sp)["pose"], dtype=float)
+            starts[n] = np.asarray(read_json(sp)["pose"], dtype=float)
     out: dict = {"robots": {}, "merged": {}}
     for n in names:
         d = os.path.join(rdir, n)
@@ -218,7 +189,7 @@ def evaluate_dir(run_dir: str, truth_dir: str | None = None, sub: str = "") -> d
         T = np.zeros(3) if frame == "world" else starts.get(n)
         entry: dict = {"frame": frame}
         if os.path.exists(os.path.join(d, "map.json")):
-            mp = _json(os.path.join(d, "map.json"))
+            mp = read_json(os.path.join(d, "map.json"))
             frame = mp.get("frame", frame)
             T = np.zeros(3) if frame == "world" else starts.get(n)
             entry["frame"] = frame
@@ -226,20 +197,20 @@ def evaluate_dir(run_dir: str, truth_dir: str | None = None, sub: str = "") -> d
         else:
             entry.update({"landmark_rmse_m": None, "landmarks": 0})
         if os.path.exists(os.path.join(d, "estimate.tum")) and n in tracks:
-            ts, P = read_tum(os.path.join(d, "estimate.tum"))
+            ts, P = read_track(os.path.join(d, "estimate.tum"))
             a = ate(ts, P, tracks[n][0], tracks[n][1], T)
             entry.update({k: v for k, v in a.items() if k != "T_align"})
         else:
             entry["ate_m"] = None
         if os.path.exists(os.path.join(d, "stats.json")):
-            st = _json(os.path.join(d, "stats.json"))
+            st = read_json(os.path.join(d, "stats.json"))
             entry["bytes_exchanged"] = int(st.get("bytes_exchanged", 0))
             for k in ("merges", "merge_rejections", "steps", "detections"):
                 if k in st:
                     entry[k] = st[k]
         out["robots"][n] = entry
         if os.path.exists(os.path.join(d, "merged.json")):
-            mg = _json(os.path.join(d, "merged.json"))
+            mg = read_json(os.path.join(d, "merged.json"))
             mframe = mg.get("frame", frame)
             Tm = np.zeros(3) if mframe == "world" else starts.get(n)
             e2 = {"frame": mframe, "merged_with": mg.get("merged_with", [])}
@@ -259,7 +230,7 @@ def evaluate_run(run_dir: str, truth_dir: str | None = None) -> dict:
                             for k in sorted(os.listdir(bdir)) if os.path.isdir(os.path.join(bdir, k, "robots"))}
     rj = os.path.join(run_dir, "run.json")
     if os.path.exists(rj):
-        res["run"] = {k: v for k, v in _json(rj).items() if k in ("kind", "robots", "initial_pose", "duration_s")}
+        res["run"] = {k: v for k, v in read_json(rj).items() if k in ("kind", "robots", "initial_pose", "duration_s")}
     return res
 
 
@@ -345,20 +316,20 @@ def _plots(run_dir: str, res: dict, truth_dir: str | None) -> list[str]:
     for n in names:
         d = os.path.join(run_dir, "robots", n)
         if os.path.exists(os.path.join(d, "truth.tum")):
-            _t, G = read_tum(os.path.join(d, "truth.tum"))
+            _t, G = read_track(os.path.join(d, "truth.tum"))
             ax.plot(G[:, 0], G[:, 1], lw=0.5, color="0.6")
         if os.path.exists(os.path.join(d, "estimate.tum")):
-            ts, P = read_tum(os.path.join(d, "estimate.tum"))
+            ts, P = read_track(os.path.join(d, "estimate.tum"))
             frame = res["robots"][n].get("frame", "world")
             T = np.zeros(3)
             sp = os.path.join(d, "start_pose.json")
             if frame != "world" and os.path.exists(sp):
-                T = np.asarray(_json(sp)["pose"], dtype=float)
+                T = np.asarray(read_json(sp)["pose"], dtype=float)
             W = apply_pose(T, P)
             ax.plot(W[:, 0], W[:, 1], lw=0.8, label=n)
     tl = os.path.join(run_dir, "truth", "landmarks.json")
     if os.path.exists(tl):
-        L = np.array([d["position"] for d in _json(tl)]).reshape(-1, 2)
+        L = np.array([d["position"] for d in read_json(tl)]).reshape(-1, 2)
         ax.scatter(L[:, 0], L[:, 1], marker="*", color="k", s=60, label="landmarks (truth)")
     ax.set_aspect("equal")
     ax.legend(fontsize=7)

@@ -1,21 +1,18 @@
 """`fleet up`: the simulator and one agent per robot as supervised processes, a recorder,
 a progress view, and at the end a complete run directory (docs/run_dir.md).
 
-Process model (honcho/uvicorn style, plus restarts):
-- every child is ``sys.executable -m fleet ...`` started without a shell, in its own
-  session (so a terminal Ctrl-C reaches only the launcher, which then stops the children
-  in order), stdout and stderr to ``RUN_DIR/logs/<name>.log``;
-- an agent that exits (non-zero status or a signal) is restarted after an exponential
-  backoff (0.5 s doubling to 10 s, reset after it ran 10 s stably); it restores its filter
-  from its checkpoint in ``RUN_DIR/state/<name>``; the others carry on;
+Process model (``fleet.supervisor``): every child is ``sys.executable -m fleet ...``, in its own
+session, logging to ``RUN_DIR/logs/<name>.log``.
+- an agent that exits is restarted with backoff; it restores its filter from its checkpoint
+  in ``RUN_DIR/state/<name>``; the others carry on;
 - the simulator ending its duration ends the run (status 0); the simulator dying ends it
   with status 1, and what was recorded is still written;
 - Ctrl-C / SIGTERM: agents get SIGINT first, then the simulator, each group a grace period
   (default 10 s) before SIGKILL; a second Ctrl-C kills at once. Status 130 / 143.
 
-Network: peer to peer on loopback, no router. The simulator listens on the fleet's
-``network.listen`` (or ``--listen``); when the default port is taken a free loopback port
-is chosen and said. The launcher's own session (recorder and progress view) listens on a
+Network (``fleet.endpoints``): peer to peer on loopback, no router. The simulator listens on the
+fleet's ``network.listen`` (or ``--listen``); when the default port is taken a free loopback
+port is chosen and said. The launcher's own session (recorder and progress view) listens on a
 free loopback port, the *hub*: agents connect to the simulator and to the hub, the
 simulator connects to the hub, so that the network is whole before simulated time starts.
 Agents are started first; the simulator once every agent's liveliness token is up (or
@@ -30,346 +27,23 @@ import logging
 import os
 import shutil
 import signal
-import socket
-import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
 
 from fleetlib.bus import NetConfig, open_session
+from fleetlib.cliargs import parse_args
 from fleetlib.config import FleetCfg, load
 from fleetlib.errors import ConfigError, MrslamError
-from .recorder import DEFAULT_CAMERA_HZ, RunRecorder, write_json_atomic
-from fleetlib.cliargs import parse_args
-from fleetlib.constants import DEFAULT_ENDPOINT
+
+from .endpoints import choose_listen, free_port
+from .progress import Progress
+from .recorder import DEFAULT_CAMERA_HZ, RunRecorder, fetch_posteriors
+from .rundir import write_json_atomic
+from .supervisor import GRACE_S, ChildSpec, Signals, Supervisor, fleet_argv
 
 log = logging.getLogger("fleet.launcher")
-
-BACKOFF_INITIAL_S = 0.5
-BACKOFF_MAX_S = 10.0
-STABLE_S = 10.0
-GRACE_S = 10.0
-
-
-# ---------------------------------------------------------------------------------------------
-# Supervision
-# ---------------------------------------------------------------------------------------------
-
-
-@dataclass
-class ChildSpec:
-    """One supervised process: ``argv`` without a shell; ``restart`` on exit (agents)."""
-
-    name: str
-    argv: list[str]
-    log_path: Path | None = None
-    restart: bool = False
-    env: dict[str, str] | None = None
-
-
-@dataclass
-class Exit:
-    name: str
-    returncode: int
-    uptime_s: float
-    restart_in_s: float | None     # None: not restarted
-
-
-@dataclass
-class Child:
-    spec: ChildSpec
-    proc: subprocess.Popen | None = None
-    started_at: float = 0.0
-    starts: int = 0
-    restarts: int = 0
-    backoff_s: float = BACKOFF_INITIAL_S
-    restart_at: float | None = None
-    exits: list[dict] = field(default_factory=list)
-    pids: list[int] = field(default_factory=list)
-    stopping: bool = False
-    reaped: bool = False
-    _log = None
-
-    @property
-    def pid(self) -> int | None:
-        return self.proc.pid if self.proc is not None else None
-
-    @property
-    def running(self) -> bool:
-        return self.proc is not None and self.proc.poll() is None
-
-
-class Supervisor:
-    """Starts, watches, restarts with backoff and stops child processes.
-
-    ``poll()`` reaps exits and (re)starts what is due; it returns the exits it saw. Exits of
-    children without ``restart`` are returned for the caller to act on.
-    """
-
-    def __init__(
-        self,
-        *,
-        backoff_initial_s: float = BACKOFF_INITIAL_S,
-        backoff_max_s: float = BACKOFF_MAX_S,
-        stable_s: float = STABLE_S,
-        on_change: Callable[[], None] | None = None,
-        clock: Callable[[], float] = time.monotonic,
-    ) -> None:
-        self.backoff_initial_s = backoff_initial_s
-        self.backoff_max_s = backoff_max_s
-        self.stable_s = stable_s
-        self.children: dict[str, Child] = {}
-        self.on_change = on_change
-        self.clock = clock
-        self.stopping = False
-
-    def add(self, spec: ChildSpec) -> Child:
-        c = self.children[spec.name] = Child(spec=spec, backoff_s=self.backoff_initial_s)
-        return c
-
-    def start(self, name: str) -> Child:
-        c = self.children[name]
-        spec = c.spec
-        if c._log is None and spec.log_path is not None:
-            spec.log_path.parent.mkdir(parents=True, exist_ok=True)
-            c._log = open(spec.log_path, "ab", buffering=0)
-        out = c._log if c._log is not None else subprocess.DEVNULL
-        if c.starts and c._log is not None:
-            c._log.write(f"\n----- restart {c.restarts} of {name} -----\n".encode())
-        env = None if spec.env is None else {**os.environ, **spec.env}
-        c.proc = subprocess.Popen(
-            spec.argv, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, start_new_session=True,
-        )
-        c.started_at = self.clock()
-        c.starts += 1
-        c.restart_at = None
-        c.reaped = False
-        c.pids.append(c.proc.pid)
-        log.info("started %s (pid %d)", name, c.proc.pid)
-        self._changed()
-        return c
-
-    def _changed(self) -> None:
-        if self.on_change is not None:
-            self.on_change()
-
-    def poll(self) -> list[Exit]:
-        now = self.clock()
-        exits: list[Exit] = []
-        for name, c in self.children.items():
-            if c.proc is not None and c.restart_at is None and not c.reaped and not c.stopping:
-                rc = c.proc.poll()
-                if rc is not None:
-                    uptime = now - c.started_at
-                    c.exits.append({"returncode": rc, "uptime_s": round(uptime, 3),
-                                    "at": _dt.datetime.now().isoformat(timespec="seconds")})
-                    restart_in = None
-                    if c.spec.restart and not self.stopping:
-                        if uptime >= self.stable_s:
-                            c.backoff_s = self.backoff_initial_s
-                        restart_in = c.backoff_s
-                        c.restart_at = now + restart_in
-                        c.backoff_s = min(c.backoff_s * 2.0, self.backoff_max_s)
-                        log.warning("%s exited with status %d after %.1f s; restarting in %.1f s",
-                                    name, rc, uptime, restart_in)
-                    else:
-                        c.reaped = True
-                    exits.append(Exit(name, rc, uptime, restart_in))
-                    self._changed()
-            if c.restart_at is not None and now >= c.restart_at and not self.stopping:
-                c.restarts += 1
-                self.start(name)
-        return exits
-
-    def stop(self, names: Sequence[str] | None = None, *, grace_s: float = GRACE_S,
-             sig: int = signal.SIGINT, force: Callable[[], bool] | None = None) -> dict[str, int]:
-        """SIGINT (``sig``) to each running child of ``names``, SIGKILL after ``grace_s``.
-
-        ``force()`` returning True (a second Ctrl-C) kills at once. Returns name -> status.
-        """
-        names = list(self.children) if names is None else list(names)
-        todo = []
-        for n in names:
-            c = self.children[n]
-            c.stopping = True
-            c.restart_at = None
-            if c.running:
-                try:
-                    c.proc.send_signal(sig)
-                except ProcessLookupError:
-                    pass
-                todo.append(c)
-        deadline = self.clock() + grace_s
-        while any(c.running for c in todo):
-            if self.clock() >= deadline or (force is not None and force()):
-                for c in todo:
-                    if c.running:
-                        log.warning("%s did not stop within %.1f s: SIGKILL", c.spec.name, grace_s)
-                        c.proc.kill()
-                break
-            time.sleep(0.05)
-        out = {}
-        for c in todo:
-            rc = c.proc.wait()
-            c.exits.append({"returncode": rc, "uptime_s": round(self.clock() - c.started_at, 3), "stopped": True,
-                            "at": _dt.datetime.now().isoformat(timespec="seconds")})
-            out[c.spec.name] = rc
-        self._changed()
-        return out
-
-    def kill_all(self) -> None:
-        for c in self.children.values():
-            c.stopping = True
-            c.restart_at = None
-            if c.running:
-                c.proc.kill()
-        for c in self.children.values():
-            if c.proc is not None:
-                c.proc.wait()
-
-    def close_logs(self) -> None:
-        for c in self.children.values():
-            if c._log is not None:
-                c._log.close()
-                c._log = None
-
-    def table(self) -> dict[str, dict]:
-        return {
-            n: {"pid": c.pid, "pids": list(c.pids), "argv": c.spec.argv,
-                "log": str(c.spec.log_path) if c.spec.log_path else None, "restarts": c.restarts,
-                "running": c.running, "exits": list(c.exits)}
-            for n, c in self.children.items()
-        }
-
-
-# ---------------------------------------------------------------------------------------------
-# Endpoints
-# ---------------------------------------------------------------------------------------------
-
-
-def free_port(host: str = "127.0.0.1") -> int:
-    with socket.socket() as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
-
-
-def port_taken(host: str, port: int) -> bool:
-    with socket.socket() as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((host, port))
-        except OSError:
-            return True
-    return False
-
-
-def split_tcp(ep: str) -> tuple[str, int] | None:
-    """("127.0.0.1", 7447) for "tcp/127.0.0.1:7447", else None."""
-    if not ep.startswith("tcp/"):
-        return None
-    host, _, port = ep[4:].rpartition(":")
-    try:
-        return host.strip("[]"), int(port)
-    except ValueError:
-        return None
-
-
-def choose_listen(cfg: FleetCfg, listen: Sequence[str] | None) -> tuple[str, str | None]:
-    """The simulator's endpoint, and a note when the fleet file's default port was taken."""
-    if listen:
-        return listen[0], None
-    ep = cfg.network.listen[0] if cfg.network.listen else DEFAULT_ENDPOINT
-    hp = split_tcp(ep)
-    if hp is not None and hp[0] in ("127.0.0.1", "localhost") and (hp[1] == 0 or port_taken("127.0.0.1", hp[1])):
-        new = f"tcp/127.0.0.1:{free_port()}"
-        note = f"port {hp[1]} is taken; the simulator listens on {new} instead" if hp[1] else None
-        return new, note
-    return ep, None
-
-
-# ---------------------------------------------------------------------------------------------
-# Progress
-# ---------------------------------------------------------------------------------------------
-
-
-def _fmt_bytes(n: float) -> str:
-    for unit in ("B", "kB", "MB", "GB"):
-        if abs(n) < 1000 or unit == "GB":
-            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
-        n /= 1000.0
-    return str(n)
-
-
-class Progress:
-    """A rich live table on a terminal; plain lines every ``period_s`` otherwise."""
-
-    def __init__(self, robots: list[str], duration_s: float, *, enabled: bool = True, period_s: float = 5.0,
-                 stream=None) -> None:
-        self.robots = robots
-        self.duration_s = duration_s
-        self.stream = stream or sys.stdout
-        self.enabled = enabled
-        self.tty = enabled and self.stream.isatty()
-        self.period_s = period_s
-        self._next = 0.0
-        self._live = None
-
-    def _table(self, snap: dict, sup: Supervisor):
-        from rich.table import Table
-
-        dur = f" / {self.duration_s:.0f} s" if self.duration_s else ""
-        t = Table(title=f"sim time {snap['stamp']:.1f} s{dur}   real-time factor {snap['rtf']:.2f}   "
-                        f"recorded {snap['messages']} msgs, {_fmt_bytes(snap['bytes'])}")
-        for col in ("robot", "agent", "landmarks", "merges", "bytes exchanged", "restarts"):
-            t.add_column(col, justify="left" if col in ("robot", "agent") else "right")
-        for n in self.robots:
-            st = snap["stats"].get(n, {})
-            c = sup.children.get(f"agent-{n}")
-            state = "alive" if n in snap["alive"] else ("starting" if c is not None and c.running else "down")
-            t.add_row(n, state, str(st.get("landmarks", "-")), str(st.get("merges", "-")),
-                      _fmt_bytes(st.get("bytes_exchanged", 0)), str(c.restarts if c else 0))
-        return t
-
-    def line(self, snap: dict, sup: Supervisor) -> str:
-        parts = [f"t={snap['stamp']:.1f}s rtf={snap['rtf']:.2f}"]
-        for n in self.robots:
-            st = snap["stats"].get(n, {})
-            c = sup.children.get(f"agent-{n}")
-            parts.append(f"{n}: lm={st.get('landmarks', '-')} merges={st.get('merges', '-')} "
-                         f"bytes={st.get('bytes_exchanged', 0)} restarts={c.restarts if c else 0}")
-        return " | ".join(parts)
-
-    def update(self, snap: dict, sup: Supervisor) -> None:
-        if not self.enabled:
-            return
-        if self.tty:
-            from rich.console import Console
-            from rich.live import Live
-
-            if self._live is None:
-                self._live = Live(self._table(snap, sup), console=Console(file=self.stream), refresh_per_second=4,
-                                  transient=False)
-                self._live.start()
-            else:
-                self._live.update(self._table(snap, sup))
-            return
-        now = time.monotonic()
-        if now >= self._next:
-            self._next = now + self.period_s
-            print(self.line(snap, sup), file=self.stream, flush=True)
-
-    def close(self) -> None:
-        if self._live is not None:
-            self._live.stop()
-            self._live = None
-
-
-# ---------------------------------------------------------------------------------------------
-# fleet up
-# ---------------------------------------------------------------------------------------------
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -405,40 +79,6 @@ def default_run_dir(fleet_path: str, now: _dt.datetime | None = None) -> Path:
     return Path("runs") / f"{now.strftime('%Y%m%d-%H%M%S')}-{Path(fleet_path).stem}"
 
 
-def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "fleet", *args]
-
-
-class _Signals:
-    """First SIGINT/SIGTERM asks to stop; a second forces."""
-
-    def __init__(self) -> None:
-        self.signum = 0
-        self.count = 0
-        self.event = threading.Event()
-        self._old = {}
-
-    def install(self) -> None:
-        for s in (signal.SIGINT, signal.SIGTERM):
-            self._old[s] = signal.signal(s, self._on)
-
-    def _on(self, signum, _frame) -> None:
-        self.count += 1
-        if not self.signum:
-            self.signum = signum
-        if self.count == 1:
-            print("\nfleet up: stopping (Ctrl-C again to force)", file=sys.stderr, flush=True)
-        self.event.set()
-
-    @property
-    def forced(self) -> bool:
-        return self.count >= 2
-
-    def restore(self) -> None:
-        for s, h in self._old.items():
-            signal.signal(s, h)
-
-
 def up_main(argv: list[str] | None = None) -> int:
     ap = _parser()
     args = parse_args(ap, argv)
@@ -463,7 +103,7 @@ def up_main(argv: list[str] | None = None) -> int:
 
 
 class Run:
-    """One `fleet up` run (kept as an object so that replay can reuse its parts)."""
+    """One `fleet up` run: the run directory, the children, the recorder, the outcome."""
 
     def __init__(self, cfg: FleetCfg, args, camera_hz: float | None, argv: list[str] | None = None) -> None:
         self.argv = list(argv or [])
@@ -473,10 +113,12 @@ class Run:
         self.names = [r.name for r in cfg.robots]
         self.duration = cfg.sim.duration_s if args.duration is None else args.duration
         self.run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(args.fleet)
-        self.sig = _Signals()
+        self.sig = Signals()
         self.sup = Supervisor(on_change=self.write_run_json)
         self.meta: dict = {}
         self._json_lock = threading.Lock()
+        self.status = 0
+        self.reason = "finished"
 
     # -- run.json --------------------------------------------------------------------------
     def write_run_json(self) -> None:
@@ -488,23 +130,56 @@ class Run:
                                      for n in self.names if f"agent-{n}" in self.sup.children}
             write_json_atomic(self.run_dir / "run.json", self.meta)
 
+    def set_status(self, status: str) -> None:
+        self.meta["status"] = status
+        self.write_run_json()
+
     # -- the run ---------------------------------------------------------------------------
     def run(self) -> int:
-        args, cfg = self.args, self.cfg
+        if not self._make_run_dir():
+            return 1
+        sim_ep, hub_ep = self._endpoints()
+        session = open_session(NetConfig(listen=(hub_ep,), connect=(sim_ep, *self.extra)))
+        start_poses = {r.name: list(r.pose) for r in self.cfg.robots}
+        rec = RunRecorder(self.run_dir, robots=self.names, start_poses=start_poses, camera_hz=self.camera_hz)
+        rec.attach(session)
+        viewer = start_viewer(session, self.args.viewer, self.names, start_poses) if self.args.viewer is not None else None
+        progress = Progress(self.names, self.duration, enabled=not self.args.no_progress)
+        self.sig.install()
+        try:
+            self._add_children(sim_ep, hub_ep)
+            self._start_agents_then_sim(rec)
+            self._supervise(rec, progress)
+            if not self.sig.forced:          # posteriors for the sparsity figures, while the agents are up
+                fetch_posteriors(session, self.names, self.run_dir)
+            self._stop_children()
+        finally:
+            progress.close()
+            self._close(session, rec, viewer)
+        if not self.args.no_report and not self.sig.forced:
+            self._report()
+        return self.status
+
+    def _make_run_dir(self) -> bool:
         rd = self.run_dir
         try:
             rd.mkdir(parents=True, exist_ok=True)
             for sub in ("logs", "state", "robots", "truth"):
                 (rd / sub).mkdir(exist_ok=True)
-            shutil.copyfile(args.fleet, rd / "fleet.toml")
+            shutil.copyfile(self.args.fleet, rd / "fleet.toml")
         except OSError as e:
             print(f"fleet up: cannot create the run directory {rd}: {e}", file=sys.stderr)
-            return 1
+            return False
+        return True
+
+    def _endpoints(self) -> tuple[str, str]:
+        """The simulator's and the hub's endpoints; run.json's first version."""
+        args, cfg = self.args, self.cfg
         sim_ep, note = choose_listen(cfg, args.listen)
         if note:
             print(f"fleet up: {note}", file=sys.stderr)
         hub_ep = f"tcp/127.0.0.1:{free_port()}"
-        extra = list(args.connect or [])
+        self.extra = list(args.connect or [])
         self.meta = {
             "kind": "sim", "started": _dt.datetime.now().isoformat(timespec="seconds"), "duration_s": self.duration,
             "robots": self.names, "initial_pose": cfg.slam.initial_pose, "command": ["fleet", "up", *self.argv], "seed": cfg.sim.seed, "status": "starting",
@@ -513,129 +188,99 @@ class Run:
             "camera_record_hz": self.camera_hz, "fleet": str(Path(args.fleet).resolve()),
         }
         self.write_run_json()
+        return sim_ep, hub_ep
 
-        session = open_session(NetConfig(listen=(hub_ep,), connect=(sim_ep, *extra)))
-        start_poses = {r.name: list(r.pose) for r in cfg.robots}
-        rec = RunRecorder(rd, robots=self.names, start_poses=start_poses, camera_hz=self.camera_hz)
-        rec.attach(session)
-        viewer = None
-        if args.viewer is not None:
-            viewer = _start_viewer(session, args.viewer, self.names, start_poses)
-        progress = Progress(self.names, self.duration, enabled=not args.no_progress)
-        self.sig.install()
-        status = 0
-        reason = "finished"
-        try:
-            for n in self.names:
-                argv = _cli("agent", args.fleet, "--robot", n, "--connect", sim_ep, "--connect", hub_ep,
-                            "--state-dir", str(rd / "state" / n), *[a for e in extra for a in ("--connect", e)],
-                            *args.agent_arg)
-                self.sup.add(ChildSpec(f"agent-{n}", argv, rd / "logs" / f"agent-{n}.log", restart=True))
-            sim_argv = _cli("sim", args.fleet, "--listen", sim_ep, "--connect", hub_ep,
-                            *[a for e in extra for a in ("--connect", e)], "--duration", str(self.duration))
-            if args.lockstep:
-                sim_argv.append("--lockstep")
-            if args.rtf is not None:
-                sim_argv += ["--rtf", str(args.rtf)]
-            self.sup.add(ChildSpec("sim", sim_argv, rd / "logs" / "sim.log", restart=False))
-            for n in self.names:
-                self.sup.start(f"agent-{n}")
-            self.meta["status"] = "waiting for agents"
-            self.write_run_json()
-            deadline = time.monotonic() + args.agent_timeout
-            while not self.sig.signum and time.monotonic() < deadline:
-                self.sup.poll()
-                if set(self.names) <= rec.snapshot()["alive"]:
-                    break
-                self.sig.event.wait(0.1)
-            else:
-                if not self.sig.signum:
-                    missing = sorted(set(self.names) - rec.snapshot()["alive"])
-                    print(f"fleet up: no liveliness from {', '.join(missing)} after {args.agent_timeout:.0f} s; "
-                          "starting the simulator anyway", file=sys.stderr)
+    def _add_children(self, sim_ep: str, hub_ep: str) -> None:
+        args, rd = self.args, self.run_dir
+        extra = [a for e in self.extra for a in ("--connect", e)]
+        for n in self.names:
+            argv = fleet_argv("agent", args.fleet, "--robot", n, "--connect", sim_ep, "--connect", hub_ep,
+                              "--state-dir", str(rd / "state" / n), *extra, *args.agent_arg)
+            self.sup.add(ChildSpec(f"agent-{n}", argv, rd / "logs" / f"agent-{n}.log", restart=True))
+        sim_argv = fleet_argv("sim", args.fleet, "--listen", sim_ep, "--connect", hub_ep, *extra,
+                              "--duration", str(self.duration))
+        if args.lockstep:
+            sim_argv.append("--lockstep")
+        if args.rtf is not None:
+            sim_argv += ["--rtf", str(args.rtf)]
+        self.sup.add(ChildSpec("sim", sim_argv, rd / "logs" / "sim.log", restart=False))
+
+    def _start_agents_then_sim(self, rec: RunRecorder) -> None:
+        """Agents first; the simulator once every agent is alive (or after --agent-timeout)."""
+        for n in self.names:
+            self.sup.start(f"agent-{n}")
+        self.set_status("waiting for agents")
+        deadline = time.monotonic() + self.args.agent_timeout
+        while not self.sig.signum and time.monotonic() < deadline:
+            self.sup.poll()
+            if set(self.names) <= rec.snapshot()["alive"]:
+                break
+            self.sig.event.wait(0.1)
+        else:
             if not self.sig.signum:
-                self.sup.start("sim")
-                self.meta["status"] = "running"
-                self.write_run_json()
-            while not self.sig.signum:
-                for ex in self.sup.poll():
-                    if ex.name == "sim":
-                        if ex.returncode == 0:
-                            reason = "finished"
-                        else:
-                            reason = f"simulator exited with status {ex.returncode}"
-                            print(f"fleet up: {reason}; see {rd / 'logs' / 'sim.log'}", file=sys.stderr)
-                            status = 1
-                        break
-                else:
-                    progress.update(rec.snapshot(), self.sup)
-                    self.sig.event.wait(0.2)
-                    continue
+                missing = sorted(set(self.names) - rec.snapshot()["alive"])
+                print(f"fleet up: no liveliness from {', '.join(missing)} after {self.args.agent_timeout:.0f} s; "
+                      "starting the simulator anyway", file=sys.stderr)
+        if not self.sig.signum:
+            self.sup.start("sim")
+            self.set_status("running")
+
+    def _supervise(self, rec: RunRecorder, progress: Progress) -> None:
+        """Until the simulator exits or a signal arrives; sets ``status`` and ``reason``."""
+        while not self.sig.signum:
+            sim_exit = next((ex for ex in self.sup.poll() if ex.name == "sim"), None)
+            if sim_exit is not None:
+                if sim_exit.returncode != 0:
+                    self.reason = f"simulator exited with status {sim_exit.returncode}"
+                    print(f"fleet up: {self.reason}; see {self.run_dir / 'logs' / 'sim.log'}", file=sys.stderr)
+                    self.status = 1
                 break
-            if self.sig.signum:
-                reason = f"signal {signal.Signals(self.sig.signum).name}"
-                status = 128 + self.sig.signum
-            # posteriors for the sparsity figures, while the agents are still up
-            if not self.sig.forced:
-                _fetch_posteriors(session, self.names, rd)
-            self.meta["status"] = "stopping"
-            self.write_run_json()
-            self.sup.stopping = True
-            force = (lambda: self.sig.forced)
-            self.sup.stop([f"agent-{n}" for n in self.names], grace_s=args.grace, force=force)
-            self.sup.stop(["sim"], grace_s=args.grace, force=force)
-        finally:
-            progress.close()
-            self.sup.kill_all()
-            self.sup.close_logs()
-            if viewer is not None:
-                viewer.stop()
-            rec.flush_queue(timeout_s=0.5 if self.sig.forced else 10.0)
-            rec.close()
-            try:
-                session.close()
-            except Exception as e:  # noqa: BLE001 - shutting down
-                log.debug("session close: %s", e)
-            self.meta["status"] = reason
-            self.meta["exit_status"] = status
-            self.meta["ended"] = _dt.datetime.now().isoformat(timespec="seconds")
-            self.meta["recorded"] = {"messages": rec.messages, "bytes": rec.bytes, "camera_skipped": rec.camera_skipped}
-            self.write_run_json()
-            self.sig.restore()
-        if not self.args.no_report and not self.sig.forced:
-            try:
-                from . import report
+            progress.update(rec.snapshot(), self.sup)
+            self.sig.event.wait(0.2)
+        if self.sig.signum:
+            self.reason = f"signal {signal.Signals(self.sig.signum).name}"
+            self.status = 128 + self.sig.signum
 
-                rep = report.build(rd)
-                print(report.format_landmark_table(rep))
-                print(f"run directory: {rd}  (figures in {rd / 'figures'}, report {rd / 'report.json'})")
-            except (MrslamError, OSError, ValueError) as e:
-                print(f"fleet up: could not build the report: {e}", file=sys.stderr)
-                status = status or 1
-        return status
+    def _stop_children(self) -> None:
+        self.set_status("stopping")
+        self.sup.stopping = True
+        force = (lambda: self.sig.forced)
+        self.sup.stop([f"agent-{n}" for n in self.names], grace_s=self.args.grace, force=force)
+        self.sup.stop(["sim"], grace_s=self.args.grace, force=force)
 
-
-def _fetch_posteriors(session, names: list[str], rd: Path, timeout_s: float = 3.0) -> None:
-    """Ask each agent's queryable ``robot/<name>/posterior`` and keep it in the run dir."""
-    from fleetlib import keys, msgs
-
-    for n in names:
+    def _close(self, session, rec: RunRecorder, viewer) -> None:
+        """Whatever happened: no child left, the recording and run.json complete."""
+        self.sup.kill_all()
+        self.sup.close_logs()
+        if viewer is not None:
+            viewer.stop()
+        rec.flush_queue(timeout_s=0.5 if self.sig.forced else 10.0)
+        rec.close()
         try:
-            replies = session.get(keys.posterior(n), timeout=timeout_s)
-            for reply in replies:
-                ok = getattr(reply, "ok", None)
-                if ok is None:
-                    continue
-                m = msgs.decode(ok.payload.to_bytes(), msgs.Posterior)
-                import msgspec
+            session.close()
+        except Exception as e:  # noqa: BLE001 - shutting down
+            log.debug("session close: %s", e)
+        self.meta["status"] = self.reason
+        self.meta["exit_status"] = self.status
+        self.meta["ended"] = _dt.datetime.now().isoformat(timespec="seconds")
+        self.meta["recorded"] = {"messages": rec.messages, "bytes": rec.bytes, "camera_skipped": rec.camera_skipped}
+        self.write_run_json()
+        self.sig.restore()
 
-                write_json_atomic(rd / "robots" / n / "posterior.json", msgspec.to_builtins(m))
-                break
-        except Exception as e:  # noqa: BLE001 - optional: the report falls back to the checkpoint
-            log.info("no posterior from %s: %s", n, e)
+    def _report(self) -> None:
+        from . import report
+
+        rd = self.run_dir
+        try:
+            rep = report.build(rd)
+            print(report.format_landmark_table(rep))
+            print(f"run directory: {rd}  (figures in {rd / 'figures'}, report {rd / 'report.json'})")
+        except (MrslamError, OSError, ValueError) as e:
+            print(f"fleet up: could not build the report: {e}", file=sys.stderr)
+            self.status = self.status or 1
 
 
-def _start_viewer(session, port: int, names: list[str], start_poses: dict):
+def start_viewer(session, port: int, names: list[str], start_poses: dict):
     try:
         from .viewer import LiveViewer
     except ImportError as e:

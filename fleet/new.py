@@ -21,7 +21,7 @@ from fleetlib.errors import ConfigError
 from fleetlib.keys import is_valid_chunk
 
 # The world of the default fleet.toml (the seed's section 3.6.1, Table 3.1), for `fleet new
-# --world default`. tests/test_default_world.py checks that it matches fleet.toml.
+# --world default`. tests/unit/test_default_world.py checks that it matches fleet.toml.
 SEED_WORLD_TOML = """\
 # The seed's world (section 3.6.1, Table 3.1): four grey walls, two boxes, six landmarks.
 [[world.walls]]

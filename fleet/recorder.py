@@ -1,5 +1,5 @@
 """The run recorder: every key expression of a fleet into ``recording.mcap``, plus the
-per-robot files of the run directory (docs/run_dir.md, /work/notes/rundir.md).
+per-robot files of the run directory (docs/run_dir.md).
 
 One Zenoh subscriber on ``**`` and one liveliness subscriber on ``**`` feed a queue; a
 writer thread drains it, so Zenoh's callback threads never wait on the disk.
@@ -19,7 +19,6 @@ reduced rate (``camera_hz``, 2 Hz per robot); ``camera_hz=None`` keeps every fra
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
@@ -28,12 +27,14 @@ import threading
 import time
 from collections import defaultdict
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Iterable
 
 import msgspec
 
 from fleetlib import keys, msgs
 from fleetlib.errors import MessageError
+
+from .rundir import robot_dir, tum_line, write_json_atomic
 
 log = logging.getLogger("fleet.recorder")
 
@@ -68,20 +69,6 @@ def _jsonschema(name: str) -> tuple[str, bytes]:
         return "jsonschema", msgspec.json.encode(msgspec.json.schema(cls))
     except (TypeError, ValueError):  # pragma: no cover - every struct of msgs has a schema
         return "", b""
-
-
-def tum_line(stamp: float, pose: Iterable[float]) -> str:
-    """One TUM line ``stamp x y z qx qy qz qw`` of a planar pose (x, y, theta)."""
-    x, y, th = (float(v) for v in pose)
-    return f"{stamp:.6f} {x:.6f} {y:.6f} 0.000000 0.000000 0.000000 {math.sin(th / 2):.9f} {math.cos(th / 2):.9f}"
-
-
-def write_json_atomic(path: Path, obj: Any) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1, sort_keys=False) + "\n")
-    os.replace(tmp, path)
 
 
 class _Robot:
@@ -338,7 +325,7 @@ class RunRecorder:
             write_json_atomic(rd / "truth" / "landmarks.json",
                               [{"id": lm["id"], "position": lm["position"][:2]} for lm in self.world["landmarks"]])
         for name, r in sorted(self.robots.items()):
-            d = rd / "robots" / name
+            d = robot_dir(rd, name)
             d.mkdir(parents=True, exist_ok=True)
             (d / "estimate.tum").write_text("".join(line + "\n" for line in r.estimate))
             (d / "truth.tum").write_text("".join(line + "\n" for line in r.truth))
@@ -371,3 +358,20 @@ def read_mcap(path: str | os.PathLike, topics: Iterable[str] | None = None):
         reader = make_reader(f)
         for schema, channel, message in reader.iter_messages(topics=list(topics) if topics else None, log_time_order=True):
             yield channel.topic, (schema.name if schema else ""), message.log_time, message.data
+
+
+def fetch_posteriors(session, names: list[str], rd: Path, timeout_s: float = 3.0) -> None:
+    """Ask each agent's queryable ``robot/<name>/posterior`` and keep it in the run directory
+    (``robots/<name>/posterior.json``), for the report's sparsity figures."""
+    for n in names:
+        try:
+            replies = session.get(keys.posterior(n), timeout=timeout_s)
+            for reply in replies:
+                ok = getattr(reply, "ok", None)
+                if ok is None:
+                    continue
+                m = msgs.decode(ok.payload.to_bytes(), msgs.Posterior)
+                write_json_atomic(robot_dir(rd, n) / "posterior.json", msgspec.to_builtins(m))
+                break
+        except Exception as e:  # noqa: BLE001 - optional: the report falls back to the checkpoint
+            log.info("no posterior from %s: %s", n, e)

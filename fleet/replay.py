@@ -43,16 +43,20 @@ import msgspec
 
 from fleetlib import keys, msgs
 from fleetlib.bus import NetConfig, open_session
+from fleetlib.cliargs import parse_args
 from fleetlib.config import FleetCfg, load
 from fleetlib.errors import ConfigError, MrslamError
-from .launcher import ChildSpec, Progress, Supervisor, _Signals, _cli, _fetch_posteriors, free_port
-from .recorder import RunRecorder, read_mcap, write_json_atomic
-from fleetlib.cliargs import parse_args
+from robot_agent.core import IDLE_STEP_S
+
+from .endpoints import free_port
+from .progress import Progress
+from .recorder import RunRecorder, fetch_posteriors, read_mcap
+from .rundir import write_json_atomic
+from .supervisor import ChildSpec, Signals, Supervisor, fleet_argv
 
 log = logging.getLogger("fleet.replay")
 
 STEP_TIMEOUT_S = 10.0
-STALE_S = 0.15    # robot_agent.node: an idle agent steps on odometry alone after this much simulated time
 ORDER = {"odom": 0, "truth": 1, "camera": 2, "detections": 2}
 
 
@@ -246,14 +250,14 @@ def main(argv: list[str] | None = None) -> int:
             p = pubs[key] = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
         p.put(data)
 
-    sig = _Signals()
+    sig = Signals()
     sig.install()
     stop = sig.event
     progress = Progress(names, 0.0, enabled=not args.no_progress)
     status, reason, played, stalls = 0, "finished", 0, 0
     try:
         for n in names:
-            sup.add(ChildSpec(f"agent-{n}", _cli("agent", str(rd / "fleet.toml"), "--robot", n, "--connect", hub_ep,
+            sup.add(ChildSpec(f"agent-{n}", fleet_argv("agent", str(rd / "fleet.toml"), "--robot", n, "--connect", hub_ep,
                                                  "--state-dir", str(rd / "state" / n), *args.agent_arg),
                               rd / "logs" / f"agent-{n}.log", restart=True))
             sup.start(f"agent-{n}")
@@ -283,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
             if n in last_step and not keys.is_sim(topic):
                 kind = topic.rsplit("/", 1)[1]
                 ok = True
-                if kind == "odom" and not args.camera and stamp - last_step[n] >= STALE_S - 1e-9:
+                if kind == "odom" and not args.camera and stamp - last_step[n] >= IDLE_STEP_S - 1e-9:
                     # the agent, idle, steps on odometry alone: wait for that step's pose
                     ok = waiter.wait(lambda: waiter.pose.get(n, -math.inf) >= stamp - 1e-9, STEP_TIMEOUT_S, stop)
                     last_step[n] = stamp
@@ -309,7 +313,7 @@ def main(argv: list[str] | None = None) -> int:
             while time.monotonic() < t_end and not stop.is_set():
                 sup.poll()
                 stop.wait(0.1)
-            _fetch_posteriors(session, names, rd)
+            fetch_posteriors(session, names, rd)
         if sig.signum:
             status, reason = 128 + sig.signum, "interrupted"
         sup.stopping = True

@@ -15,14 +15,14 @@ Everything is computed from the files the recorder wrote; nothing is hard-coded:
   the launcher queried at the end (``posterior.json``) or the agent's checkpoint
   (``state/<name>/checkpoint.npz``).
 - Appendix D (effect of sparsification): the robot's recorded odometry and detections
-  (``recording.mcap``) re-run OFFLINE through ``robot_agent.core.AgentCore`` with several
-  ``max_active``, on the schedule ``fleet replay`` plays (a step per detections message and
-  on odometry alone after 0.15 s without one); landmark error, non-zeros of the information
-  matrix and time per step for each. A re-run of the same filter on the same inputs, not
-  the live agent (whose map can differ where it raced its inputs).
+  (``recording.mcap``) given to ``robot_agent.sparsification`` (the same filter, on the
+  agent's own schedule, with several ``max_active``): landmark error, non-zeros of the
+  information matrix and time per step for each. The report computes nothing of the filter
+  itself; the live agent's own map is reported beside it.
 - ``robots/<name>/estimate_world.tum``: the estimate in the world frame, so that
-  ``evo_ape tum truth.tum estimate_world.tum`` compares like with like; the ATE (position
-  RMSE after associating stamps, no alignment) is in report.json.
+  ``evo_ape tum truth.tum estimate_world.tum`` compares like with like; the ATE
+  (``fleet.evaluate.ate``: position RMSE against the truth interpolated at the estimate's
+  stamps, no alignment) is in report.json.
 
 Figures use matplotlib's Agg backend; report.json holds every table as data.
 """
@@ -36,13 +36,16 @@ import math
 import os
 import sys
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from fleetlib import se2
-from fleetlib.errors import MrslamError
+from fleetlib import keys, msgs, se2
 from fleetlib.cliargs import parse_args
+from fleetlib.errors import MrslamError
+
+from .evaluate import ate
+from .recorder import read_mcap
+from .rundir import read_json, read_tum, robot_dir, write_json_atomic, write_tum
 
 log = logging.getLogger("fleet.report")
 
@@ -58,57 +61,24 @@ class ReportError(MrslamError):
 # ---------------------------------------------------------------------------------------------
 
 
-def _json(path: Path) -> Any | None:
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        return None
-    except (OSError, json.JSONDecodeError) as e:
-        log.warning("cannot read %s: %s", path, e)
-        return None
-
-
-def read_tum(path: Path) -> np.ndarray:
-    """(N, 4) array of stamp, x, y, theta from a TUM file (planar poses)."""
-    rows = []
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        return np.zeros((0, 4))
-    for line in text.splitlines():
-        p = line.split()
-        if len(p) != 8 or line.startswith("#"):
-            continue
-        t, x, y, _z, qx, qy, qz, qw = (float(v) for v in p)
-        th = math.atan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
-        rows.append((t, x, y, th))
-    return np.array(rows) if rows else np.zeros((0, 4))
-
-
-def write_tum(path: Path, traj: np.ndarray) -> None:
-    from .recorder import tum_line
-
-    path.write_text("".join(tum_line(r[0], r[1:4]) + "\n" for r in traj))
-
-
 class RobotRun:
     def __init__(self, run_dir: Path, name: str) -> None:
-        d = run_dir / "robots" / name
+        d = robot_dir(run_dir, name)
         self.name = name
         self.dir = d
         self.frame = (d / "frame.txt").read_text().strip() if (d / "frame.txt").exists() else f"{name}/start"
-        sp = _json(d / "start_pose.json")
+        sp = read_json(d / "start_pose.json")
         self.start_pose = np.asarray(sp["pose"], dtype=float) if sp else None
         self.estimate = read_tum(d / "estimate.tum")
         self.truth = read_tum(d / "truth.tum")
-        self.map = _json(d / "map.json")
-        self.merged = _json(d / "merged.json")
+        self.map = read_json(d / "map.json")
+        self.merged = read_json(d / "merged.json")
         # "before merging": the robot's own map, which merging never changes (the agent fuses
         # into a separate merged map); map_before_merge.json is the own map at the first merge
         self.before = self.map
-        self.at_first_merge = _json(d / "map_before_merge.json")
-        self.stats = _json(d / "stats.json")
-        self.posterior = _json(d / "posterior.json")
+        self.at_first_merge = read_json(d / "map_before_merge.json")
+        self.stats = read_json(d / "stats.json")
+        self.posterior = read_json(d / "posterior.json")
         self.checkpoint = run_dir / "state" / name / "checkpoint.npz"
 
     def T_world(self, frame: str) -> np.ndarray | None:
@@ -144,14 +114,10 @@ def traj_to_world(traj: np.ndarray, T_w_f: np.ndarray | None) -> np.ndarray:
 
 
 def ate_m(est_w: np.ndarray, truth: np.ndarray) -> float | None:
-    """Position RMSE of the estimate against the truth at the nearest truth stamp."""
+    """Position RMSE of a world-frame (N, 4) estimate against the (M, 4) truth (``fleet.evaluate.ate``)."""
     if len(est_w) == 0 or len(truth) == 0:
         return None
-    idx = np.searchsorted(truth[:, 0], est_w[:, 0]).clip(1, len(truth) - 1)
-    prev = idx - 1
-    nearer = np.where(np.abs(truth[prev, 0] - est_w[:, 0]) <= np.abs(truth[idx, 0] - est_w[:, 0]), prev, idx)
-    d = est_w[:, 1:3] - truth[nearer, 1:3]
-    return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+    return ate(est_w[:, 0], est_w[:, 1:4], truth[:, 0], truth[:, 1:4])["ate_m"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -277,9 +243,6 @@ def information_matrix(r: RobotRun):
 
 def _recorded_inputs(run_dir: Path, name: str):
     """The robot's recorded odometry and detections, in recording order."""
-    from fleetlib import keys, msgs
-    from .recorder import read_mcap
-
     path = run_dir / "recording.mcap"
     if not path.exists():
         return [], []
@@ -295,57 +258,15 @@ def _recorded_inputs(run_dir: Path, name: str):
     return odom, dets
 
 
-def sparsification_study(run_dir: Path, r: RobotRun, cfg, truth_lms: list[dict],
-                         max_actives=(1, 2, 4, 6, None)) -> dict | None:
-    """Appendix D: the recorded inputs re-run offline with several max_active."""
-    import time
-
+def sparsification_study(run_dir: Path, r: RobotRun, cfg, truth_lms: list[dict]) -> dict | None:
+    """Appendix D: the robot's recorded inputs given to ``robot_agent.sparsification``."""
     try:
-        from robot_agent.core import AgentCore, seif_config, uses_motion_only_steps
+        from robot_agent.sparsification import sparsification_study as study
     except ImportError:
         return None
     odom, dets = _recorded_inputs(run_dir, r.name)
-    dets = [d for d in dets if d.odom_pose is not None]
-    if len(dets) < 5 or r.start_pose is None:
-        return None
-    # the agent's schedule (as fleet replay plays it): in stamp order, a filter step per
-    # detections message, and one on odometry alone when >= 0.15 s passed without a step
-    events = sorted([(o.stamp, 0, o) for o in odom] + [(d.stamp, 1, d) for d in dets], key=lambda e: (e[0], e[1]))
-    slam = cfg.slam
-    Q = np.diag([slam.range_sigma_m ** 2, slam.bearing_sigma_rad ** 2])
-    known = slam.initial_pose == "known"
-    frame = "world" if known else f"{r.name}/start"
-    T_w_f = np.zeros(3) if known else r.start_pose
     truth = {int(lm["id"]): np.asarray(lm["position"][:2], dtype=float) for lm in truth_lms}
-    out = {"source": "offline re-run of the recorded odometry and detections (robot_agent.core.AgentCore)",
-           "runs": []}
-    motion_only = uses_motion_only_steps(cfg)
-    for ma in max_actives:
-        core = AgentCore(r.name, frame, r.start_pose if known else np.zeros(3), Q, seif_config(cfg, max_active=ma))
-        t0 = time.perf_counter()
-        last_step = -math.inf
-        for stamp, kind, m in events:
-            if kind == 1:
-                core.on_detections(m.stamp, m.odom_pose, m.detections)
-                last_step = stamp
-            elif motion_only and stamp - last_step >= 0.15 - 1e-9:
-                core.motion_only(m.stamp, m.pose)
-                last_step = stamp
-        elapsed = time.perf_counter() - t0
-        f = core.seif
-        errs = []
-        for lid in f.ids:
-            if lid in truth:
-                p = se2.transform_points(T_w_f, np.asarray(f.landmark_mean(lid), dtype=float))
-                errs.append(float(np.linalg.norm(p - truth[lid])))
-        M, _ = f.information()
-        out["runs"].append({
-            "max_active": ma, "landmarks": f.n_landmarks,
-            "landmark_rmse_m": round(float(np.sqrt(np.mean(np.square(errs)))), 4) if errs else None,
-            "omega_nnz": int(M.nnz), "omega_size": int(M.shape[0]),
-            "ms_per_step": round(1e3 * elapsed / len(dets), 4), "steps": len(dets),
-        })
-    return out
+    return study(r.name, cfg, r.start_pose, odom, dets, truth)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -560,13 +481,11 @@ def figures(run_dir: Path, robots: list[RobotRun], world, truth_lms, rep: dict) 
 
 def build(run_dir: str | os.PathLike, *, sparsification: bool = True, make_figures: bool = True) -> dict:
     """Compute the tables, write report.json, figures/*.png and estimate_world.tum; return the report."""
-    from .recorder import write_json_atomic
-
     rd = Path(run_dir)
     if not rd.is_dir():
         raise ReportError(f"{rd} is not a run directory")
-    run = _json(rd / "run.json") or {}
-    truth_lms = _json(rd / "truth" / "landmarks.json") or []
+    run = read_json(rd / "run.json") or {}
+    truth_lms = read_json(rd / "truth" / "landmarks.json") or []
     names = run.get("robots") or sorted(p.name for p in (rd / "robots").glob("*") if p.is_dir())
     if not names:
         raise ReportError(f"{rd} has no robots (robots/<name>/ or run.json)")

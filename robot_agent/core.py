@@ -35,6 +35,7 @@ from .seif import SEIF, SEIFConfig
 GATE_CHI2 = gating.CHI2_2_999  # chi-square 2 dof, 99.9 %
 RESTART_JUMP_S = 2.0           # time going back further than this means a simulator restart
 MARGINAL_EVERY = 10            # filter steps between refreshes of the cached marginals
+IDLE_STEP_S = 0.15             # without measurements, odometry alone steps the filter after this long
 
 
 def odom_to_control(p0, p1, dt: float) -> tuple[float, float]:
@@ -77,6 +78,25 @@ def uses_motion_only_steps(cfg) -> bool:
     """With a camera every frame is a filter step; without one (a dataset replay) odometry
     alone also advances the estimate between detections."""
     return not cfg.sensors.camera.enabled
+
+
+def run_recorded(core: "AgentCore", odom: list[msgs.Odom], dets: list[msgs.Detections], motion_only_steps: bool) -> int:
+    """Feed recorded odometry and detections to ``core`` on the agent's own schedule (as
+    ``robot_agent.node`` and ``fleet replay`` step it): in stamp order, one filter step per
+    detections message, and, with ``motion_only_steps``, one on odometry alone once
+    ``IDLE_STEP_S`` passed without a step. Returns the number of detections steps."""
+    events = sorted([(o.stamp, 0, o) for o in odom] + [(d.stamp, 1, d) for d in dets], key=lambda e: (e[0], e[1]))
+    last_step = -math.inf
+    n = 0
+    for stamp, kind, m in events:
+        if kind == 1:
+            core.on_detections(m.stamp, m.odom_pose, m.detections)
+            last_step = stamp
+            n += 1
+        elif motion_only_steps and stamp - last_step >= IDLE_STEP_S - 1e-9:
+            core.motion_only(m.stamp, m.pose)
+            last_step = stamp
+    return n
 
 
 @dataclass

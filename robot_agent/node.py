@@ -36,7 +36,7 @@ from fleetlib.bus import DropCounter, NetConfig, net_from_args, open_session, pa
 from fleetlib.errors import ConfigError, MergeError, MessageError
 
 from . import behaviour, checkpoint, detect
-from .core import AgentCore, seif_config, uses_motion_only_steps
+from .core import IDLE_STEP_S, AgentCore, seif_config, uses_motion_only_steps
 
 log = logging.getLogger("robot_agent")
 
@@ -300,7 +300,7 @@ class Agent:
 
     def _motion_only_if_stale(self) -> None:
         m = self.last_odom
-        if m is None or m.stamp - self.last_step_stamp < 0.15:
+        if m is None or m.stamp - self.last_step_stamp < IDLE_STEP_S:
             return
         if self.core.last_stamp is not None and m.stamp <= self.core.last_stamp:
             return

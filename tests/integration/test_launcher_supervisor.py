@@ -12,14 +12,9 @@ import sys
 
 from testkit import wait_for
 
-from fleet.launcher import (
-    ChildSpec,
-    Supervisor,
-    choose_listen,
-    port_taken,
-    split_tcp,
-    up_main,
-)
+from fleet.endpoints import choose_listen, port_taken, split_tcp
+from fleet.launcher import up_main
+from fleet.supervisor import ChildSpec, Supervisor
 from fleetlib import config
 
 PY = sys.executable
@@ -151,7 +146,7 @@ def test_bad_fleet_file_exits_2_before_starting_anything(tmp_path, capsys):
 def test_progress_view_renders_on_a_terminal_and_as_lines():
     import io
 
-    from fleet.launcher import Progress
+    from fleet.progress import Progress
 
     class Tty(io.StringIO):
         def isatty(self):

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from fleet import evaluate as ev
+from fleet.rundir import read_track, tum_text
 from fleetlib.se2 import inverse, rot, transform_points
 
 
@@ -66,8 +67,8 @@ def test_landmark_errors_start_frame_and_nees():
 def test_tum_roundtrip(tmp_path):
     t, P = _track(50)
     p = tmp_path / "a.tum"
-    p.write_text(ev.tum_lines(t, P))
-    t2, P2 = ev.read_tum(str(p))
+    p.write_text(tum_text(t, P))
+    t2, P2 = read_track(p)
     assert np.allclose(t2, t, atol=1e-6) and np.allclose(P2[:, :2], P[:, :2], atol=1e-6)
     assert np.allclose(np.cos(P2[:, 2] - P[:, 2]), 1.0)
 
@@ -81,10 +82,10 @@ def test_eval_cli_on_a_synthetic_run_dir(tmp_path, capsys):
     T_w_s = G[0]
     d = run / "robots" / "r1"
     d.mkdir(parents=True)
-    (d / "truth.tum").write_text(ev.tum_lines(t, G))
+    (d / "truth.tum").write_text(tum_text(t, G))
     (d / "start_pose.json").write_text(json.dumps({"pose": list(T_w_s)}))
     (d / "frame.txt").write_text("r1/start\n")
-    (d / "estimate.tum").write_text(ev.tum_lines(t, ev.apply_pose(inverse(T_w_s), G)))
+    (d / "estimate.tum").write_text(tum_text(t, ev.apply_pose(inverse(T_w_s), G)))
     lms = [{"id": j, "mean": list(transform_points(inverse(T_w_s), np.array(p) + [0.0, 0.2])), "cov": [[0.04, 0], [0, 0.04]]}
            for j, p in truth.items()]
     (d / "map.json").write_text(json.dumps({"frame": "r1/start", "landmarks": lms}))

@@ -9,8 +9,8 @@ import msgspec
 import numpy as np
 from mcap.reader import make_reader
 
-from fleet.recorder import RunRecorder, read_mcap, tum_line
-from fleet.report import read_tum
+from fleet.recorder import RunRecorder, read_mcap
+from fleet.rundir import read_tum, tum_line
 from fleetlib import keys, msgs
 
 

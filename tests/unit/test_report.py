@@ -10,7 +10,7 @@ import pytest
 from testkit import fleet_toml
 
 from fleet import report
-from fleet.recorder import tum_line
+from fleet.rundir import read_tum, tum_line
 
 FLEET = fleet_toml([("a", [1.0, 2.0, 1.5707963267948966])],
                    [(1, [1.0, 0.0, 0.0], [1.0, 3.1]), (2, [0.0, 1.0, 0.0], [-2.0, 0.0])],
@@ -62,7 +62,7 @@ def test_tables_by_hand(tmp_path):
     assert rep["robots"]["a"]["ate_m"] == pytest.approx(math.sqrt(0.04 / 2), abs=1e-4)
     assert rep["robots"]["a"]["restarts"] == 1 and rep["robots"]["a"]["restored_from_checkpoint"] is True
     assert rep["update_ms_per_measurement"] == {"a": {"1": 0.25}}
-    w = report.read_tum(tmp_path / "robots" / "a" / "estimate_world.tum")
+    w = read_tum(tmp_path / "robots" / "a" / "estimate_world.tum")
     np.testing.assert_allclose(w[:, 1:3], [[1.0, 2.0], [1.0, 3.0]], atol=1e-6)
     assert set(rep["figures"]) >= {"map_a.png", "fleet.png", "update_time.png"}
     for f in rep["figures"]:
