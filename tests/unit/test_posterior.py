@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import subprocess
 import sys
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
+
+from testkit import ROOT
 
 from fleetlib import msgs
 from fleetlib.errors import MergeError
@@ -43,18 +46,14 @@ def random_posterior(rng, robot="tb1", N=6, frame=None, active=3):
 
 
 def test_core_imports_no_zenoh():
-    saved = {k: sys.modules.pop(k) for k in list(sys.modules) if k.startswith("merger")}
-    sys.modules["zenoh"] = None
-    try:
-        import merger.align  # noqa: F401
-        import merger.fusion  # noqa: F401
-        import merger.graph  # noqa: F401
-        import merger.posterior  # noqa: F401
-    finally:
-        del sys.modules["zenoh"]
-        for k in [k for k in sys.modules if k.startswith("merger")]:
-            del sys.modules[k]
-        sys.modules.update(saved)
+    """The pure cores of the merger and the agent import with zenoh unavailable (a fresh
+    interpreter, so that nothing imported earlier by the test session hides an import)."""
+    code = ("import sys; sys.modules['zenoh'] = None\n"
+            "import merger.align, merger.fusion, merger.graph, merger.posterior, merger.exchange\n"
+            "import robot_agent.seif, robot_agent.core, robot_agent.sparsification\n"
+            "import fleetlib.config, fleetlib.keys, fleetlib.msgs, fleetlib.se2, fleetlib.constants\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert p.returncode == 0, p.stderr
 
 
 def test_round_trip_exact():
