@@ -13,12 +13,11 @@ import logging
 import threading
 from collections import defaultdict
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Sequence
 
 log = logging.getLogger(__name__)
 
 DEFAULT_LISTEN = ("tcp/127.0.0.1:0",)
-DEFAULT_SIM_LISTEN = ("tcp/127.0.0.1:7447",)
 
 
 @dataclass(frozen=True)
@@ -95,5 +94,3 @@ def sender_of(sample) -> str:
 def payload_bytes(sample) -> bytes:
     return sample.payload.to_bytes()
 
-
-Handler = Callable[[object], None]

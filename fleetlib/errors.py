@@ -27,10 +27,6 @@ class GeometryError(MrslamError, ValueError):
     """Degenerate geometry, e.g. coincident landmarks when aligning frames."""
 
 
-class FilterError(MrslamError, ValueError):
-    """Bad input to a filter (shapes, NaN, negative range, singular noise). State unchanged."""
-
-
 class SimError(MrslamError):
     """The simulator could not build or run the world."""
 

@@ -1,4 +1,4 @@
-"""Every message schema on the bus, in one place (contract: shared/interfaces.md).
+"""Every message schema on the bus, in one place (contract: docs/interfaces.md, "Messages").
 
 Each payload is a msgpack map with ``schema`` ("Name/1") and ``stamp`` (simulation
 time, s). Decoding is strict about types (msgspec Structs) and tolerant of extra

@@ -5,7 +5,7 @@ in frame a, so a point maps as ``p_self = R(alpha) p_peer + t`` with ``t = (x, y
 Book symbols as in *Probabilistic Robotics* ch. 12: Q is measurement noise (here the 2x2
 range-bearing noise of a robot-to-robot sighting), S a residual covariance.
 
-Sources (shared/reference/seif.md):
+Sources (docs/seif.md, estimating the transform between two frames; book section 12.11):
 * 8.1 closed-form weighted 2-D Procrustes, atan2 form (never a reflection);
 * 8.2 full-covariance refinement, residual r_a = q_a - R p_a - t with
   S_a = Sigma_q,a + R Sigma_p,a R^T recomputed each step, transform covariance (J^T S^-1 J)^-1;

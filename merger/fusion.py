@@ -4,7 +4,7 @@ Pure core (numpy/scipy, no I/O). Book symbols: ``Omega`` information matrix, ``x
 information vector, ``mu`` mean, ``A`` the block rotation, ``Delta`` the book's shift
 (R is motion noise and Q measurement noise in the book; neither appears here).
 
-Corrections applied (shared/reference/seif.md section 7):
+Corrections applied (docs/seif.md, map fusion: errata E8 and E9):
 * E8, conventions. ``T_self_peer = (x, y, alpha)`` maps a peer point as
   ``p_self = R(alpha) p_peer + t`` (rotate, then translate: Kabsch). With
   ``Tvec = (t, alpha, t, t, ...)``: ``mu' = A mu + Tvec``, ``Omega' = A Omega A^T``,

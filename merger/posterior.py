@@ -5,7 +5,7 @@ Robotics*, ch. 12): ``Omega`` is the information matrix, ``xi`` the information 
 ``mu`` the (approximate) mean, with ``Omega mu ~= xi`` (R is motion noise, Q is measurement
 noise; neither appears here).
 
-State order (shared/reference/seif.md section 0, without signatures):
+State order (docs/seif.md, notation; no landmark signatures):
 ``[x, y, theta, m_1x, m_1y, m_2x, m_2y, ...]``, n = 3 + 2N, landmark k of ``ids`` at
 ``3 + 2k``.
 

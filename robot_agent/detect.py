@@ -48,7 +48,7 @@ centre at u = i + 0.5; a robot-frame point (forward x, left y, up z relative to 
 projects to u = cx - fx*y/x, v = cy - fy*z/x. ``depth`` is Z-depth (along the optical axis)
 in metres, 0.0 where invalid.
 
-Measured error (tests/test_detect.py, on images rendered by pybullet's ER_TINY_RENDERER at
+Measured error (tests/unit/test_detect.py, on images rendered by pybullet's ER_TINY_RENDERER at
 160x120, hfov 57 deg, depth noise sigma 0.005 m * z^2 / 4 m^2, all seeded):
 
     balls (radius 0.10 m), 240 in 60 frames, ranges 0.8-4.5 m, bearings across the FOV:

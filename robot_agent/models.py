@@ -2,10 +2,10 @@
 
 Follows Thrun, Burgard & Fox, *Probabilistic Robotics* (2005):
 - velocity motion model, Table 5.3 / the EKF-SLAM prediction of Table 10.1, with
-  Jacobian ``G_x = d g / d x`` (the EKF sign; erratum E1 of shared/reference/seif.md is
+  Jacobian ``G_x = d g / d x`` (the EKF sign; docs/seif.md, erratum E1, is
   avoided by using this Jacobian everywhere) and ``V = d g / d u`` for control-space noise;
 - range-bearing measurement model, Table 10.1 lines 12-16 (erratum E2: the Jacobian H
-  here is the EKF one, checked by central differences in tests/test_models.py).
+  here is the EKF one, checked by central differences in tests/unit/test_models.py).
 
 Notation: **R is motion noise, Q is measurement noise** (the book's, the reverse of
 filterpy). The robot state is ``x = (x, y, theta)``; a landmark is ``m = (m_x, m_y)``.

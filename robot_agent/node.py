@@ -108,6 +108,17 @@ class Agent:
         self.peers = PeerBook(name, Q_sighting=np.diag([(2 * slam.range_sigma_m) ** 2, (2 * slam.bearing_sigma_rad) ** 2]))
         self.bytes_sent = 0
         self.merged_with: list[str] = []
+        # the Zenoh side, set by start()
+        self.session = None
+        self.subs: list = []
+        self.queryable = None
+        self.pub: dict = {}
+        self.token = None
+        # bookkeeping of the publishing and merging loops
+        self._last_frame = -1
+        self._lm_at = 0.0
+        self._own_post = None
+        self._last_why: str | None = None
         if self.state_dir is not None:
             self._restore()
 
@@ -255,7 +266,7 @@ class Agent:
         return self._drive()
 
     def _process_camera(self, cam: msgs.Camera) -> None:
-        if cam.frame < getattr(self, "_last_frame", -1):
+        if cam.frame < self._last_frame:
             with self.lock:  # frame numbers went back: the simulator restarted
                 self.core.reset_odometry()
             log.info("camera frames restarted (%d after %d): simulator restart, odometry re-anchored",
@@ -316,7 +327,7 @@ class Agent:
             post = self._posterior(stamp)
             self.posterior_cache = msgs.encode(post)
         self.pub["map"].put(msgs.encode(map_msg))
-        if lm_msg.version != self.published_version or time.monotonic() - getattr(self, "_lm_at", 0) > 2.0:
+        if lm_msg.version != self.published_version or time.monotonic() - self._lm_at > 2.0:
             self.pub["landmarks"].put(msgs.encode(lm_msg))
             self.published_version = lm_msg.version
             self._lm_at = time.monotonic()
@@ -353,7 +364,7 @@ class Agent:
         while not self.stop_event.wait(0.5):
             now = time.monotonic()
             with self.lock:
-                own = getattr(self, "_own_post", None)
+                own = self._own_post
                 todo = self.peers.peers_to_pull(self.core.seif.ids, now) if own is not None else []
             for peer in todo:
                 try:
@@ -377,7 +388,7 @@ class Agent:
                     with self.lock:
                         self.peers.on_posterior(peer, post, len(data), now)
             with self.lock:
-                own = getattr(self, "_own_post", None)
+                own = self._own_post
                 if own is None:
                     continue
                 fused = self.peers.merge(own)
@@ -386,7 +397,7 @@ class Agent:
             if fused is None:
                 with self.lock:
                     why = dict(self.peers.last_failures)
-                if why and why != getattr(self, "_last_why", None):
+                if why and why != self._last_why:
                     log.info("no merge this round: %s", "; ".join(f"{k}: {v}" for k, v in why.items()))
                     self._last_why = why
             if fused is not None:
@@ -443,17 +454,18 @@ class Agent:
     def close(self) -> None:
         self.stop_event.set()
         try:
-            if self.behaviour.drives and hasattr(self, "pub"):
+            if self.behaviour.drives and self.pub:
                 self.pub["cmd"].put(msgs.encode(msgs.CmdVel(stamp=self.stamp, linear=0.0, angular=0.0)))
-            if hasattr(self, "pub"):
+            if self.pub:
                 self._publish_map()
                 self._publish_stats()
         except Exception as e:  # noqa: BLE001 - best effort while closing
             log.debug("final publish failed: %s", e)
         self.save_checkpoint()
-        if hasattr(self, "session"):
+        if self.session is not None:
             try:
-                self.token.undeclare()
+                if self.token is not None:
+                    self.token.undeclare()
                 self.session.close()
             except Exception as e:  # noqa: BLE001
                 log.debug("close: %s", e)

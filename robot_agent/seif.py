@@ -1,7 +1,7 @@
 """Sparse Extended Information Filter for landmark SLAM with known correspondences.
 
 Thrun, Burgard & Fox, *Probabilistic Robotics* (2005), chapter 12, with the corrections
-of shared/reference/seif.md:
+of docs/seif.md (errata E1 to E6):
 
 - Table 12.2 ``SEIF_motion_update`` with Psi_x = G_x^-1 - I computed from the EKF
   Jacobian (erratum E1: the printed Delta has the wrong sign); kappa in the Woodbury form

@@ -1,6 +1,6 @@
 """Test helper: render RGB-D images of tiny pybullet scenes with the project's camera conventions.
 
-Used by tests/test_detect.py to check the detector on images rendered by the same renderer
+Used by tests/unit/test_detect.py to check the detector on images rendered by the same renderer
 the simulator uses (pybullet's ER_TINY_RENDERER), not on hand-painted arrays.
 
 Camera conventions (identical to the simulator's): a pinhole camera at the robot centre,

@@ -3,8 +3,8 @@
 The EKF and the unsparsified SEIF (exact mean) must be consistent: the run-averaged robot
 NEES, averaged over time, inside the 95 % chi-square band for M runs of a 3-dof statistic
 (Bar-Shalom), and the map NEES per degree of freedom near 1. Sparsification and amortized
-recovery make SEIF overconfident (Eustice, Walter & Leonard 2005; shared/reference/seif.md
-11.3); this test reports by how much and bounds it, so that a regression shows. The full
+recovery make SEIF overconfident (Eustice, Walter & Leonard 2005; docs/seif.md,
+consistency study); this test reports by how much and bounds it, so that a regression shows. The full
 study with every recovery strategy is `fleet bench consistency --json` (README).
 """
 
