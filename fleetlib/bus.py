@@ -12,7 +12,7 @@ import json
 import logging
 import threading
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Sequence
 
 log = logging.getLogger(__name__)
@@ -22,13 +22,84 @@ DEFAULT_SIM_LISTEN = ("tcp/127.0.0.1:7447",)
 
 
 @dataclass(frozen=True)
+class TlsFiles:
+    """One identity's mutual-TLS files (PEM): the fleet CA, the identity's certificate and key."""
+
+    ca: str
+    cert: str
+    key: str
+
+
+@dataclass(frozen=True)
 class NetConfig:
-    """Where a session listens and connects. Multicast scouting is off unless asked for."""
+    """Where a session listens and connects. Multicast scouting is off unless asked for.
+
+    With ``tls`` every link is mutual TLS (``tcp/`` endpoints are served as ``tls/``) and
+    ``access_control`` (JSON of Zenoh's ``access_control`` section) is enforced on every link;
+    ``fleetlib.security.secure_net`` fills both from the fleet file.
+    """
 
     mode: str = "peer"
     listen: tuple[str, ...] = DEFAULT_LISTEN
     connect: tuple[str, ...] = ()
     multicast: bool = False
+    tls: TlsFiles | None = None
+    access_control: str | None = None
+
+
+def endpoint_host(ep: str) -> str | None:
+    """The host of ``proto/host:port`` ("127.0.0.1", "::1"), else None."""
+    _, sep, rest = ep.partition("/")
+    if not sep:
+        return None
+    host = rest.split("#", 1)[0].rpartition(":")[0]
+    return host.strip("[]") or None
+
+
+def tls_endpoint(ep: str) -> str:
+    """``ep`` as a TLS endpoint: ``tcp/H:P`` -> ``tls/H:P``; ValueError for other schemes."""
+    if ep.startswith("tls/"):
+        return ep
+    if ep.startswith("tcp/"):
+        return "tls/" + ep[4:]
+    raise ValueError(f"{ep!r} is not a tcp/ or tls/ endpoint: with mutual TLS every link is tls/...")
+
+
+def config_entries(net: NetConfig) -> list[tuple[str, object]]:
+    """The (path, value) settings a session is opened with (on top of Zenoh's defaults)."""
+    fix = tls_endpoint if net.tls is not None else (lambda ep: ep)
+    out: list[tuple[str, object]] = [("mode", net.mode), ("scouting/multicast/enabled", bool(net.multicast))]
+    if net.mode != "client":
+        out.append(("listen/endpoints", [fix(e) for e in net.listen]))
+    out.append(("connect/endpoints", [fix(e) for e in net.connect]))
+    if net.tls is not None:
+        t = net.tls
+        out += [
+            ("transport/link/tls/root_ca_certificate", t.ca),
+            ("transport/link/tls/listen_private_key", t.key),
+            ("transport/link/tls/listen_certificate", t.cert),
+            ("transport/link/tls/connect_private_key", t.key),
+            ("transport/link/tls/connect_certificate", t.cert),
+            ("transport/link/tls/enable_mtls", True),
+            # identity by the CA-signed certificate's common name, not by the endpoint's host
+            # (see fleetlib.security)
+            ("transport/link/tls/verify_name_on_connect", False),
+        ]
+    if net.access_control is not None:
+        out.append(("access_control", json.loads(net.access_control)))
+    return out
+
+
+def config_dict(net: NetConfig) -> dict:
+    """``config_entries`` as one nested object (what ``fleet secure zenoh-config`` prints)."""
+    root: dict = {}
+    for path, value in config_entries(net):
+        *parents, leaf = path.split("/")
+        node = root
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    return root
 
 
 def zenoh_config(net: NetConfig):
@@ -36,11 +107,8 @@ def zenoh_config(net: NetConfig):
     import zenoh
 
     c = zenoh.Config()
-    c.insert_json5("mode", json.dumps(net.mode))
-    c.insert_json5("scouting/multicast/enabled", "true" if net.multicast else "false")
-    if net.mode != "client":
-        c.insert_json5("listen/endpoints", json.dumps(list(net.listen)))
-    c.insert_json5("connect/endpoints", json.dumps(list(net.connect)))
+    for path, value in config_entries(net):
+        c.insert_json5(path, json.dumps(value))
     return c
 
 
@@ -53,12 +121,8 @@ def open_session(net: NetConfig):
 
 def net_from_args(base: NetConfig, listen: Sequence[str] | None, connect: Sequence[str] | None) -> NetConfig:
     """Apply ``--listen``/``--connect`` command-line overrides to a NetConfig."""
-    return NetConfig(
-        mode=base.mode,
-        listen=tuple(listen) if listen else base.listen,
-        connect=tuple(connect) if connect else base.connect,
-        multicast=base.multicast,
-    )
+    return replace(base, listen=tuple(listen) if listen else base.listen,
+                   connect=tuple(connect) if connect else base.connect)
 
 
 @dataclass

@@ -135,6 +135,11 @@ class NetworkCfg(_Cfg):
     multicast: bool = False
 
 
+class SecurityCfg(_Cfg):
+    mode: str = "none"                  # "none" | "mtls": every link mutual TLS, identities by certificate
+    dir: str = "secrets"                # relative to the fleet file: ca.pem, <identity>.pem, <identity>.key
+
+
 class FleetCfg(_Cfg):
     sim: SimCfg = msgspec.field(default_factory=SimCfg)
     world: WorldCfg = msgspec.field(default_factory=WorldCfg)
@@ -142,6 +147,7 @@ class FleetCfg(_Cfg):
     sensors: SensorsCfg = msgspec.field(default_factory=SensorsCfg)
     slam: SlamCfg = msgspec.field(default_factory=SlamCfg)
     network: NetworkCfg = msgspec.field(default_factory=NetworkCfg)
+    security: SecurityCfg = msgspec.field(default_factory=SecurityCfg)
 
 
 # ---------------------------------------------------------------------------
@@ -160,6 +166,8 @@ INITIAL_POSES = ("known", "unknown")
 NETWORK_MODES = ("peer", "client")
 MOTION_NOISE_MODELS = ("odometry", "velocity")
 RECOVERY_STRATEGIES = ("block", "gauss_seidel", "cg", "exact")
+SECURITY_MODES = ("none", "mtls")
+SERVICE_IDENTITIES = ("sim", "operator", "observer", "router")   # identities besides the robots (fleetlib.security)
 
 Problem = tuple[str, int, str, str]     # (file, line, path, message)
 PathProblem = tuple[str, str]           # (path, message) before line numbers are attached
@@ -877,9 +885,34 @@ def check_marker_colors(cfg: FleetCfg) -> list[PathProblem]:
     return out
 
 
+def check_security(cfg: FleetCfg) -> list[PathProblem]:
+    """security.mode is a known word; with "mtls" robot names are not the other identities'
+    names and the fleet file's endpoints are tcp/ or tls/ (tcp/ ones are served as tls/)."""
+    out: list[PathProblem] = []
+    sec = cfg.security
+    if sec.mode not in SECURITY_MODES:
+        near = difflib.get_close_matches(str(sec.mode), SECURITY_MODES, n=1)
+        hint = f" (did you mean {near[0]!r}?)" if near else ""
+        out.append(("security.mode", f"must be one of {', '.join(map(repr, SECURITY_MODES))}, got {sec.mode!r}{hint}"))
+    if not str(sec.dir).strip():
+        out.append(("security.dir", "must name a directory (default \"secrets\", relative to the fleet file)"))
+    if sec.mode != "mtls":
+        return out
+    for i, r in enumerate(cfg.robots):
+        if r is not None and r.name in SERVICE_IDENTITIES:
+            out.append((f"robots[{i}].name", f"{r.name!r} is an identity of its own with security.mode = \"mtls\" "
+                        f"({', '.join(SERVICE_IDENTITIES)}): rename the robot"))
+    for field_name in ("listen", "connect"):
+        for i, ep in enumerate(getattr(cfg.network, field_name)):
+            if not (ep.startswith("tls/") or ep.startswith("tcp/")):
+                out.append((f"network.{field_name}[{i}]", f"with security.mode = \"mtls\" every link is TLS: "
+                            f"use a tls/ endpoint, got {ep!r}"))
+    return out
+
+
 CHECKS: tuple[Callable[[FleetCfg], list[PathProblem]], ...] = (
     check_ranges, check_enums, check_robot_names, check_robot_overlap, check_inside_world,
-    check_landmark_ids, check_landmark_colors, check_marker_colors,
+    check_landmark_ids, check_landmark_colors, check_marker_colors, check_security,
 )
 
 

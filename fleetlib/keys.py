@@ -99,3 +99,11 @@ def robot_of(key: str) -> str | None:
     if len(parts) == 3 and parts[0] == "sim" and parts[1] == "truth":
         return parts[2]
     return None
+
+# Patterns of the access-control rules (fleetlib.security)
+ALL_ROBOTS = f"{ROBOT_PREFIX}/**"
+ALL_ROBOTS_ODOM = f"{ROBOT_PREFIX}/*/odom"
+ALL_ROBOTS_CAMERA = f"{ROBOT_PREFIX}/*/camera"
+ALL_ROBOTS_CMD_VEL = f"{ROBOT_PREFIX}/*/cmd_vel"
+ALL_ROBOTS_FRAME_ACK = f"{ROBOT_PREFIX}/*/frame_ack"
+ALL_SIM = "sim/**"
