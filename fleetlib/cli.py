@@ -29,6 +29,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("fleetlib.evaluate:main", "errors against ground truth for a run directory"),
     "bench": ("fleetlib.bench:main", "benchmarks (seif, consistency, sim); one JSON object on stdout"),
     "demo": ("fleetlib.demo:main", "SEIF demo on a simulated landmark world, with figures"),
+    "secure": ("fleetlib.secure_cli:main", "identities: CA and per-identity keys (init), Zenoh configs (zenoh-config)"),
+    "router": ("fleetlib.router_cli:main", "a Zenoh router for client-mode fleets (multicast off)"),
 }
 
 

@@ -121,6 +121,9 @@ def check_main(argv: list[str]) -> int:
                 "FILE:LINE: path.to.field: message.")
     p.add_argument("fleet", nargs="?", default="fleet.toml", help="the fleet file (default: ./fleet.toml)")
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing when the file is valid")
+    p.add_argument("--identity", action="append", default=None, metavar="NAME",
+                   help="with [security] mode = \"mtls\": check only these identities' secrets (a host holding "
+                        "one identity); default: every identity")
     ns = _parse(p, argv)
     if isinstance(ns, int):
         return ns
@@ -130,6 +133,14 @@ def check_main(argv: list[str]) -> int:
         return 2
     try:
         cfg = config.load(ns.fleet)
+        if cfg.security.mode == "mtls":   # the secrets exist, parse, match and are private
+            from . import security
+
+            found = security.check_secrets(cfg, ns.fleet, ns.identity)
+            unknown = sorted(set(ns.identity or ()) - set(security.identities(cfg)))
+            found += [("security", f"--identity {u}: no such identity in the fleet") for u in unknown]
+            if found:
+                raise ConfigError(security.with_lines(ns.fleet, found))
     except ConfigError as e:
         for f, line, path, msg in e.problems:
             print(f"{f}:{line}: {path}: {msg}", file=sys.stderr)

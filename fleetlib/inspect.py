@@ -5,8 +5,10 @@
 ``fleet drive NAME V W [--seconds S]`` cmd_vel at 10 Hz for S seconds, then a stop
 
 Each opens one Zenoh session (fleetlib.bus) that connects to ``--connect`` (default:
-the first ``network.listen`` of ./fleet.toml when that file exists, else
-tcp/127.0.0.1:7447) and listens on ``--listen`` (default tcp/127.0.0.1:0).
+the first ``network.listen`` of the fleet file, ``--fleet`` or ./fleet.toml when that file
+exists, else tcp/127.0.0.1:7447) and listens on ``--listen`` (default tcp/127.0.0.1:0).
+With the fleet file's ``[security] mode = "mtls"`` the session presents ``--identity``'s
+certificate: ``operator`` for drive, ``observer`` for keys and echo by default.
 """
 
 from __future__ import annotations
@@ -32,31 +34,48 @@ FALLBACK_CONNECT = "tcp/127.0.0.1:7447"
 BYTES_SHOWN = 32             # byte fields longer than this print as <N bytes>
 
 
-def default_connect() -> list[str]:
-    """The sim's endpoint: ./fleet.toml's network.listen, else tcp/127.0.0.1:7447."""
-    if os.path.exists("fleet.toml"):
+def default_connect(fleet: str = "fleet.toml") -> list[str]:
+    """The sim's endpoint: the fleet file's network.listen, else tcp/127.0.0.1:7447."""
+    if os.path.exists(fleet):
         try:
             from .config import load
 
-            listen = [ep for ep in load("fleet.toml").network.listen if not ep.endswith(":0")]
+            listen = [ep for ep in load(fleet).network.listen if not ep.endswith(":0")]
             if listen:
                 return listen[:1]
         except ConfigError as e:
-            log.warning("./fleet.toml is invalid (%s); connecting to %s", str(e).splitlines()[0], FALLBACK_CONNECT)
+            log.warning("%s is invalid (%s); connecting to %s", fleet, str(e).splitlines()[0], FALLBACK_CONNECT)
     return [FALLBACK_CONNECT]
 
 
-def _net_args(ap: argparse.ArgumentParser) -> None:
+def _net_args(ap: argparse.ArgumentParser, identity: str = "observer") -> None:
     ap.add_argument("--connect", action="append", metavar="ENDPOINT", help="endpoint to connect to (default: the sim's)")
     ap.add_argument("--listen", action="append", metavar="ENDPOINT", help="where this tool listens (default tcp/127.0.0.1:0)")
+    ap.add_argument("--fleet", default=None, metavar="FILE",
+                    help="fleet file for the default endpoint and [security] (default ./fleet.toml, if it exists)")
+    ap.add_argument("--identity", default=identity, metavar="NAME",
+                    help=f"with [security] mode = \"mtls\": whose certificate to present (default {identity})")
 
 
 def _open(args) -> object:
+    from .config import load
+    from .security import secure_net
+
+    fleet = args.fleet or "fleet.toml"
     net = NetConfig(
         mode="peer",
         listen=tuple(args.listen) if args.listen else ("tcp/127.0.0.1:0",),
-        connect=tuple(args.connect) if args.connect else tuple(default_connect()),
+        connect=tuple(args.connect) if args.connect else tuple(default_connect(fleet)),
     )
+    if args.fleet is not None:          # named: it must load
+        net = secure_net(load(args.fleet), args.fleet, args.identity, net)
+    elif os.path.exists(fleet):         # ./fleet.toml: its [security], when it loads
+        try:
+            cfg = load(fleet)
+        except ConfigError:
+            cfg = None                  # default_connect warned
+        if cfg is not None:
+            net = secure_net(cfg, fleet, args.identity, net)
     return open_session(net)
 
 
@@ -227,7 +246,7 @@ def drive_main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=2.0, help="how long to drive (default 2)")
     ap.add_argument("--rate", type=float, default=10.0, help="command rate Hz (default 10)")
     ap.add_argument("--wait", type=float, default=5.0, help="seconds to wait for the simulator's subscriber")
-    _net_args(ap)
+    _net_args(ap, identity="operator")
     args, rc = _parse(ap, argv)
     if args is None:
         return rc

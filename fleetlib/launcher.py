@@ -20,6 +20,10 @@ free loopback port, the *hub*: agents connect to the simulator and to the hub, t
 simulator connects to the hub, so that the network is whole before simulated time starts.
 Agents are started first; the simulator once every agent's liveliness token is up (or
 after ``--agent-timeout`` s), so no robot misses the start of the run.
+With ``[security] mode = "mtls"`` every link is mutual TLS (``tls/`` endpoints) and each
+child presents its own identity (``--identity``: the robot for an agent, ``sim``); the
+launcher's session (recorder, progress view, viewer) is the ``observer``. The secrets are
+checked before anything starts.
 """
 
 from __future__ import annotations
@@ -39,7 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
 
-from .bus import NetConfig, open_session
+from .bus import NetConfig, open_session, tls_endpoint
 from .config import FleetCfg, load
 from .errors import ConfigError, MrslamError
 from .recorder import DEFAULT_CAMERA_HZ, RunRecorder, write_json_atomic
@@ -266,8 +270,8 @@ def port_taken(host: str, port: int) -> bool:
 
 
 def split_tcp(ep: str) -> tuple[str, int] | None:
-    """("127.0.0.1", 7447) for "tcp/127.0.0.1:7447", else None."""
-    if not ep.startswith("tcp/"):
+    """("127.0.0.1", 7447) for "tcp/127.0.0.1:7447" (or tls/...), else None."""
+    if not ep.startswith(("tcp/", "tls/")):
         return None
     host, _, port = ep[4:].rpartition(":")
     try:
@@ -283,7 +287,7 @@ def choose_listen(cfg: FleetCfg, listen: Sequence[str] | None) -> tuple[str, str
     ep = cfg.network.listen[0] if cfg.network.listen else "tcp/127.0.0.1:7447"
     hp = split_tcp(ep)
     if hp is not None and hp[0] in ("127.0.0.1", "localhost") and (hp[1] == 0 or port_taken("127.0.0.1", hp[1])):
-        new = f"tcp/127.0.0.1:{free_port()}"
+        new = f"{ep[:3]}/127.0.0.1:{free_port()}"
         note = f"port {hp[1]} is taken; the simulator listens on {new} instead" if hp[1] else None
         return new, note
     return ep, None
@@ -457,6 +461,23 @@ def up_main(argv: list[str] | None = None) -> int:
     if args.rtf is not None and args.rtf < 0:
         print("fleet up: --rtf must be >= 0", file=sys.stderr)
         return 2
+    tls = cfg.security.mode == "mtls"
+    if any(ep.startswith("tls/") for ep in args.listen or ()) and not tls:
+        print(f"fleet up: a tls/ endpoint needs [security] mode = \"mtls\" in {args.fleet} "
+              "(and `fleet secure init`)", file=sys.stderr)
+        return 2
+    if tls:
+        from .security import OBSERVER, SIM, check_secrets, with_lines
+
+        try:
+            for ep in [*(args.listen or ()), *(args.connect or ())]:
+                tls_endpoint(ep)
+        except ValueError as e:
+            print(f"fleet up: {e}", file=sys.stderr)
+            return 2
+        problems = check_secrets(cfg, args.fleet, [r.name for r in cfg.robots] + [SIM, OBSERVER])
+        if problems:
+            raise ConfigError(with_lines(args.fleet, problems))
     camera_hz = None if args.camera_record_all else (0.0 if args.no_camera_record else args.camera_record_hz)
     return Run(cfg, args, camera_hz, argv=list(sys.argv[2:] if argv is None else argv)).run()
 
@@ -502,8 +523,11 @@ class Run:
         sim_ep, note = choose_listen(cfg, args.listen)
         if note:
             print(f"fleet up: {note}", file=sys.stderr)
-        hub_ep = f"tcp/127.0.0.1:{free_port()}"
+        tls = cfg.security.mode == "mtls"
+        hub_ep = f"{'tls' if tls else 'tcp'}/127.0.0.1:{free_port()}"
         extra = list(args.connect or [])
+        if tls:                 # every link TLS (tcp/ endpoints are served as tls/)
+            sim_ep, extra = tls_endpoint(sim_ep), [tls_endpoint(e) for e in extra]
         self.meta = {
             "kind": "sim", "started": _dt.datetime.now().isoformat(timespec="seconds"), "duration_s": self.duration,
             "robots": self.names, "initial_pose": cfg.slam.initial_pose, "command": ["fleet", "up", *self.argv], "seed": cfg.sim.seed, "status": "starting",
@@ -513,7 +537,11 @@ class Run:
         }
         self.write_run_json()
 
-        session = open_session(NetConfig(listen=(hub_ep,), connect=(sim_ep, *extra)))
+        from .security import OBSERVER, SIM, secure_net
+
+        # the recorder, progress view and viewer only read: the observer identity
+        session = open_session(secure_net(cfg, args.fleet, OBSERVER, NetConfig(listen=(hub_ep,),
+                                                                               connect=(sim_ep, *extra))))
         start_poses = {r.name: list(r.pose) for r in cfg.robots}
         rec = RunRecorder(rd, robots=self.names, start_poses=start_poses, camera_hz=self.camera_hz)
         rec.attach(session)
@@ -526,11 +554,11 @@ class Run:
         reason = "finished"
         try:
             for n in self.names:
-                argv = _cli("agent", args.fleet, "--robot", n, "--connect", sim_ep, "--connect", hub_ep,
+                argv = _cli("agent", args.fleet, "--robot", n, "--identity", n, "--connect", sim_ep, "--connect", hub_ep,
                             "--state-dir", str(rd / "state" / n), *[a for e in extra for a in ("--connect", e)],
                             *args.agent_arg)
                 self.sup.add(ChildSpec(f"agent-{n}", argv, rd / "logs" / f"agent-{n}.log", restart=True))
-            sim_argv = _cli("sim", args.fleet, "--listen", sim_ep, "--connect", hub_ep,
+            sim_argv = _cli("sim", args.fleet, "--identity", SIM, "--listen", sim_ep, "--connect", hub_ep,
                             *[a for e in extra for a in ("--connect", e)], "--duration", str(self.duration))
             if args.lockstep:
                 sim_argv.append("--lockstep")

@@ -120,6 +120,9 @@ def toml_dumps(d: dict, prefix: str = "") -> str:
 def derived_fleet(cfg: FleetCfg, camera: bool) -> str:
     d = msgspec.to_builtins(cfg)
     d["sensors"]["camera"]["enabled"] = bool(camera)
+    # a replay runs on loopback in one launcher and plays the agents' own detections, which
+    # the access control of a secure fleet lets only the agents publish: no TLS here
+    d["security"]["mode"] = "none"
     return toml_dumps(d)
 
 

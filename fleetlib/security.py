@@ -80,6 +80,12 @@ def fleet_hosts(cfg: FleetCfg) -> list[str]:
     return out
 
 
+def fleet_connect(cfg: FleetCfg) -> list[str]:
+    """Where a process joins the fleet: ``network.connect``, else the simulator's ``network.listen``."""
+    eps = list(cfg.network.connect) or [ep for ep in cfg.network.listen if not ep.endswith(":0")]
+    return eps[:1] if not cfg.network.connect else eps
+
+
 # -- access control -----------------------------------------------------------------------
 
 SPEAK = ("put", "delete", "declare_queryable", "reply", "liveliness_token")
@@ -358,7 +364,10 @@ def init_secrets(cfg: FleetCfg, out_dir: str | os.PathLike[str], *, fleet_name: 
             missing = ca_key_p if ca_cert_p.exists() else ca_cert_p
             raise FileExistsError(f"{missing} is missing but {ca_cert_p if missing == ca_key_p else ca_key_p} exists: "
                                   "the CA cannot sign new certificates (use --force for a new CA and new keys)")
-        ca_key, ca_cert = _load_key(ca_key_p), _load_cert(ca_cert_p)
+        try:
+            ca_key, ca_cert = _load_key(ca_key_p), _load_cert(ca_cert_p)
+        except (ValueError, TypeError) as e:
+            raise ValueError(f"{ca_key_p} or {ca_cert_p} is not PEM; not replacing them (use --force)") from e
         if not _same_key(ca_key.public_key(), ca_cert.public_key()):
             raise ValueError(f"{ca_key_p} does not belong to {ca_cert_p} (use --force for a new CA)")
         actions[CA_KEY] = actions[CA_CERT] = "kept"
@@ -372,7 +381,10 @@ def init_secrets(cfg: FleetCfg, out_dir: str | os.PathLike[str], *, fleet_name: 
     for ident in identities(cfg):
         key_p, cert_p = d / f"{ident}.key", d / f"{ident}.pem"
         if key_p.exists() and not force:
-            key = _load_key(key_p)
+            try:
+                key = _load_key(key_p)
+            except (ValueError, TypeError) as e:
+                raise ValueError(f"{key_p} is not a PEM private key; not replacing it (use --force)") from e
             actions[key_p.name] = "kept"
         else:
             replaced = key_p.exists()
@@ -435,8 +447,8 @@ def check_secrets(cfg: FleetCfg, fleet_path: str | os.PathLike[str], names: Sequ
             out.append((where, f"{path}: unreadable ({e.strerror})"))
         except IsADirectoryError:
             out.append((where, f"{path}: is a directory, not {what}"))
-        except (ValueError, TypeError) as e:
-            out.append((where, f"{path}: not {what} ({e})"))
+        except (ValueError, TypeError, UnsupportedAlgorithm):
+            out.append((where, f"{path}: not {what}"))
         except OSError as e:
             out.append((where, f"{path}: unreadable ({e.strerror or e})"))
         return None
@@ -450,6 +462,7 @@ def check_secrets(cfg: FleetCfg, fleet_path: str | os.PathLike[str], names: Sequ
             out.append((where, f"{path}: others may read this private key (mode {mode:04o}); run chmod 600 {path}"))
 
     from cryptography import x509
+    from cryptography.exceptions import UnsupportedAlgorithm
 
     ca = read(d / CA_CERT, _load_cert, "a PEM certificate")
     if ca is not None:

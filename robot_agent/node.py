@@ -34,6 +34,7 @@ from fleetlib import config as fconfig
 from fleetlib import keys, msgs
 from fleetlib.bus import DropCounter, NetConfig, net_from_args, open_session, payload_bytes, sender_of
 from fleetlib.errors import ConfigError, MergeError, MessageError
+from fleetlib.security import secure_net
 
 from . import behaviour, checkpoint, detect
 from .core import AgentCore, seif_config, uses_motion_only_steps
@@ -47,6 +48,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--robot", required=True, help="the robot's name in the fleet file")
     ap.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (default tcp/127.0.0.1:0)")
     ap.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (default: the simulator's)")
+    ap.add_argument("--identity", default=None, metavar="NAME",
+                    help="with [security] mode = \"mtls\": whose certificate the session presents (default: the robot)")
     ap.add_argument("--state-dir", default=None, help="where checkpoints live (default: none kept)")
     ap.add_argument("--checkpoint-s", type=float, default=2.0, help="seconds between checkpoints")
     ap.add_argument("--no-merge", action="store_true", help="map alone, do not merge with peers")
@@ -462,7 +465,7 @@ class Agent:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     cfg = fconfig.load(args.fleet)
-    net = net_from_args(agent_net(cfg), args.listen, args.connect)
+    net = secure_net(cfg, args.fleet, args.identity or args.robot, net_from_args(agent_net(cfg), args.listen, args.connect))
     agent = Agent(cfg, args.robot, net, args.state_dir, args.checkpoint_s, merge=not args.no_merge)
     got: list[int] = []
 

@@ -35,6 +35,7 @@ import time
 
 from fleetlib import keys, msgs
 from fleetlib.bus import DropCounter, NetConfig, net_from_args, open_session, payload_bytes, sender_of
+from fleetlib.security import secure_net
 from fleetlib.config import FleetCfg, load
 from fleetlib.errors import MessageError, SimError
 
@@ -317,6 +318,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("fleet", nargs="?", default="fleet.toml", help="fleet file (default ./fleet.toml)")
     ap.add_argument("--listen", action="append", metavar="ENDPOINT", help="where the simulator listens (repeatable)")
     ap.add_argument("--connect", action="append", metavar="ENDPOINT", help="endpoint to connect to (repeatable)")
+    ap.add_argument("--identity", default="sim", metavar="NAME",
+                    help="with [security] mode = \"mtls\": whose certificate the session presents (default sim)")
     ap.add_argument("--duration", type=float, default=None, metavar="S",
                     help="simulated seconds to run (default sim.duration_s; 0 = until interrupted)")
     ap.add_argument("--lockstep", action="store_true", default=None, help="advance only when agents acked frames")
@@ -351,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
     # consume frames), and only an explicit --rtf caps the speed
     rtf = args.rtf if args.rtf is not None else (0.0 if lockstep else cfg.sim.real_time_factor)
     duration = cfg.sim.duration_s if args.duration is None else args.duration
-    net = net_from_args(net_of(cfg), args.listen, args.connect)
+    net = secure_net(cfg, args.fleet, args.identity, net_from_args(net_of(cfg), args.listen, args.connect))
 
     got = {"signum": 0}
     node_ref: dict[str, SimNode] = {}
