@@ -1,0 +1,190 @@
+"""The multi-host shape, secure: simulator, each agent and an observer in their own network
+namespaces, all clients of a `fleet router` in the middle, every link mutual TLS and the
+router enforcing the fleet's access control (``[security] mode = "mtls"``).
+
+    ns leaf-k  veth 10.202.k.2/30  <->  10.202.k.1/30 veth  ns router
+    (k = 1, 2: the agents; 3: the observer; 4: the simulator)
+
+Every address is in 10.202.0.0/16 and exists only inside the namespaces this test creates
+(names ``mrs-tls-...``), on veths it creates; the namespaces are always deleted. The leaves
+have no route to each other, so the sensors and the agents' merging cross the router (and
+its TLS links). The observer checks that each agent received odometry and camera frames,
+published its map and merged with the other, and that a client without a certificate is
+refused by the router across the namespaces. Skips (with the reason) unless root with a
+working ``ip netns``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from security_util import ROOT, secure_fleet, wait_line
+
+pytestmark = pytest.mark.slow
+
+ROBOTS = ["turtlebot1", "turtlebot2"]
+PORT = 7447
+PREFIX = "mrs-tls-"
+
+OBSERVER = r"""
+import json, sys, threading, time
+import msgspec, zenoh
+from fleetlib import bus, config, keys, msgs, security
+
+fleet, connect, robots, timeout_s = sys.argv[1], sys.argv[2], sys.argv[3].split(","), float(sys.argv[4])
+cfg = config.load(fleet)
+# no certificate: the router refuses the TLS handshake
+c = zenoh.Config()
+for k, v in [("mode", "client"), ("scouting/multicast/enabled", False), ("connect/endpoints", [connect]),
+             ("transport/link/tls/root_ca_certificate", security.tls_files(security.secrets_dir(cfg, fleet), "observer").ca),
+             ("transport/link/tls/verify_name_on_connect", False)]:
+    c.insert_json5(k, json.dumps(v))
+try:
+    zenoh.open(c).close()
+    refused = False
+except zenoh.ZError:
+    refused = True
+s = bus.open_session(security.secure_net(cfg, fleet, "observer", bus.NetConfig(mode="client", connect=(connect,))))
+lock = threading.Lock()
+seen, stats, maps, merged = {}, {}, {}, {}
+
+def cb(sample):
+    k = str(sample.key_expr)
+    data = sample.payload.to_bytes()
+    with lock:
+        seen[k] = seen.get(k, 0) + 1
+    name = keys.robot_of(k)
+    try:
+        if k.endswith("/stats"):
+            stats[name] = msgspec.to_builtins(msgs.decode(data, msgs.AgentStats))
+        elif k.endswith("/map"):
+            maps[name] = len(msgs.decode(data, msgs.Map).landmarks)
+        elif k.endswith("/merged"):
+            merged[name] = msgs.decode(data, msgs.Merged).merged_with
+    except msgs.MessageError:
+        pass
+
+sub = s.declare_subscriber("**", cb)
+end = time.monotonic() + timeout_s
+
+def done():
+    return all(stats.get(r, {}).get("detections", 0) > 0 and maps.get(r, 0) > 0 and r in merged for r in robots)
+
+while time.monotonic() < end and not done():
+    time.sleep(0.1)
+with lock:
+    out = {"seen": dict(seen), "stats": stats, "maps": maps, "merged": merged, "done": done(), "refused": refused}
+print(json.dumps(out), flush=True)
+sub.undeclare()
+s.close()
+"""
+
+
+def _run(*cmd: str, check: bool = True) -> subprocess.CompletedProcess:
+    return subprocess.run(list(cmd), capture_output=True, text=True, check=check, timeout=30)
+
+
+def _netns_available() -> str | None:
+    if os.geteuid() != 0:
+        return "needs root (ip netns add)"
+    if shutil.which("ip") is None:
+        return "iproute2's ip is not installed"
+    probe = f"{PREFIX}probe-{os.getpid()}"
+    r = _run("ip", "netns", "add", probe, check=False)
+    if r.returncode != 0:
+        return f"ip netns add does not work here: {r.stderr.strip()}"
+    _run("ip", "netns", "del", probe, check=False)
+    return None
+
+
+def test_secure_fleet_across_network_namespaces_through_a_router(tmp_path):
+    why = _netns_available()
+    if why:
+        pytest.skip(why)
+    tag = f"{PREFIX}{os.getpid() % 100000}"
+    router_ns = f"{tag}-rt"
+    leaf_ns = {k: f"{tag}-n{k}" for k in (1, 2, 3, 4)}   # 1, 2: agents; 3: the observer; 4: the simulator
+    created: list[str] = []
+    procs: list[subprocess.Popen] = []
+    logs = []
+    try:
+        for ns in (router_ns, *leaf_ns.values()):
+            _run("ip", "netns", "add", ns)
+            created.append(ns)
+            _run("ip", "-n", ns, "link", "set", "lo", "up")
+        for k, ns in leaf_ns.items():
+            a, b = f"ts{k}-{os.getpid() % 100000}"[:15], f"tl{k}-{os.getpid() % 100000}"[:15]
+            # both ends are created directly inside the test's namespaces: no host interface is touched
+            _run("ip", "link", "add", "name", a, "netns", router_ns, "type", "veth", "peer", "name", b, "netns", ns)
+            _run("ip", "-n", router_ns, "addr", "add", f"10.202.{k}.1/30", "dev", a)
+            _run("ip", "-n", ns, "addr", "add", f"10.202.{k}.2/30", "dev", b)
+            _run("ip", "-n", router_ns, "link", "set", a, "up")
+            _run("ip", "-n", ns, "link", "set", b, "up")
+
+        text = (ROOT / "fleet.toml").read_text()
+        assert text.count("[network]\n") == 1 and "[security]" not in text
+        text = text.replace("[network]\n", '[network]\nmode = "client"\n') + '\n[security]\nmode = "mtls"\n'
+        fleet = secure_fleet(tmp_path, text)
+
+        def start(ns: str, name: str, *argv: str, stderr=None) -> subprocess.Popen:
+            log = open(tmp_path / f"{name}.log", "w")
+            logs.append(log)
+            p = subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, *argv], stdout=log,
+                                 stderr=stderr or subprocess.STDOUT, cwd=ROOT)
+            procs.append(p)
+            return p
+
+        router = start(router_ns, "router", "-m", "fleetlib.cli", "router", str(fleet),
+                       *[a for k in leaf_ns for a in ("--listen", f"tls/10.202.{k}.1:{PORT}")], stderr=subprocess.PIPE)
+        wait_line(router, "fleet router: listening", 30, stream=router.stderr)
+        start(leaf_ns[4], "sim", "-m", "fleetlib.cli", "sim", str(fleet), "--listen", f"tls/10.202.4.2:{PORT}",
+              "--connect", f"tls/10.202.4.1:{PORT}", "--duration", "0")
+        for k, name in zip((1, 2), ROBOTS):
+            start(leaf_ns[k], f"agent-{name}", "-m", "fleetlib.cli", "agent", str(fleet), "--robot", name,
+                  "--connect", f"tls/10.202.{k}.1:{PORT}")
+        obs = subprocess.run(
+            ["ip", "netns", "exec", leaf_ns[3], sys.executable, "-c", OBSERVER, str(fleet),
+             f"tls/10.202.3.1:{PORT}", ",".join(ROBOTS), "90"],
+            capture_output=True, text=True, timeout=150, cwd=ROOT,
+        )
+        assert obs.returncode == 0, obs.stderr[-3000:]
+        got = json.loads(obs.stdout.strip().splitlines()[-1])
+        assert got["refused"], "a client without a certificate joined through the router"
+        for name in ROBOTS:
+            assert got["seen"].get(f"robot/{name}/odom", 0) > 0, got["seen"]
+            assert got["seen"].get(f"robot/{name}/camera", 0) > 0, got["seen"]
+            st = got["stats"].get(name)
+            assert st and st["detections"] > 0 and st["steps"] > 0, (name, st)  # the agent got odom and camera
+            assert got["maps"].get(name, 0) > 0, got["maps"]                      # ... and published its map
+            # agent-to-agent traffic (landmark lists, posterior queries), through the router's TLS links
+            assert got["merged"].get(name), (got["merged"], _tail(tmp_path))
+        for p in procs:
+            assert p.poll() is None, _tail(tmp_path)                             # nobody crashed
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in procs:
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        for log in logs:
+            log.close()
+        for ns in created:
+            _run("ip", "netns", "del", ns, check=False)
+    left = _run("ip", "netns", "list").stdout
+    assert tag not in left
+
+
+def _tail(tmp_path: Path) -> str:
+    return "\n".join(f"--- {p.name}\n{p.read_text()[-1500:]}" for p in sorted(tmp_path.glob("*.log")))
