@@ -112,7 +112,8 @@ def summary(cfg: config.FleetCfg) -> str:
     return (f"{len(cfg.robots)} robot{'s' if len(cfg.robots) != 1 else ''} ({names}); "
             f"{len(cfg.world.landmarks)} landmarks, {len(cfg.world.walls)} walls, "
             f"{len(cfg.world.obstacles)} obstacles in [{x0:g}, {x1:g}] x [{y0:g}, {y1:g}] m; "
-            f"{cfg.sim.duration_s:g} s simulated, initial_pose {cfg.slam.initial_pose}")
+            f"{cfg.sim.duration_s:g} s simulated, initial_pose {cfg.slam.initial_pose}"
+            + ("; mutual TLS" if cfg.security.mode == "mtls" else ""))
 
 
 def check_main(argv: list[str]) -> int:

@@ -154,6 +154,7 @@ def test_a_robot_speaks_for_itself_and_reads_the_robots(acl, message, key):
     ("sim", "put", "robot/robot2/odom", True), ("sim", "put", "robot/robot1/camera", True),
     ("sim", "put", "sim/truth/robot1", True), ("sim", "liveliness_token", "sim/ready", True),
     ("sim", "declare_subscriber", "robot/robot2/cmd_vel", True), ("sim", "liveliness_query", "robot/*/alive", True),
+    ("sim", "declare_subscriber", "robot/robot1/frame_ack", True), ("sim", "declare_subscriber", "robot/**", False),
     ("sim", "put", "robot/robot1/cmd_vel", False), ("sim", "put", "robot/robot1/landmarks", False),
     ("sim", "declare_queryable", "robot/robot1/posterior", False),
     ("operator", "put", "robot/robot1/cmd_vel", True), ("operator", "put", "robot/robot2/cmd_vel", True),
