@@ -19,6 +19,7 @@ import threading
 
 from . import security
 from .bus import NetConfig, config_entries, open_session
+from .cli import parse_args
 from .config import load
 
 log = logging.getLogger("fleetlib.router")
@@ -33,10 +34,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--listen", action="append", metavar="EP", help=f"where to listen (default {DEFAULT_ROUTER_LISTEN})")
     ap.add_argument("--connect", action="append", metavar="EP", help="other routers to connect to")
     ap.add_argument("--identity", default=security.ROUTER, metavar="NAME", help="with mtls: the identity (default router)")
-    try:
-        args = ap.parse_args(argv)
-    except SystemExit as e:
-        return 2 if e.code else 0
+    args = parse_args(ap, argv)
+    if isinstance(args, int):
+        return args
     fleet = args.fleet or ("fleet.toml" if os.path.exists("fleet.toml") else None)
     net = NetConfig(mode="router", listen=tuple(args.listen or (DEFAULT_ROUTER_LISTEN,)),
                     connect=tuple(args.connect or ()))

@@ -21,15 +21,9 @@ from pathlib import Path
 
 from . import security
 from .bus import NetConfig, config_dict, tls_endpoint
+from .cli import parse_args
 from .config import load
 from .errors import ConfigError
-
-
-def _parse(ap: argparse.ArgumentParser, argv):
-    try:
-        return ap.parse_args(argv)
-    except SystemExit as e:
-        return 2 if e.code else 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -56,7 +50,7 @@ def init_main(argv: list[str]) -> int:
     ap.add_argument("--force", action="store_true", help="replace existing keys and certificates (a new CA)")
     ap.add_argument("--host", action="append", default=[], metavar="HOST",
                     help="an extra IP address or DNS name for the certificates' subject alternative names")
-    args = _parse(ap, argv)
+    args = parse_args(ap, argv)
     if isinstance(args, int):
         return args
     cfg = load(args.fleet)
@@ -92,7 +86,7 @@ def zenoh_config_main(argv: list[str]) -> int:
                     "(default tls/127.0.0.1:0 for a peer)")
     ap.add_argument("--mode", choices=("peer", "client", "router"), default=None,
                     help="Zenoh mode (default: the fleet's network.mode)")
-    args = _parse(ap, argv)
+    args = parse_args(ap, argv)
     if isinstance(args, int):
         return args
     cfg = load(args.fleet)

@@ -17,7 +17,6 @@ import argparse
 import json
 import sys
 import threading
-import time
 
 from fleetlib import bus, config, security
 

@@ -25,6 +25,8 @@ import pytest
 
 from security_util import PROBE, ROOT, fleet_cmd, free_port, secure_fleet, session_as, stop, wait_for, wait_line
 
+pytestmark = pytest.mark.slow
+
 END_KEY = "robot/robot1/landmarks"
 FORGED_PUTS = ["robot/robot2/landmarks", "robot/robot2/cmd_vel", "robot/*/cmd_vel", "robot/**",
                "robot/robot1/odom", "robot/robot1/camera", "robot/robot1/*", "sim/world", "sim/truth/robot1"]

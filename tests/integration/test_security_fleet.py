@@ -9,9 +9,12 @@ import json
 import subprocess
 import threading
 
+import pytest
 import zenoh
 
 from security_util import ROOT, fleet_cmd, free_port, secure_fleet, wait_for
+
+pytestmark = pytest.mark.slow
 
 ROBOTS = ("turtlebot1", "turtlebot2")
 

@@ -24,6 +24,8 @@ from fleetlib import bus, config, keys, msgs, security
 
 from security_util import ROOT, fleet_cmd, free_port, secure_fleet, session_as, stop, wait_for
 
+pytestmark = pytest.mark.slow
+
 
 class Truth:
     def __init__(self, session):
@@ -147,4 +149,4 @@ def test_the_operator_drives_every_robot(sim):
         r = subprocess.run(fleet_cmd("drive", name, "0.3", "0.0", "--seconds", "1", "--fleet", str(fleet),
                                      "--connect", ep), cwd=ROOT, capture_output=True, text=True, timeout=60)
         assert r.returncode == 0, r.stderr[-2000:]
-        wait_for(lambda: truth.moved(name, before) > 0.1, 15, f"{name} driven by the operator")
+        wait_for(lambda n=name, b=before: truth.moved(n, b) > 0.1, 15, f"{name} driven by the operator")
