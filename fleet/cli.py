@@ -29,6 +29,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("fleet.evaluate:main", "errors against ground truth for a run directory"),
     "bench": ("fleet.bench:main", "benchmarks (seif, consistency, sim); one JSON object on stdout"),
     "demo": ("fleet.demo:main", "SEIF demo on a simulated landmark world, with figures"),
+    "secure": ("fleet.secure_cli:main", "identities: CA and per-identity keys (init), Zenoh configs (zenoh-config)"),
+    "router": ("fleet.router_cli:main", "a Zenoh router for client-mode fleets (multicast off)"),
 }
 
 

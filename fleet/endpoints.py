@@ -27,8 +27,8 @@ def port_taken(host: str, port: int) -> bool:
 
 
 def split_tcp(ep: str) -> tuple[str, int] | None:
-    """("127.0.0.1", 7447) for "tcp/127.0.0.1:7447", else None."""
-    if not ep.startswith("tcp/"):
+    """("127.0.0.1", 7447) for "tcp/127.0.0.1:7447" (or tls/...), else None."""
+    if not ep.startswith(("tcp/", "tls/")):
         return None
     host, _, port = ep[4:].rpartition(":")
     try:
@@ -44,7 +44,7 @@ def choose_listen(cfg: FleetCfg, listen: Sequence[str] | None) -> tuple[str, str
     ep = cfg.network.listen[0] if cfg.network.listen else DEFAULT_ENDPOINT
     hp = split_tcp(ep)
     if hp is not None and hp[0] in ("127.0.0.1", "localhost") and (hp[1] == 0 or port_taken("127.0.0.1", hp[1])):
-        new = f"tcp/127.0.0.1:{free_port()}"
+        new = f"{ep[:3]}/127.0.0.1:{free_port()}"
         note = f"port {hp[1]} is taken; the simulator listens on {new} instead" if hp[1] else None
         return new, note
     return ep, None

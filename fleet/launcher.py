@@ -32,10 +32,11 @@ import threading
 import time
 from pathlib import Path
 
-from fleetlib.bus import NetConfig, open_session
+from fleetlib.bus import NetConfig, open_session, tls_endpoint
 from fleetlib.cliargs import parse_args
 from fleetlib.config import FleetCfg, load
 from fleetlib.errors import ConfigError, MrslamError
+from fleetlib.security import OBSERVER, SIM, secure_net
 
 from .endpoints import choose_listen, free_port
 from .progress import Progress
@@ -98,6 +99,24 @@ def up_main(argv: list[str] | None = None) -> int:
     if args.rtf is not None and args.rtf < 0:
         print("fleet up: --rtf must be >= 0", file=sys.stderr)
         return 2
+    tls = cfg.security.mode == "mtls"
+    if any(ep.startswith("tls/") for ep in args.listen or ()) and not tls:
+        print(f"fleet up: a tls/ endpoint needs [security] mode = \"mtls\" in {args.fleet} "
+              "(and `fleet secure init`)", file=sys.stderr)
+        return 2
+    if tls:
+        from fleetlib.security import OBSERVER, SIM, check_secrets, with_lines
+
+        try:
+            for ep in [*(args.listen or ()), *(args.connect or ())]:
+                tls_endpoint(ep)
+        except ValueError as e:
+            print(f"fleet up: {e}", file=sys.stderr)
+            return 2
+        problems = check_secrets(cfg, args.fleet, [r.name for r in cfg.robots] + [SIM, OBSERVER])
+        if problems:
+            print(str(ConfigError(with_lines(args.fleet, problems))), file=sys.stderr)
+            return 2
     camera_hz = None if args.camera_record_all else (0.0 if args.no_camera_record else args.camera_record_hz)
     return Run(cfg, args, camera_hz, argv=list(sys.argv[2:] if argv is None else argv)).run()
 
@@ -139,7 +158,9 @@ class Run:
         if not self._make_run_dir():
             return 1
         sim_ep, hub_ep = self._endpoints()
-        session = open_session(NetConfig(listen=(hub_ep,), connect=(sim_ep, *self.extra)))
+        # the recorder, progress view and viewer only read: the observer identity
+        session = open_session(secure_net(self.cfg, self.args.fleet, OBSERVER,
+                                          NetConfig(listen=(hub_ep,), connect=(sim_ep, *self.extra))))
         start_poses = {r.name: list(r.pose) for r in self.cfg.robots}
         rec = RunRecorder(self.run_dir, robots=self.names, start_poses=start_poses, camera_hz=self.camera_hz)
         rec.attach(session)
@@ -178,8 +199,11 @@ class Run:
         sim_ep, note = choose_listen(cfg, args.listen)
         if note:
             print(f"fleet up: {note}", file=sys.stderr)
-        hub_ep = f"tcp/127.0.0.1:{free_port()}"
+        tls = cfg.security.mode == "mtls"
+        hub_ep = f"{'tls' if tls else 'tcp'}/127.0.0.1:{free_port()}"
         self.extra = list(args.connect or [])
+        if tls:                 # every link TLS (tcp/ endpoints are served as tls/)
+            sim_ep, self.extra = tls_endpoint(sim_ep), [tls_endpoint(e) for e in self.extra]
         self.meta = {
             "kind": "sim", "started": _dt.datetime.now().isoformat(timespec="seconds"), "duration_s": self.duration,
             "robots": self.names, "initial_pose": cfg.slam.initial_pose, "command": ["fleet", "up", *self.argv], "seed": cfg.sim.seed, "status": "starting",
@@ -194,10 +218,10 @@ class Run:
         args, rd = self.args, self.run_dir
         extra = [a for e in self.extra for a in ("--connect", e)]
         for n in self.names:
-            argv = fleet_argv("agent", args.fleet, "--robot", n, "--connect", sim_ep, "--connect", hub_ep,
+            argv = fleet_argv("agent", args.fleet, "--robot", n, "--identity", n, "--connect", sim_ep, "--connect", hub_ep,
                               "--state-dir", str(rd / "state" / n), *extra, *args.agent_arg)
             self.sup.add(ChildSpec(f"agent-{n}", argv, rd / "logs" / f"agent-{n}.log", restart=True))
-        sim_argv = fleet_argv("sim", args.fleet, "--listen", sim_ep, "--connect", hub_ep, *extra,
+        sim_argv = fleet_argv("sim", args.fleet, "--identity", SIM, "--listen", sim_ep, "--connect", hub_ep, *extra,
                               "--duration", str(self.duration))
         if args.lockstep:
             sim_argv.append("--lockstep")

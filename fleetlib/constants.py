@@ -22,3 +22,6 @@ NETWORK_MODES = ("peer", "client")
 MOTION_NOISE_MODELS = ("odometry", "velocity")
 # slam.recovery: the SEIF's amortized mean recovery (docs/seif.md, "Mean recovery").
 RECOVERY_STRATEGIES = ("block", "gauss_seidel", "cg", "exact")
+# security.mode, and the identities a secure fleet has besides its robots (fleetlib.security).
+SECURITY_MODES = ("none", "mtls")
+SERVICE_IDENTITIES = ("sim", "operator", "observer", "router")

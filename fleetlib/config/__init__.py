@@ -19,6 +19,8 @@ from fleetlib.constants import (
     NETWORK_MODES,
     RECOVERY_STRATEGIES,
     ROBOT_RADIUS_M,
+    SECURITY_MODES,
+    SERVICE_IDENTITIES,
 )
 
 from .checks import (
@@ -32,6 +34,7 @@ from .checks import (
     check_ranges,
     check_robot_names,
     check_robot_overlap,
+    check_security,
 )
 from .colors import (
     LANDMARK_COLOR_MIN_DIST,
@@ -57,6 +60,7 @@ from .schema import (
     PathProblem,
     Problem,
     RobotCfg,
+    SecurityCfg,
     SensorsCfg,
     SimCfg,
     SlamCfg,
@@ -67,11 +71,11 @@ from .schema import (
 __all__ = [
     "BEHAVIORS", "CHECKS", "DEFAULT_HALF_EXTENT_M", "INITIAL_POSES", "LANDMARK_COLOR_MIN_DIST",
     "MARKER_COLOR_MIN_DIST", "MARKER_MARKER_MIN_DIST", "MARKER_PREFERRED_DIST", "MOTION_NOISE_MODELS",
-    "NETWORK_MODES", "RECOVERY_STRATEGIES", "ROBOT_RADIUS_M",
+    "NETWORK_MODES", "RECOVERY_STRATEGIES", "ROBOT_RADIUS_M", "SECURITY_MODES", "SERVICE_IDENTITIES",
     "CameraCfg", "FleetCfg", "LandmarkCfg", "NetworkCfg", "ObstacleCfg", "OdometryCfg", "PathProblem", "Problem",
-    "RobotCfg", "SensorsCfg", "SimCfg", "SlamCfg", "WallCfg", "WorldCfg",
+    "RobotCfg", "SecurityCfg", "SensorsCfg", "SimCfg", "SlamCfg", "WallCfg", "WorldCfg",
     "box_point_dist", "check", "check_enums", "check_inside_world", "check_landmark_colors", "check_landmark_ids",
-    "check_marker_colors", "check_ranges", "check_robot_names", "check_robot_overlap", "color_distance",
+    "check_marker_colors", "check_ranges", "check_robot_names", "check_robot_overlap", "check_security", "color_distance",
     "load", "loads", "locate_lines", "marker_distance", "robot_index", "robot_marker_color", "robot_marker_colors",
     "seg_point_dist", "world_bounds",
 ]

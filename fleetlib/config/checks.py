@@ -19,6 +19,8 @@ from fleetlib.constants import (
     NETWORK_MODES,
     RECOVERY_STRATEGIES,
     ROBOT_RADIUS_M,
+    SECURITY_MODES,
+    SERVICE_IDENTITIES,
 )
 from fleetlib.keys import is_valid_chunk
 
@@ -338,9 +340,34 @@ def check_marker_colors(cfg: FleetCfg) -> list[PathProblem]:
     return out
 
 
+def check_security(cfg: FleetCfg) -> list[PathProblem]:
+    """security.mode is a known word; with "mtls" robot names are not the other identities'
+    names and the fleet file's endpoints are tcp/ or tls/ (tcp/ ones are served as tls/)."""
+    out: list[PathProblem] = []
+    sec = cfg.security
+    if sec.mode not in SECURITY_MODES:
+        near = difflib.get_close_matches(str(sec.mode), SECURITY_MODES, n=1)
+        hint = f" (did you mean {near[0]!r}?)" if near else ""
+        out.append(("security.mode", f"must be one of {', '.join(map(repr, SECURITY_MODES))}, got {sec.mode!r}{hint}"))
+    if not str(sec.dir).strip():
+        out.append(("security.dir", "must name a directory (default \"secrets\", relative to the fleet file)"))
+    if sec.mode != "mtls":
+        return out
+    for i, r in enumerate(cfg.robots):
+        if r is not None and r.name in SERVICE_IDENTITIES:
+            out.append((f"robots[{i}].name", f"{r.name!r} is an identity of its own with security.mode = \"mtls\" "
+                        f"({', '.join(SERVICE_IDENTITIES)}): rename the robot"))
+    for field_name in ("listen", "connect"):
+        for i, ep in enumerate(getattr(cfg.network, field_name)):
+            if not (ep.startswith("tls/") or ep.startswith("tcp/")):
+                out.append((f"network.{field_name}[{i}]", f"with security.mode = \"mtls\" every link is TLS: "
+                            f"use a tls/ endpoint, got {ep!r}"))
+    return out
+
+
 CHECKS: tuple[Callable[[FleetCfg], list[PathProblem]], ...] = (
     check_ranges, check_enums, check_robot_names, check_robot_overlap, check_inside_world,
-    check_landmark_ids, check_landmark_colors, check_marker_colors,
+    check_landmark_ids, check_landmark_colors, check_marker_colors, check_security,
 )
 
 

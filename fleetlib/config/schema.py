@@ -117,6 +117,11 @@ class NetworkCfg(_Cfg):
     multicast: bool = False
 
 
+class SecurityCfg(_Cfg):
+    mode: str = "none"                  # "none" | "mtls": every link mutual TLS, identities by certificate
+    dir: str = "secrets"                # relative to the fleet file: ca.pem, <identity>.pem, <identity>.key
+
+
 class FleetCfg(_Cfg):
     sim: SimCfg = msgspec.field(default_factory=SimCfg)
     world: WorldCfg = msgspec.field(default_factory=WorldCfg)
@@ -124,4 +129,5 @@ class FleetCfg(_Cfg):
     sensors: SensorsCfg = msgspec.field(default_factory=SensorsCfg)
     slam: SlamCfg = msgspec.field(default_factory=SlamCfg)
     network: NetworkCfg = msgspec.field(default_factory=NetworkCfg)
+    security: SecurityCfg = msgspec.field(default_factory=SecurityCfg)
 
