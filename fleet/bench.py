@@ -3,6 +3,7 @@
 - ``seif``: per-step time of SEIF and EKF against map size (robot_agent.bench).
 - ``consistency``: Monte-Carlo NEES, error and time of the filter variants (robot_agent.study).
 - ``sim``: simulator real-time factor and CPU per robot (sim_server.bench).
+- ``ros2``: the ROS 2 bridge's conversion cost per sample (ros2_bridge.bench).
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ def _print(result: dict, as_json: bool) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="fleet bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", choices=["seif", "consistency", "sim"])
+    ap.add_argument("what", choices=["seif", "consistency", "sim", "ros2"])
     ap.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     ap.add_argument("--counts", default="10,100,1000,2000,10000", help="seif: landmark counts (the EKF runs up to --ekf-max)")
     ap.add_argument("--ekf-max", type=int, default=2000, help="seif: largest map for the EKF")
@@ -64,6 +65,11 @@ def main(argv: list[str] | None = None) -> int:
         res = study.run_study(list(study.VARIANTS), runs=args.runs, steps=args.steps, max_active=k)
         result = {"variants": study.summarize(res), "setup": {"runs": args.runs, "steps": args.steps, "max_active": k,
                                                              "expected_robot_nees": 3, "expected_map_nees_per_dof": 1}}
+    elif args.what == "ros2":
+        from ros2_bridge import bench as ros2_bench
+
+        result = ros2_bench.run(rest)
+        rest = []
     else:
         from sim_server import bench as sim_bench
 

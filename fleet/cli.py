@@ -27,10 +27,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("fleet.replay:main", "play a recording's sensor keys back into fresh agents"),
     "dataset": ("fleet.dataset:main", "replay a real dataset (mrclam) through the agents"),
     "eval": ("fleet.evaluate:main", "errors against ground truth for a run directory"),
-    "bench": ("fleet.bench:main", "benchmarks (seif, consistency, sim); one JSON object on stdout"),
+    "bench": ("fleet.bench:main", "benchmarks (seif, consistency, sim, ros2); one JSON object on stdout"),
     "demo": ("fleet.demo:main", "SEIF demo on a simulated landmark world, with figures"),
     "secure": ("fleet.secure_cli:main", "identities: CA and per-identity keys (init), Zenoh configs (zenoh-config)"),
     "router": ("fleet.router_cli:main", "a Zenoh router for client-mode fleets (multicast off)"),
+    "ros2": ("ros2_bridge.node:main", "bridge a running fleet to ROS 2 over Zenoh (rmw_zenoh or zenoh-bridge-ros2dds)"),
+    "export": ("fleet.export:main", "export a run: fleet export ros2bag RUN_DIR -o OUT (a rosbag2 directory)"),
 }
 
 

@@ -72,6 +72,10 @@ def _parser() -> argparse.ArgumentParser:
                     help="serve a live Foxglove WebSocket view on 127.0.0.1:PORT (default 8765; needs foxglove-sdk)")
     ap.add_argument("--agent-arg", action="append", default=[], metavar="ARG",
                     help="extra argument passed to every `fleet agent` (repeatable)")
+    ap.add_argument("--ros2", action="store_true",
+                    help="also run the ROS 2 bridge (`fleet ros2`, default: a client of rmw_zenohd at tcp/127.0.0.1:7447)")
+    ap.add_argument("--ros2-arg", action="append", default=[], metavar="ARG",
+                    help="extra argument passed to `fleet ros2`, e.g. --ros2-arg=--connect=tcp/127.0.0.1:7447 (repeatable)")
     return ap
 
 
@@ -117,6 +121,10 @@ def up_main(argv: list[str] | None = None) -> int:
         if problems:
             print(str(ConfigError(with_lines(args.fleet, problems))), file=sys.stderr)
             return 2
+    if args.ros2:
+        rc = _ros2_preflight(cfg, args.fleet)
+        if rc:
+            return rc
     camera_hz = None if args.camera_record_all else (0.0 if args.no_camera_record else args.camera_record_hz)
     return Run(cfg, args, camera_hz, argv=list(sys.argv[2:] if argv is None else argv)).run()
 
@@ -228,9 +236,14 @@ class Run:
         if args.rtf is not None:
             sim_argv += ["--rtf", str(args.rtf)]
         self.sup.add(ChildSpec("sim", sim_argv, rd / "logs" / "sim.log", restart=False))
+        if getattr(args, "ros2", False):
+            self.sup.add(_ros2_bridge(args, sim_ep, hub_ep, self.extra, rd))
 
     def _start_agents_then_sim(self, rec: RunRecorder) -> None:
-        """Agents first; the simulator once every agent is alive (or after --agent-timeout)."""
+        """Agents first (and the ROS 2 bridge: it sees the run from t = 0); the simulator once
+        every agent is alive (or after --agent-timeout)."""
+        if ROS2_CHILD in self.sup.children:
+            self.sup.start(ROS2_CHILD)
         for n in self.names:
             self.sup.start(f"agent-{n}")
         self.set_status("waiting for agents")
@@ -269,7 +282,8 @@ class Run:
         self.set_status("stopping")
         self.sup.stopping = True
         force = (lambda: self.sig.forced)
-        self.sup.stop([f"agent-{n}" for n in self.names], grace_s=self.args.grace, force=force)
+        self.sup.stop([f"agent-{n}" for n in self.names] + [c for c in (ROS2_CHILD,) if c in self.sup.children],
+                      grace_s=self.args.grace, force=force)
         self.sup.stop(["sim"], grace_s=self.args.grace, force=force)
 
     def _close(self, session, rec: RunRecorder, viewer) -> None:
@@ -302,6 +316,41 @@ class Run:
         except (MrslamError, OSError, ValueError) as e:
             print(f"fleet up: could not build the report: {e}", file=sys.stderr)
             self.status = self.status or 1
+
+
+ROS2_CHILD = "ros2"
+
+
+def _ros2_preflight(cfg: FleetCfg, fleet_path: str) -> int:
+    """Before `fleet up --ros2` starts anything: robot names the bridge can carry (2), its
+    optional packages installed (1)."""
+    try:
+        from ros2_bridge.node import check_names
+
+        bad = check_names(cfg, fleet_path)
+        import rosbags, xxhash  # noqa: F401,E401 - the bridge's optional dependencies
+    except ImportError as e:
+        print(f"fleet up --ros2: needs the optional ROS 2 packages: pip install 'mrslam[ros2]' ({e})", file=sys.stderr)
+        return 1
+    if bad:
+        print(str(ConfigError(bad)), file=sys.stderr)
+        return 2
+    if cfg.security.mode == "mtls":     # the bridge reads as the observer and drives as the operator
+        from fleetlib.security import OPERATOR, check_secrets, with_lines
+
+        problems = check_secrets(cfg, fleet_path, [OPERATOR])
+        if problems:
+            print(str(ConfigError(with_lines(fleet_path, problems))), file=sys.stderr)
+            return 2
+    return 0
+
+
+def _ros2_bridge(args, sim_ep: str, hub_ep: str, extra: list[str], rd: Path) -> ChildSpec:
+    """`fleet up --ros2`: the ROS 2 bridge as one more supervised child (restarted if it dies),
+    joined to the fleet at the simulator's and the hub's endpoints (ros2_bridge/node.py)."""
+    fleet_eps = [a for e in (sim_ep, hub_ep, *extra) for a in ("--fleet-connect", e)]
+    return ChildSpec(ROS2_CHILD, fleet_argv("ros2", args.fleet, *fleet_eps, *args.ros2_arg),
+                     rd / "logs" / "ros2.log", restart=True)
 
 
 def start_viewer(session, port: int, names: list[str], start_poses: dict):

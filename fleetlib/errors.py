@@ -37,3 +37,7 @@ class AgentError(MrslamError):
 
 class MergeError(MrslamError, ValueError):
     """A peer posterior or transform was rejected by the merger."""
+
+
+class BridgeError(MrslamError, ValueError):
+    """A ROS 2 sample or name the bridge cannot translate (counted and dropped by the bridge)."""

@@ -7,6 +7,7 @@ Layers, bottom up (docs/architecture.md):
     robot_agent   the agent: fleetlib, merger
     datasets      real data and offline filters: fleetlib, merger, robot_agent
     sim_server    the simulator: fleetlib only
+    ros2_bridge   the ROS 2 bridge: fleetlib only
     fleet         the application: may import everything; nothing else imports it
 
 Every module of our packages is parsed with ``ast`` (no import is executed), so lazy imports
@@ -21,7 +22,7 @@ from pathlib import Path
 
 from testkit import ROOT
 
-PACKAGES = ("fleetlib", "merger", "robot_agent", "datasets", "sim_server", "fleet")
+PACKAGES = ("fleetlib", "merger", "robot_agent", "datasets", "sim_server", "ros2_bridge", "fleet")
 
 # package -> the packages of ours it may import (besides itself)
 ALLOWED: dict[str, set[str]] = {
@@ -30,7 +31,8 @@ ALLOWED: dict[str, set[str]] = {
     "robot_agent": {"fleetlib", "merger"},
     "datasets": {"fleetlib", "merger", "robot_agent"},
     "sim_server": {"fleetlib"},
-    "fleet": {"fleetlib", "merger", "datasets", "robot_agent", "sim_server"},
+    "ros2_bridge": {"fleetlib"},
+    "fleet": {"fleetlib", "merger", "datasets", "robot_agent", "sim_server", "ros2_bridge"},
 }
 
 
