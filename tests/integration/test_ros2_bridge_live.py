@@ -161,11 +161,13 @@ def _tokens(session, prefix: str = "@ros2_lv/0/**") -> list[str]:
 def test_liveliness_tokens_name_every_topic(world):
     want_mp = {f"/{n}/{t}" for n in NAMES for t in ("odom", "camera/image_raw", "camera/depth/image_raw", "pose",
                                                      "landmarks", "merged_landmarks", "ground_truth")} | {"/tf", "/clock"}
+    want_ms = {f"/{n}/cmd_vel" for n in NAMES}
 
     def complete():
         toks = [ref.parse_token(t) for t in _tokens(world["ros"])]
         mp = {t["topic"] for t in toks if t["kind"] == "MP"}
-        return toks if want_mp <= mp and any(t["kind"] == "NN" for t in toks) else None
+        ms = {t["topic"] for t in toks if t["kind"] == "MS"}
+        return toks if want_mp <= mp and want_ms <= ms and any(t["kind"] == "NN" for t in toks) else None
 
     toks = wait_for(complete, what="the bridge's liveliness tokens", timeout_s=90)
     nodes = [t for t in toks if t["kind"] == "NN"]
