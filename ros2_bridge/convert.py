@@ -202,16 +202,16 @@ def ground_truth(m: msgs.Truth, t: float):
 
 def ellipse(cov2) -> tuple[float, float, float]:
     """(major diameter, minor diameter, yaw of the major axis) of the 95 % ellipse of a 2x2
-    covariance (module docstring)."""
+    covariance (module docstring). The eigen-decomposition of [[a, b], [b, c]] in closed form:
+    l = (a + c)/2 +- sqrt(((a - c)/2)^2 + b^2), the major axis at 0.5 atan2(2b, a - c)."""
     c = np.asarray(cov2, dtype=float)
     if c.shape != (2, 2):
         raise BridgeError(f"landmark covariance must be 2x2, got shape {c.shape}")
-    c = 0.5 * (c + c.T)
-    lam, vec = np.linalg.eigh(c)                 # ascending
-    lam = np.clip(lam, 0.0, None)
-    major, minor = 2.0 * math.sqrt(CHI2_2_95 * lam[1]), 2.0 * math.sqrt(CHI2_2_95 * lam[0])
-    yaw = math.atan2(vec[1, 1], vec[0, 1])
-    return major, minor, yaw
+    a, b, d = float(c[0, 0]), 0.5 * float(c[0, 1] + c[1, 0]), float(c[1, 1])
+    mid, r = 0.5 * (a + d), math.hypot(0.5 * (a - d), b)
+    l1, l2 = max(mid + r, 0.0), max(mid - r, 0.0)
+    yaw = 0.5 * math.atan2(2.0 * b, a - d)
+    return 2.0 * math.sqrt(CHI2_2_95 * l1), 2.0 * math.sqrt(CHI2_2_95 * l2), yaw
 
 
 def _color(rgba):
