@@ -13,7 +13,7 @@ import logging
 import threading
 from collections import defaultdict
 from dataclasses import dataclass, field, replace
-from typing import Callable, Sequence
+from typing import Sequence
 
 log = logging.getLogger(__name__)
 

@@ -3,13 +3,12 @@
 
 from __future__ import annotations
 
-import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 from fleetlib import bus, config, security
+from testkit import fleet_cmd, free_port  # noqa: F401  (re-exported for the security tests)
 
 ROOT = Path(__file__).resolve().parents[2]
 PROBE = Path(__file__).resolve().parent / "security_probe.py"
@@ -40,14 +39,6 @@ mode = "mtls"
 """
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def fleet_cmd(*args: str) -> list[str]:
-    return [sys.executable, "-m", "fleetlib.cli", *args]
 
 
 def secure_fleet(tmp: Path, text: str = TWO_TELEOP, name: str = "fleet.toml") -> Path:

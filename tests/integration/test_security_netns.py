@@ -142,13 +142,13 @@ def test_secure_fleet_across_network_namespaces_through_a_router(tmp_path):
             procs.append(p)
             return p
 
-        router = start(router_ns, "router", "-m", "fleetlib.cli", "router", str(fleet),
+        router = start(router_ns, "router", "-m", "fleet", "router", str(fleet),
                        *[a for k in leaf_ns for a in ("--listen", f"tls/10.202.{k}.1:{PORT}")], stderr=subprocess.PIPE)
         wait_line(router, "fleet router: listening", 30, stream=router.stderr)
-        start(leaf_ns[4], "sim", "-m", "fleetlib.cli", "sim", str(fleet), "--listen", f"tls/10.202.4.2:{PORT}",
+        start(leaf_ns[4], "sim", "-m", "fleet", "sim", str(fleet), "--listen", f"tls/10.202.4.2:{PORT}",
               "--connect", f"tls/10.202.4.1:{PORT}", "--duration", "0")
         for k, name in zip((1, 2), ROBOTS):
-            start(leaf_ns[k], f"agent-{name}", "-m", "fleetlib.cli", "agent", str(fleet), "--robot", name,
+            start(leaf_ns[k], f"agent-{name}", "-m", "fleet", "agent", str(fleet), "--robot", name,
                   "--connect", f"tls/10.202.{k}.1:{PORT}")
         obs = subprocess.run(
             ["ip", "netns", "exec", leaf_ns[3], sys.executable, "-c", OBSERVER, str(fleet),

@@ -17,7 +17,8 @@ import zenoh
 from cryptography import x509
 from cryptography.x509.oid import ExtendedKeyUsageOID
 
-from fleetlib import bus, config, config_cli, secure_cli, security
+from fleet import check as config_cli, secure_cli
+from fleetlib import bus, config, security
 from fleetlib.errors import ConfigError
 
 FLEET = """\
