@@ -1,11 +1,19 @@
-# One image for every mrslam process: `fleet sim`, `fleet agent`, `fleet up`, `fleet keys`...
+# One image for every mrslam process: `fleet sim`, `fleet agent`, `fleet router`, `fleet up`...
 # Build from the repository root:  docker build -f docker/Dockerfile -t mrslam .
-FROM python:3.11-slim
+# BASE is any image with Python 3.11 and its venv module: python:3.11-slim from your registry
+# by default; the compose test builds on a Debian bookworm made locally (docker/README.md).
+# Plain Dockerfile syntax, so both the classic builder and BuildKit build it.
+ARG BASE=python:3.11-slim
+FROM ${BASE}
 
-ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 MPLBACKEND=Agg
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    MPLBACKEND=Agg
+# A virtual environment: Debian's own python3 refuses system-wide pip installs (PEP 668).
+RUN python3 -m venv /opt/venv
+ENV PATH=/opt/venv/bin:$PATH
 WORKDIR /opt/mrslam
 
-# The project and nothing else (see .dockerignore-free COPY list below).
+# The project and nothing else (the repository's .dockerignore keeps the context small).
 COPY pyproject.toml README.md ./
 COPY fleetlib ./fleetlib
 COPY fleet ./fleet
@@ -13,6 +21,7 @@ COPY sim_server ./sim_server
 COPY robot_agent ./robot_agent
 COPY merger ./merger
 COPY datasets ./datasets
+COPY ros2_bridge ./ros2_bridge
 COPY fleet.toml ./fleet.toml
 COPY examples ./examples
 RUN pip install . && fleet --help >/dev/null
