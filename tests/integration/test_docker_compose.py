@@ -125,8 +125,16 @@ class OwnDaemon:
 
     def stop(self) -> None:
         pid = self.proc.pid if self.proc else int(self.pidfile.read_text()) if self.pidfile.exists() else None
-        if pid is None:
-            return
+        if pid is not None:
+            self._terminate(pid)
+        # what dockerd leaves in its exec-root: the host network's namespace bind mount
+        with open("/proc/self/mounts") as f:
+            mounts = [line.split()[1] for line in f]
+        for m in sorted((m for m in mounts if m.startswith(str(RUN_DIR) + "/")), reverse=True):
+            subprocess.run(["umount", m], capture_output=True, timeout=30)
+        shutil.rmtree(RUN_DIR, ignore_errors=True)
+
+    def _terminate(self, pid: int) -> None:
         try:
             os.kill(pid, signal.SIGTERM)
         except ProcessLookupError:
@@ -134,21 +142,20 @@ class OwnDaemon:
         end = time.monotonic() + 60
         while time.monotonic() < end:
             if self.proc is not None and self.proc.poll() is not None:
-                break
+                return
             if self.proc is None and not Path(f"/proc/{pid}").exists():
-                break
+                return
             time.sleep(0.2)
-        else:
-            log("dockerd did not stop within 60 s: SIGKILL, and its containerd")
-            os.kill(pid, signal.SIGKILL)
-            cpid = RUN_DIR / "exec" / "containerd" / "containerd.pid"
-            if cpid.exists():
-                try:
-                    os.kill(int(cpid.read_text()), signal.SIGKILL)
-                except (ProcessLookupError, ValueError):
-                    pass
-            if self.proc is not None:
-                self.proc.wait(10)
+        log("dockerd did not stop within 60 s: SIGKILL, and its containerd")
+        os.kill(pid, signal.SIGKILL)
+        cpid = RUN_DIR / "exec" / "containerd" / "containerd.pid"
+        if cpid.exists():
+            try:
+                os.kill(int(cpid.read_text()), signal.SIGKILL)
+            except (ProcessLookupError, ValueError):
+                pass
+        if self.proc is not None:
+            self.proc.wait(10)
 
 
 def compose_command(env: dict) -> list[str] | None:
