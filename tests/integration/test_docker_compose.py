@@ -331,6 +331,8 @@ def test_compose_fleet_builds_maps_merges_and_survives_a_crashed_agent(docker_en
 
         # crash the agent: SIGKILL its process. (`docker kill` is a manual stop to Docker,
         # which then does not apply the restart policy; a crash is what restart: on-failure is for.)
+        for name in robots:     # nothing crashed so far
+            assert container(env, project, f"agent-{name}")["RestartCount"] == 0, f"agent-{name} restarted"
         info = container(env, project, f"agent-{VICTIM}")
         pid, cid = info["State"]["Pid"], info["Id"]
         cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
