@@ -17,7 +17,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -25,10 +24,10 @@ import time
 from pathlib import Path
 
 import pytest
+from testkit import ROOT, free_port, wait_for
 
 from fleetlib import bus, keys, msgs
 
-ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "docker"))
 
 import compose_from_fleet  # noqa: E402
@@ -48,26 +47,11 @@ def log(msg: str) -> None:
 
 
 def free_ports(n: int) -> list[int]:
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket()
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
-def wait_for(cond, timeout: float, what: str, every: float = 0.2):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        v = cond()
-        if v:
-            return v
-        time.sleep(every)
-    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+    ports: list[int] = []
+    while len(ports) < n:
+        if (p := free_port()) not in ports:
+            ports.append(p)
+    return ports
 
 
 def sh(cmd: list[str], env: dict, timeout: float = 120, check: bool = True) -> subprocess.CompletedProcess:
@@ -177,7 +161,7 @@ def docker_env(tmp_path_factory):
         pytest.skip("Docker cannot run here: starting dockerd and debootstrap need root")
     LOCK.parent.mkdir(parents=True, exist_ok=True)
     lock = open(LOCK, "w")
-    wait_for(lambda: _try_lock(lock), 1200, "the machine's other compose test run to finish (lock " + str(LOCK) + ")", 1)
+    wait_for(lambda: _try_lock(lock), 1200, "the machine's other compose test run to finish (lock " + str(LOCK) + ")", poll_s=1)
     daemon = None
     env = dict(os.environ)
     version = docker_answers(env)
@@ -221,7 +205,7 @@ class Watch:
         self.maps: dict[str, list[tuple[float, msgs.Map]]] = {}
         self.merged: dict[str, msgs.Merged] = {}
         self.stats: dict[str, msgs.AgentStats] = {}
-        self.session = wait_for(lambda: self._open(router_ep), 120, f"the compose router on {router_ep}", 0.5)
+        self.session = wait_for(lambda: self._open(router_ep), 120, f"the compose router on {router_ep}", poll_s=0.5)
         self.subs = [self.session.declare_subscriber(k, self._on) for k in
                      ("robot/*/map", "robot/*/merged", "robot/*/stats")]
 
@@ -300,9 +284,9 @@ def test_compose_fleet_builds_maps_merges_and_survives_a_crashed_agent(docker_en
         watch = Watch(f"tcp/127.0.0.1:{router}")
         # both agents publish maps and merge with each other
         for name in robots:
-            wait_for(lambda: (m := watch.last_map(name)) and len(m.landmarks) >= 3, 300, f"{name}'s map with 3 landmarks")
+            wait_for(lambda: (m := watch.last_map(name)) and len(m.landmarks) >= 3, 300, f"{name}'s map with 3 landmarks", poll_s=0.2)
         for name in robots:
-            wait_for(lambda: (m := watch.merged.get(name)) and m.merged_with, 300, f"robot/{name}/merged with merged_with")
+            wait_for(lambda: (m := watch.merged.get(name)) and m.merged_with, 300, f"robot/{name}/merged with merged_with", poll_s=0.2)
         other = {robots[0]: robots[1], robots[1]: robots[0]}
         for name in robots:
             assert watch.merged[name].merged_with == [other[name]]
@@ -326,7 +310,7 @@ def test_compose_fleet_builds_maps_merges_and_survives_a_crashed_agent(docker_en
             # four seconds of identical maps: the agent's two-second checkpoint holds this map
             return span > 4.0 and len(recent) >= 4 and all(means(m) == means(recent[-1]) for m in recent) \
                 and recent[-1]
-        before = wait_for(static_map, 60, f"{VICTIM}'s map unchanged for 4 s after the simulator stopped")
+        before = wait_for(static_map, 60, f"{VICTIM}'s map unchanged for 4 s after the simulator stopped", poll_s=0.2)
         want = means(before)
 
         # crash the agent: SIGKILL its process. (`docker kill` is a manual stop to Docker,
@@ -346,7 +330,7 @@ def test_compose_fleet_builds_maps_merges_and_survives_a_crashed_agent(docker_en
         def restarted():
             s = json.loads(sh(["docker", "inspect", cid], env).stdout)[0]
             return s["RestartCount"] >= 1 and s["State"]["Running"] and s["State"]["Pid"] not in (0, pid) and s
-        s = wait_for(restarted, 60, f"Docker to restart agent-{VICTIM} (restart: on-failure)")
+        s = wait_for(restarted, 60, f"Docker to restart agent-{VICTIM} (restart: on-failure)", poll_s=0.3)
         assert s["RestartCount"] == 1
         st = wait_for(lambda: (x := watch.stats.get(VICTIM)) and x, 120, f"{VICTIM}'s stats after the restart")
         assert st.restored_from_checkpoint is True
