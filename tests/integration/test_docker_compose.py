@@ -207,7 +207,7 @@ class Watch:
         self.stats: dict[str, msgs.AgentStats] = {}
         self.session = wait_for(lambda: self._open(router_ep), 120, f"the compose router on {router_ep}", poll_s=0.5)
         self.subs = [self.session.declare_subscriber(k, self._on) for k in
-                     ("robot/*/map", "robot/*/merged", "robot/*/stats")]
+                     (keys.ALL_ROBOTS_MAP, keys.ALL_ROBOTS_MERGED, keys.all_robots("stats"))]
 
     @staticmethod
     def _open(ep: str):
