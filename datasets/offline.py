@@ -36,7 +36,7 @@ from typing import Callable
 
 import numpy as np
 
-from fleetlib.se2 import between, compose, inverse, transform_points, wrap_angle
+from fleetlib.se2 import between, inverse, wrap_angle
 from merger import align as malign
 from merger import fusion, posterior
 from robot_agent import gating, models
@@ -44,6 +44,7 @@ from robot_agent.eif import EIF
 from robot_agent.ekf import EKF
 from robot_agent.seif import SEIF, SEIFConfig
 
+from . import batch as _batch
 from .mrclam import Dataset, RobotRecord, increment_to_control
 
 KINDS = ("seif", "eif", "ekf")
@@ -309,130 +310,61 @@ def run_dataset(ds: Dataset, kinds=KINDS, initial_pose: str = "known", noise: No
 
 
 # ------------------------------------------------------------------------------------------------
-# Batch reference (optional): full SLAM with GTSAM over every filter step instant.
+# Batch reference (optional): full SLAM with GTSAM over every filter step instant (datasets.batch).
 
 
 def gtsam_available() -> bool:
-    try:
-        import gtsam  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    return _batch.available()
 
 
-@dataclass
-class BatchResult:
-    frame: str
-    poses: dict[str, tuple[np.ndarray, np.ndarray]]      # robot -> (stamps, (K, 3) poses)
-    landmarks: dict[int, tuple[np.ndarray, np.ndarray]]  # id -> (mean, 2x2 marginal cov)
-    stats: dict = field(default_factory=dict)
+BatchResult = _batch.BatchResult
 
 
-def run_gtsam(ds: Dataset, names: list[str], init: dict[str, FilterRun], T_ref: dict[str, np.ndarray] | None = None,
-              initial_pose: str = "known", noise: NoiseModel | None = None, max_step_s: float = 1.0) -> BatchResult:
-    """Full SLAM (poses at the filter's step instants, landmarks) for the robots ``names``, jointly.
-
-    Odometry: BetweenFactorPose2 with the local-frame covariance V M V^T (V at heading 0);
-    measurements: BearingRangeFactor2D with Q, first with a Huber kernel, then, after removing
-    measurements whose whitened error exceeds the filters' chi-square gate, plainly. Gauge:
-    known mode, a tight prior on each robot's true start pose (world frame); unknown mode, on
-    the first robot's start (its start frame) only, the others placed by the landmarks. The
-    initial guess is ``init`` (a filter run per robot; in the unknown mode mapped into the
-    first robot's frame by ``T_ref[name]`` = T_first_name).
-    """
-    import gtsam
-
+def batch_noise(noise: NoiseModel | None = None) -> _batch.Noise:
+    """The batch's noise for MR.CLAM: Q from the sigmas, the odometry factor's covariance
+    V M V^T at heading 0 (``NoiseModel.R``: the same model the offline filters use)."""
     noise = noise or NoiseModel()
-    ref = names[0]
-    frame = "world" if initial_pose == "known" else f"{ref}/start"
-    X = lambda r, k: gtsam.symbol(chr(ord("a") + r), k)  # noqa: E731
-    L = lambda j: gtsam.symbol("l", int(j))  # noqa: E731
-    graph = gtsam.NonlinearFactorGraph()
-    values = gtsam.Values()
-    prior_noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3, 1e-3, 1e-4]))
-    # BearingRange measurement order: (bearing, range)
-    meas_sigmas = np.array([noise.bearing_sigma_rad, noise.range_sigma_m])
-    meas = []   # (robot index, step index, id, bearing, range)
-    lm_init: dict[int, np.ndarray] = {}
-    stamps_of = {}
-    for ri, name in enumerate(names):
+    return _batch.Noise(range_sigma_m=noise.range_sigma_m, bearing_sigma_rad=noise.bearing_sigma_rad,
+                        motion_cov=lambda u, dt: noise.R(np.zeros(3), u, dt), gate_chi2=noise.gate_chi2,
+                        source="datasets.offline.NoiseModel (MR.CLAM: correlated command-tracking error)",
+                        motion={k: getattr(noise, k) for k in ("v_rel", "v_abs_mps", "w_rel", "w_abs_rps", "tau_s",
+                                                               "floor_var_per_s")})
+
+
+def batch_tracks(ds: Dataset, names: list[str], known: bool, max_step_s: float = 1.0) -> list[_batch.Track]:
+    """One ``datasets.batch.Track`` per robot: nodes at the filters' step instants
+    (``step_times``), the odometry pose there, the landmark measurements of each scan."""
+    out = []
+    for name in names:
         rec = ds.robots[name]
         ts, scans = step_times(rec, max_step_s)
-        run = init[name]
-        if len(run.stamps) != len(ts) or not np.allclose(run.stamps, ts):
-            raise ValueError(f"initial run of {name} does not match its step instants")
-        T = np.zeros(3) if (T_ref is None or name == ref or initial_pose == "known") else T_ref[name]
-        odo = rec.odom_poses_at(ts)
-        stamps_of[name] = ts
-        for k in range(len(ts)):
-            p = compose(T, run.poses[k])
-            values.insert(X(ri, k), gtsam.Pose2(*p))
-        if initial_pose == "known":
-            graph.add(gtsam.PriorFactorPose2(X(ri, 0), gtsam.Pose2(*rec.start_pose), prior_noise))
-        elif name == ref:
-            graph.add(gtsam.PriorFactorPose2(X(ri, 0), gtsam.Pose2(0.0, 0.0, 0.0), prior_noise))
-        t_prev = rec.t_start
-        o_prev = np.zeros(3)
-        for k in range(len(ts)):
-            dt = float(ts[k] - t_prev)
-            if k > 0:
-                d = between(o_prev, odo[k])
-                u = increment_to_control(d, dt) if dt > 0 else (0.0, 0.0)
-                Rl = noise.R(np.zeros(3), u, max(dt, 1e-3))
-                graph.add(gtsam.BetweenFactorPose2(X(ri, k - 1), X(ri, k), gtsam.Pose2(*d),
-                                                   gtsam.noiseModel.Gaussian.Covariance(Rl)))
-            t_prev, o_prev = ts[k], odo[k]
-            sc = scans[k]
-            if sc is None:
-                continue
-            for j, r, b in sc.landmarks:
-                if j not in ds.landmarks:
-                    continue
-                meas.append((ri, k, j, b, r))
-        for j, (m, _C) in run.landmarks.items():
-            if j not in lm_init:
-                lm_init[j] = transform_points(T, m)
-    for j, m in lm_init.items():
-        values.insert(L(j), gtsam.Point2(*m))
+        meas = [(k, int(j), float(r), float(b)) for k, sc in enumerate(scans) if sc is not None
+                for j, r, b in sc.landmarks if j in ds.landmarks and r > 0]
+        out.append(_batch.Track(name=name, stamps=ts, odom=rec.odom_poses_at(ts), meas=meas,
+                                start=rec.start_pose if known else None))
+    return out
 
-    def add_meas(g, keep, robust: bool):
-        base = gtsam.noiseModel.Diagonal.Sigmas(meas_sigmas)
-        nm = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345), base) if robust else base
-        for i, (ri, k, j, b, r) in enumerate(meas):
-            if keep[i] and j in lm_init:
-                g.add(gtsam.BearingRangeFactor2D(X(ri, k), L(j), gtsam.Rot2.fromAngle(b), r, nm))
 
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(100)
-    g1 = gtsam.NonlinearFactorGraph(graph)
-    add_meas(g1, np.ones(len(meas), dtype=bool), robust=True)
-    est = gtsam.LevenbergMarquardtOptimizer(g1, values, params).optimize()
-    # gate on the robust solution, then the plain least-squares optimum of the inliers
-    keep = np.ones(len(meas), dtype=bool)
-    for i, (ri, k, j, b, r) in enumerate(meas):
-        if j not in lm_init:
-            keep[i] = False
-            continue
-        p = est.atPose2(X(ri, k))
-        m = est.atPoint2(L(j))
-        zh, _, _ = models.observe(np.array([p.x(), p.y(), p.theta()]), np.asarray(m))
-        e = np.array([(r - zh[0]) / noise.range_sigma_m, wrap_angle(b - zh[1]) / noise.bearing_sigma_rad])
-        keep[i] = float(e @ e) <= noise.gate_chi2
-    g2 = gtsam.NonlinearFactorGraph(graph)
-    add_meas(g2, keep, robust=False)
-    est = gtsam.LevenbergMarquardtOptimizer(g2, est, params).optimize()
-    marg = gtsam.Marginals(g2, est)
-    lms = {j: (np.asarray(est.atPoint2(L(j)), dtype=float), np.asarray(marg.marginalCovariance(L(j))))
-           for j in sorted(lm_init)}
-    poses = {}
-    for ri, name in enumerate(names):
-        ts = stamps_of[name]
-        P = np.array([[est.atPose2(X(ri, k)).x(), est.atPose2(X(ri, k)).y(), est.atPose2(X(ri, k)).theta()]
-                      for k in range(len(ts))])
-        poses[name] = (ts, P)
-    return BatchResult(frame=frame, poses=poses, landmarks=lms,
-                       stats={"measurements": len(meas), "rejected": int(np.count_nonzero(~keep)),
-                              "error": float(g2.error(est)), "factors": int(g2.size())})
+def run_gtsam(ds: Dataset, names: list[str], init: dict[str, FilterRun] | None = None,
+              T_ref: dict[str, np.ndarray] | None = None, initial_pose: str = "known",
+              noise: NoiseModel | None = None, max_step_s: float = 1.0) -> BatchResult:
+    """Full SLAM (poses at the filters' step instants, landmarks) for the robots ``names``,
+    jointly: ``datasets.batch.solve`` on ``batch_tracks``. The initial guess is ``init`` (a
+    filter run per robot, in its own frame; in the unknown mode placed into the first robot's
+    frame by ``T_ref[name]`` = T_first_name) or, without it, the batch's own incremental one.
+    """
+    known = initial_pose == "known"
+    tracks = batch_tracks(ds, names, known, max_step_s)
+    guess = None
+    if init is not None:
+        guess = {}
+        for t in tracks:
+            run = init[t.name]
+            if len(run.stamps) != len(t.stamps) or not np.allclose(run.stamps, t.stamps):
+                raise ValueError(f"initial run of {t.name} does not match its step instants")
+            guess[t.name] = (run.poses, {j: m for j, (m, _C) in run.landmarks.items()})
+    return _batch.solve(tracks, batch_noise(noise), known, init=guess,
+                        T_ref=None if known or T_ref is None else T_ref)
 
 
 def frame_pose_of(T_self_peer: np.ndarray) -> np.ndarray:

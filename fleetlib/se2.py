@@ -61,3 +61,21 @@ def transform_points(T_a_b, p_b: np.ndarray) -> np.ndarray:
     p = np.asarray(p_b, dtype=float)
     R = rot(float(T_a_b[2]))
     return p @ R.T + np.asarray(T_a_b[:2], dtype=float)
+
+
+def fit_se2(src, dst) -> np.ndarray:
+    """T = (x, y, alpha) minimising sum |dst - (R(alpha) src + t)|^2 over point pairs (N, 2):
+    the rigid 2-D Procrustes / Umeyama fit without scale or reflection,
+    alpha = atan2(sum a x b, sum a . b) on the centred points a, b, t = mean(dst) - R mean(src).
+    With no pair: the identity; one pair (or coincident points): a pure translation."""
+    src = np.asarray(src, dtype=float).reshape(-1, 2)
+    dst = np.asarray(dst, dtype=float).reshape(-1, 2)
+    if len(src) == 0:
+        return np.zeros(3)
+    ms, md = src.mean(axis=0), dst.mean(axis=0)
+    A, B = src - ms, dst - md
+    C = float(np.sum(A[:, 0] * B[:, 0] + A[:, 1] * B[:, 1]))
+    S = float(np.sum(A[:, 0] * B[:, 1] - A[:, 1] * B[:, 0]))
+    alpha = math.atan2(S, C) if abs(C) + abs(S) > 1e-300 else 0.0
+    t = md - rot(alpha) @ ms
+    return np.array([t[0], t[1], alpha])
