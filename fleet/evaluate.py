@@ -1,12 +1,20 @@
-"""Errors against ground truth: landmark RMSE, ATE, NEES, map size, bytes; ``fleet eval``.
+"""Errors against ground truth: landmark RMSE and max, ATE, NEES, map size, bytes, the robots'
+map disagreement, the centralized batch reference and the spread over runs; ``fleet eval``.
 
-The metrics (top of the module) are pure functions on arrays. ``main`` is the thin shell: it
-reads a run directory (docs/run_dir.md), and the truth either from the run directory
+The metrics (top of the module) are pure functions on arrays and dicts. ``main`` is the thin
+shell: it reads run directories (docs/run_dir.md), and the truth either from the run directory
 (``truth/landmarks.json``, ``robots/<name>/truth.tum``) or, with ``--truth DIR`` naming a
 MR.CLAM dataset directory, from the dataset; it prints a table (rich) or, with ``--json``, one
 JSON object ``{"robots": {name: {...}}, "merged": {name: {...}}, ...}`` whose entries carry at
 least ``landmark_rmse_m``, ``ate_m`` and ``landmarks`` (docs/interfaces.md, ``fleet eval``), and writes
-``eval.json`` and figures (matplotlib Agg) into the run directory.
+``eval.json`` and figures (matplotlib Agg) into the run directory. With several run
+directories: ``{"runs": [...], "spread": {...}}``.
+
+The batch reference (``batch``) is ``fleet.batch``: GTSAM full SLAM over the run's own recorded
+odometry and detections (``datasets.batch``); each map's ``ratio_to_batch`` is its landmark RMSE
+over the batch's, the batch map anchored as that robot's map is (its own start frame when the
+start poses are unknown). Disagreement: the map each robot holds at the end (merged, else own)
+in the world frame, the RMS over the common landmarks of every pair.
 
 Frames. A map or trajectory in ``world`` is compared as is (``landmark_rmse_m``, ``ate_m``)
 and also after the best rigid SE(2) alignment (``*_aligned_m``, Umeyama without scale). One in
@@ -385,7 +393,7 @@ def evaluate_run(run_dir: str, truth_dir: str | None = None, batch: str = "auto"
     res = evaluate_dir(run_dir, truth_dir, truth=truth)
     bdir = os.path.join(run_dir, "baselines")
     if os.path.isdir(bdir):
-        res["baselines"] = {k: evaluate_dir(run_dir, truth_dir, sub=os.path.join("baselines", k))
+        res["baselines"] = {k: evaluate_dir(run_dir, truth_dir, sub=os.path.join("baselines", k), truth=truth)
                             for k in sorted(os.listdir(bdir)) if os.path.isdir(os.path.join(bdir, k, "robots"))}
     rj = os.path.join(run_dir, "run.json")
     if os.path.exists(rj):
@@ -540,6 +548,8 @@ def _plots(run_dir: str, res: dict, truth_dir: str | None) -> list[str]:
         x = np.arange(len(names))
         ax.bar(x + g * width, vals, width, label=f"{kind} own")
         ax.scatter(x + g * width, mv, marker="_", s=200, color="k")
+    if res.get("batch") and res["batch"].get("landmark_rmse_m") is not None:
+        ax.axhline(res["batch"]["landmark_rmse_m"], color="k", ls="--", lw=0.8, label="joint batch")
     ax.set_xticks(np.arange(len(names)) + 0.4 - width / 2)
     ax.set_xticklabels(names)
     ax.set_ylabel("landmark RMSE (m); black: merged")
