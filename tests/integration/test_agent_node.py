@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import msgpack
+import numpy as np
 import pytest
 from testkit import ROOT, fleet_cmd, fleet_toml, free_port, wait_for
 
@@ -130,17 +131,63 @@ def test_malformed_and_hostile_input_is_dropped_and_the_map_survives(bench):
     assert bench.proc.wait(20) == 143
 
 
+def _posterior(bench) -> msgs.Posterior | None:
+    """The agent's posterior (its full information form) from its queryable, or None."""
+    for r in bench.session.get(keys.posterior("r1"), timeout=5.0):
+        if r.ok is not None:
+            return msgs.decode(r.ok.payload.to_bytes(), msgs.Posterior)
+    return None
+
+
+def _dense(om: msgs.SparseMatrix) -> np.ndarray:
+    """Omega from its wire form (the upper triangle, r <= c), mirrored."""
+    U = np.zeros(tuple(om.shape))
+    np.add.at(U, (np.asarray(om.rows), np.asarray(om.cols)), np.asarray(om.vals))
+    return U + np.triu(U, 1).T
+
+
 def test_killed_agent_restores_its_map_from_the_checkpoint(bench):
+    """SIGKILL after a checkpoint of a frozen state (no input after the last step): the
+    restarted agent's map (means, pose) and its posterior (Omega, xi, mu) equal the ones
+    before the kill to 1e-9, and its covariances are the marginals of that Omega."""
     bench.wait(lambda: bench.stats, 30, "first stats")
     bench.drive_step(20)
     bench.wait(lambda: (s := bench.last_stats()) and s["landmarks"] == 2, 30, "two landmarks")
-    time.sleep(1.2)  # at least one checkpoint
+    # every input consumed: a map at the last stamp driven; then a checkpoint written after it
+    bench.wait(lambda: bench.maps and abs(bench.maps[-1]["stamp"] - bench.t) < 1e-9, 30, "a map at the last stamp")
+    seen_at, n_maps = time.time(), len(bench.maps)
+    ck = bench.state / "checkpoint.npz"
+    bench.wait(lambda: ck.exists() and ck.stat().st_mtime > seen_at + 0.05, 30, "a checkpoint after the last step")
+    bench.wait(lambda: len(bench.maps) > n_maps, 30, "a map after that checkpoint")
+    before_map = bench.maps[-1]
+    before_post = bench.wait(lambda: _posterior(bench), 30, "the posterior before the kill")
     bench.proc.kill()
     bench.proc.wait(10)
     bench.stats.clear()
+    bench.maps.clear()
     bench.start_agent()
     st = bench.wait(lambda: (s := bench.last_stats()) and s, 30, "stats after restart")
     assert st["restored_from_checkpoint"] is True and st["landmarks"] == 2
+    after_map = bench.wait(lambda: bench.maps and bench.maps[-1], 30, "a map after restart")
+    after_post = bench.wait(lambda: _posterior(bench), 30, "the posterior after restart")
+
+    # the full information form, bit for bit up to 1e-9
+    assert after_post.ids == before_post.ids
+    np.testing.assert_allclose(_dense(after_post.omega), _dense(before_post.omega), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(after_post.xi, before_post.xi, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(after_post.mu, before_post.mu, rtol=0, atol=1e-9)
+    # the map: the same pose and landmark means; covariances = blocks of the restored Omega^-1
+    np.testing.assert_allclose(after_map["pose"], before_map["pose"], rtol=0, atol=1e-9)
+    before = {l["id"]: l for l in before_map["landmarks"]}
+    after = {l["id"]: l for l in after_map["landmarks"]}
+    assert set(after) == set(before) == {1, 2}
+    Sigma = np.linalg.inv(_dense(before_post.omega))
+    np.testing.assert_allclose(after_map["pose_cov"], Sigma[:3, :3], rtol=1e-9, atol=1e-12)
+    for k, j in enumerate(before_post.ids):
+        np.testing.assert_allclose(after[j]["mean"], before[j]["mean"], rtol=0, atol=1e-9)
+        s = slice(3 + 2 * k, 5 + 2 * k)
+        np.testing.assert_allclose(after[j]["cov"], Sigma[s, s], rtol=1e-9, atol=1e-12)
+
     bench.drive_step(5)
     st = bench.wait(lambda: (s := bench.last_stats()) and s["steps"] > 0 and s, 30, "steps after restart")
     assert st["landmarks"] == 2

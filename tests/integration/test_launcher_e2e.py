@@ -11,6 +11,7 @@ report is complete.
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -43,6 +44,15 @@ class StatsFollower:
         self.session = open_session(NetConfig(listen=("tcp/127.0.0.1:0",), connect=(ep,)))
         self.lock = threading.Lock()
         self.stats: dict[str, list[msgs.AgentStats]] = {}
+        self.maps: dict[str, list[msgs.Map]] = {}
+
+        def on_map(sample):
+            try:
+                m = msgs.decode(sample.payload.to_bytes(), msgs.Map)
+            except msgs.MessageError:
+                return
+            with self.lock:
+                self.maps.setdefault(keys.robot_of(str(sample.key_expr)), []).append(m)
 
         def cb(sample):
             try:
@@ -52,7 +62,17 @@ class StatsFollower:
             with self.lock:
                 self.stats.setdefault(keys.robot_of(str(sample.key_expr)), []).append(m)
 
-        self.sub = self.session.declare_subscriber("robot/*/stats", cb)
+        self.sub = self.session.declare_subscriber(keys.all_robots("stats"), cb)
+        self.map_sub = self.session.declare_subscriber(keys.ALL_ROBOTS_MAP, on_map)
+
+    def n_maps(self, name: str) -> int:
+        with self.lock:
+            return len(self.maps.get(name, []))
+
+    def map_at(self, name: str, i: int):
+        with self.lock:
+            m = self.maps.get(name, [])
+            return m[i] if -len(m) <= i < len(m) else None
 
     def latest(self, name: str):
         with self.lock:
@@ -60,6 +80,7 @@ class StatsFollower:
             return s[-1] if s else None
 
     def close(self):
+        self.map_sub.undeclare()
         self.sub.undeclare()
         self.session.close()
 
@@ -86,6 +107,8 @@ def test_fleet_up_three_robots_survives_a_killed_agent(tmp_path):
         info = run_json(rd)["processes"][f"agent-{VICTIM}"]
         pid = info["pid"]
         os.kill(pid, signal.SIGKILL)
+        before_kill = follower.map_at(VICTIM, -1)
+        n_maps_at_kill = follower.n_maps(VICTIM)
         # it comes back, restored from its checkpoint, with at least the map it had
         wait_for(lambda: run_json(rd).get("restarts", {}).get(VICTIM) == 1, 60, "the restart", proc)
         new_pid = run_json(rd)["processes"][f"agent-{VICTIM}"]["pid"]
@@ -93,6 +116,15 @@ def test_fleet_up_three_robots_survives_a_killed_agent(tmp_path):
         back = wait_for(lambda: (s := follower.latest(VICTIM)) is not None and s.restored_from_checkpoint and s,
                         60, "stats of the restarted agent", proc)
         assert back.landmarks >= n_before
+        # the restored map is the one before the kill (the robot drove on for at most a
+        # checkpoint period and a restart since: centimetres, not a wrong map)
+        after = wait_for(lambda: follower.n_maps(VICTIM) > n_maps_at_kill and follower.map_at(VICTIM, n_maps_at_kill),
+                         60, "a map of the restarted agent", proc)
+        old = {l.id: l.mean for l in before_kill.landmarks}
+        new = {l.id: l.mean for l in after.landmarks}
+        assert set(old) <= set(new)
+        moved = {j: math.dist(old[j], new[j]) for j in old}
+        assert max(moved.values()) < 0.05, moved
         # the others carried on
         assert run_json(rd)["restarts"].get("turtlebot1") == 0 and run_json(rd)["restarts"].get("turtlebot3") == 0
         rc = proc.wait(timeout=240)
