@@ -48,18 +48,21 @@ centre at u = i + 0.5; a robot-frame point (forward x, left y, up z relative to 
 projects to u = cx - fx*y/x, v = cy - fy*z/x. ``depth`` is Z-depth (along the optical axis)
 in metres, 0.0 where invalid.
 
-Measured error (tests/unit/test_detect.py, on images rendered by pybullet's ER_TINY_RENDERER at
-160x120, hfov 57 deg, depth noise sigma 0.005 m * z^2 / 4 m^2, all seeded):
+Measured error (tests/unit/test_detect.py, on images rendered by the simulator's own camera,
+sim_server.camera.RgbdCamera, at 160x120, hfov 57 deg, depth noise sigma 0.005 m * z^2 / 4 m^2,
+all seeded):
 
     balls (radius 0.10 m), 240 in 60 frames, ranges 0.8-4.5 m, bearings across the FOV:
-      range   bias +0.0046 m, sigma 0.0031 m, max |error| 0.017 m
-      bearing bias -0.0000 rad, sigma 0.0005 rad, max |error| 0.0018 rad
-      beyond 3.5 m: range sigma 0.005 m, bearing sigma 0.0007 rad
+      range   bias +0.0046 m, sigma 0.0027 m, max |error| 0.016 m
+      bearing bias +0.0000 rad, sigma 0.0006 rad, max |error| 0.0017 rad
+      beyond 3.5 m: range sigma 0.004 m, bearing sigma 0.0008 rad
     balls and robot bands partly hidden by a board (80 random layouts each, some boards
-    nearer than depth_min_m): every detection within 0.017 m and 0.008 rad; the rest rejected
+    nearer than depth_min_m): every detection within 0.016 m and 0.005 rad; the rest rejected
     robot bands (body radius 0.177 m), 80 positions 0.8-4.5 m:
-      range   bias +0.0020 m, sigma 0.0025 m, max |error| 0.008 m
-      bearing bias -0.0001 rad, sigma 0.0013 rad, max |error| 0.0064 rad
+      range   bias +0.0022 m, sigma 0.0028 m, max |error| 0.014 m
+      bearing bias -0.0000 rad, sigma 0.0009 rad, max |error| 0.0038 rad
+    in the simulator (tests/unit/test_sim_perception.py, five robots spinning, 348 detections):
+      range max |error| 0.018 m, bearing max |error| 0.0048 rad, bearing bias below 0.0002 rad
 
 The +5 mm range bias is the renderer's: pybullet tessellates a sphere so that its surface
 lies about 5 % of the radius inside the true sphere (measured: +2.4 mm for r = 0.05 m,
@@ -68,7 +71,7 @@ above with margin, and the renderer bias): range_sigma_m = 0.02, bearing_sigma_r
 the schema defaults (0.05 m, 0.02 rad) are safe but pessimistic.
 
 Renderer quirk: TinyRenderer samples column i at u = i and row j at v = j + 1, half a pixel
-off the convention; tests/render_util.py shifts its projection matrix to correct this. An
+off the convention; sim_server.camera shifts its projection matrix to correct this. An
 image rendered without the correction gives bearings biased by -0.5 / fx = -0.0034 rad at
 160x120 (measured through sim_server.camera as of this commit: bias -0.0032 rad).
 """
@@ -546,8 +549,11 @@ def _measure(t: Target, blob: np.ndarray, area: int, bbox: tuple[int, int, int, 
         sigma_d = np.maximum(cfg.depth_noise_m * pts[:, 0] ** 2 / 4.0, cfg.depth_floor_m)
         c_d, _, cov_d = fit_center_with_silhouette(pts, sigma_d, np.zeros((0, 3)), 1.0, r, c,
                                                    2 * cfg.fit_iterations)
+        # 4 sigmas: at 3, depth noise alone flagged ~1 in 500 whole far balls (> 4 m, ~12 depth
+        # pixels) as occluded, and the occluded fit then ranged them 3-6 cm off (seeded renders
+        # of tests/unit/test_detect.py); no occluder test detects one more wrong range at 4.
         gap = float(np.hypot(*(c_d[:2] - c[:2])))
-        if np.all(np.isfinite(cov_d)) and gap > 3.0 * math.sqrt(max(cov_d[0, 0] + cov_d[1, 1], 0.0)) + 0.01:
+        if np.all(np.isfinite(cov_d)) and gap > 4.0 * math.sqrt(max(cov_d[0, 0] + cov_d[1, 1], 0.0)) + 0.01:
             occluded = strict_edges = True
     if t.shape == "sphere" and occluded:
         # Partly hidden: fit the centre to the visible surface points (depth) and to the free

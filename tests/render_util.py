@@ -1,9 +1,11 @@
-"""Test helper: render RGB-D images of tiny pybullet scenes with the project's camera conventions.
+"""Test helper: tiny pybullet scenes rendered by the simulator's own camera (sim_server.camera).
 
-Used by tests/unit/test_detect.py to check the detector on images rendered by the same renderer
-the simulator uses (pybullet's ER_TINY_RENDERER), not on hand-painted arrays.
+Used by tests/unit/test_detect.py to check the detector on images rendered exactly as the
+simulator renders them (its RgbdCamera through pybullet's ER_TINY_RENDERER, its floor, its depth
+model), not on hand-painted arrays nor through a copy of the projection: a change to the
+simulator's camera shows up in the detector's error statistics.
 
-Camera conventions (identical to the simulator's): a pinhole camera at the robot centre,
+Camera conventions (sim_server/camera.py's): a pinhole camera at the robot centre,
 ``mount_height_m`` above the ground, optical axis along the robot heading, horizontal field
 of view ``hfov_deg``; fx = fy = (width / 2) / tan(hfov / 2), cx = width / 2, cy = height / 2,
 pixel column i has its centre at u = i + 0.5. ``rgb`` is uint8 (H, W, 3), top row first;
@@ -18,12 +20,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import msgspec
 import numpy as np
 import pybullet as p
 
+from fleetlib.config import CameraCfg
+from sim_server import camera as simcam
+from sim_server.world import GROUND_RGBA
+
 GREY = (0.5, 0.5, 0.5)
 BROWN = (0.35, 0.25, 0.2)
-GROUND = (0.75, 0.75, 0.72)
 ROBOT_BODY_RADIUS_M = 0.177
 
 
@@ -38,9 +44,9 @@ class Intrinsics:
 
 
 def intrinsics(width: int = 160, height: int = 120, hfov_deg: float = 57.0) -> Intrinsics:
-    """The project's pinhole intrinsics for an image of ``width`` x ``height``."""
-    fx = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
-    return Intrinsics(width, height, fx, fx, width / 2.0, height / 2.0)
+    """The simulator's pinhole intrinsics (sim_server.camera.intrinsics) for ``width`` x ``height``."""
+    fx, fy, cx, cy = simcam.intrinsics(CameraCfg(width=width, height=height, hfov_deg=hfov_deg))
+    return Intrinsics(width, height, fx, fy, cx, cy)
 
 
 class Scene:
@@ -48,10 +54,7 @@ class Scene:
 
     def __init__(self) -> None:
         self.client = p.connect(p.DIRECT)
-        ground_vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[20, 20, 0.005],
-                                         rgbaColor=[*GROUND, 1], physicsClientId=self.client)
-        p.createMultiBody(0, -1, ground_vis, basePosition=[0, 0, -0.005],
-                          physicsClientId=self.client)
+        self._cameras: dict[tuple, simcam.RgbdCamera] = {}   # the floor is the camera's (as in the simulator)
 
     def close(self) -> None:
         p.disconnect(self.client)
@@ -115,35 +118,23 @@ class Scene:
     def render(self, pose: tuple[float, float, float] = (0.0, 0.0, 0.0), *, width: int = 160,
                height: int = 120, hfov_deg: float = 57.0, mount_height_m: float = 0.30,
                depth_min_m: float = 0.5, depth_max_m: float = 5.0, depth_noise_m: float = 0.005,
-               rng: np.random.Generator | None = None, pixel_center_fix: bool = True,
-               ) -> tuple[np.ndarray, np.ndarray, Intrinsics]:
-        """Render (rgb uint8 HxWx3, z-depth float32 HxW, intrinsics) from robot pose (x, y, theta)."""
-        K = intrinsics(width, height, hfov_deg)
-        x, y, th = pose
-        eye = [x, y, mount_height_m]
-        target = [x + math.cos(th), y + math.sin(th), mount_height_m]
-        view = p.computeViewMatrix(eye, target, [0, 0, 1], physicsClientId=self.client)
-        vfov_deg = math.degrees(2.0 * math.atan((height / 2.0) / K.fy))
-        near, far = 0.05, 20.0
-        proj = list(p.computeProjectionMatrixFOV(vfov_deg, width / height, near, far,
-                                                 physicsClientId=self.client))
-        # TinyRenderer samples column i at u = i and row j at v = j + 1 (measured: a ball on
-        # the optical axis is centred on column 80 and row 59, where the convention wants
-        # 79.5 and 59.5): shift the image half a pixel left and down so centres are at i + 0.5.
-        if pixel_center_fix:
-            proj[8] += 1.0 / width     # x_ndc = -P00 x / z - P02  (column-major index 8 = P02)
-            proj[9] += 1.0 / height    # y_ndc = -P11 y / z - P12  (index 9 = P12; v grows down)
-        _, _, rgba, zbuf, _ = p.getCameraImage(width, height, view, proj,
-                                               renderer=p.ER_TINY_RENDERER,
-                                               physicsClientId=self.client)
-        rgba = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)
-        zbuf = np.asarray(zbuf, dtype=np.float64).reshape(height, width)
-        # OpenGL depth buffer in [0, 1] -> linear z-depth along the optical axis.
-        z = far * near / (far - (far - near) * zbuf)
-        if rng is not None and depth_noise_m > 0:
-            z = z + rng.normal(0.0, 1.0, z.shape) * depth_noise_m * z * z / 4.0
-        z[(z < depth_min_m) | (z > depth_max_m)] = 0.0
-        return np.ascontiguousarray(rgba[:, :, :3]), z.astype(np.float32), K
+               rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray, Intrinsics]:
+        """Render (rgb uint8 HxWx3, z-depth float32 HxW, intrinsics) from robot pose (x, y, theta)
+        with the simulator's own camera (``sim_server.camera.RgbdCamera``: its projection, its
+        half-pixel correction, its floor, its depth linearisation, gating and noise).
+        Without ``rng`` the depth is noise-free (still gated to [depth_min_m, depth_max_m])."""
+        key = (width, height, hfov_deg, mount_height_m, depth_min_m, depth_max_m)
+        cam = self._cameras.get(key)
+        if cam is None:
+            cfg = CameraCfg(width=width, height=height, hfov_deg=hfov_deg, mount_height_m=mount_height_m,
+                            depth_min_m=depth_min_m, depth_max_m=depth_max_m, depth_noise_m=0.0)
+            cam = self._cameras[key] = simcam.RgbdCamera(p, self.client, cfg, GROUND_RGBA)
+        rgb, z = cam.render_clean(*pose)
+        noisy = msgspec.structs.replace(cam.cam, depth_noise_m=depth_noise_m if rng is not None else 0.0)
+        depth = simcam.finish_depth(z, noisy, rng)
+        rgb = np.frombuffer(rgb, dtype=np.uint8).reshape(height, width, 3)
+        fx, fy, cx, cy = cam.fx, cam.fy, cam.cx, cam.cy
+        return rgb, depth, Intrinsics(width, height, fx, fy, cx, cy)
 
 
 def robot_frame(pose: tuple[float, float, float], xy: tuple[float, float]) -> tuple[float, float]:

@@ -1,5 +1,6 @@
 """Perception core (robot_agent/detect.py): pure helpers, and the detector on images rendered
-by pybullet's TinyRenderer with the simulator's camera conventions (tests/render_util.py)."""
+by the simulator's own camera (sim_server.camera.RgbdCamera through pybullet's TinyRenderer, in
+the small scenes of tests/render_util.py)."""
 
 from __future__ import annotations
 
@@ -38,10 +39,12 @@ PURPLE = (0.5, 0.0, 1.0)
 LANDMARKS = [Target.landmark(i, c) for i, c in COLORS.items()]
 ALL_TARGETS = LANDMARKS + [Target.robot_band("tb2", ORANGE), Target.robot_band("tb3", PURPLE)]
 
-# Stated bounds per detection: the measured worst cases (0.017 m and 0.008 rad, over the
-# seeded runs below, occluded balls and robot bands included) with a margin of ~2.
-RANGE_TOL_M = 0.04
-BEARING_TOL_RAD = 0.012
+# Stated bounds per detection: the measured worst cases over the seeded runs below (occluded
+# balls and robot bands included), rendered by the simulator's own camera: 0.0156 m and
+# 0.0050 rad, with a margin of ~1.4. (Without the camera's half-pixel correction every bearing
+# is off by -0.0032 rad: test_error_statistics' bias bound fails.)
+RANGE_TOL_M = 0.022
+BEARING_TOL_RAD = 0.007
 
 
 @pytest.fixture
@@ -277,12 +280,14 @@ def test_error_statistics():
     assert e.shape == (240, 4)
     assert not np.isnan(e).any(), "every unoccluded, unclipped ball in range is detected"
     dr, db = e[:, 2], e[:, 3]
-    # Measured (seed 2026): range bias +0.0046 m, sigma 0.0031 m, max 0.017 m; bearing bias
-    # -0.00001 rad, sigma 0.0005 rad, max 0.0017 rad. Bounds leave a margin of 2 to 3.
-    assert abs(dr.mean()) < 0.01 and dr.std() < 0.008 and np.abs(dr).max() < RANGE_TOL_M
-    assert abs(db.mean()) < 0.001 and db.std() < 0.0015 and np.abs(db).max() < 0.005
+    # Measured (seed 2026, the simulator's camera): range bias +0.0046 m, sigma 0.0027 m, max
+    # 0.0156 m; bearing bias +0.00001 rad, sigma 0.00055 rad, max 0.0017 rad; beyond 3.5 m range
+    # sigma 0.0043 m, bearing sigma 0.0008 rad. Bounds: a margin of ~1.4. The bearing bias bound
+    # is the camera-convention check: a half-pixel error is -0.0032 rad.
+    assert abs(dr.mean()) < 0.0065 and dr.std() < 0.0038 and np.abs(dr).max() < RANGE_TOL_M
+    assert abs(db.mean()) < 0.0004 and db.std() < 0.0008 and np.abs(db).max() < 0.0025
     far = e[:, 0] > 3.5                          # the error grows with range
-    assert dr[far].std() < 0.012 and db[far].std() < 0.002
+    assert dr[far].std() < 0.006 and db[far].std() < 0.0012
 
 
 def test_two_balls_of_different_colours_both_detected(scene):
@@ -410,8 +415,8 @@ def test_partly_hidden_robot_band_is_ranged_correctly_or_rejected(scene, cover_m
 
 
 def test_robot_band_error_statistics():
-    """Measured (seed 5, 80 positions 0.8-4.5 m): range bias +0.0020 m, sigma 0.0025 m, max
-    0.008 m; bearing bias -0.0001 rad, sigma 0.0013 rad, max 0.0064 rad."""
+    """Measured (seed 5, 80 positions 0.8-4.5 m, the simulator's camera): range bias +0.0022 m,
+    sigma 0.0028 m, max 0.014 m; bearing bias -0.00001 rad, sigma 0.0009 rad, max 0.0038 rad."""
     rng = np.random.default_rng(5)
     errs = []
     with ru.Scene() as s:
@@ -426,8 +431,8 @@ def test_robot_band_error_statistics():
             assert len(got) == 1, (r, b)
             errs.append((got[0].range_m - r, got[0].bearing_rad - b))
     e = np.asarray(errs)
-    assert abs(e[:, 0].mean()) < 0.006 and e[:, 0].std() < 0.006
-    assert abs(e[:, 1].mean()) < 0.001 and e[:, 1].std() < 0.003
+    assert abs(e[:, 0].mean()) < 0.0035 and e[:, 0].std() < 0.004
+    assert abs(e[:, 1].mean()) < 0.0004 and e[:, 1].std() < 0.0013
     assert np.abs(e[:, 0]).max() < RANGE_TOL_M and np.abs(e[:, 1]).max() < BEARING_TOL_RAD
 
 
