@@ -91,26 +91,34 @@ def test_malformed_and_hostile_input_is_dropped_and_the_map_survives(bench):
     bench.drive_step(20)
     st = bench.wait(lambda: (s := bench.last_stats()) and s["landmarks"] == 2 and s, 30, "two landmarks")
     steps_before = st["steps"]
+    assert st["dropped"] == {}
     s = bench.session
-    garbage = [b"\x00\xff not msgpack", msgpack.packb([1, 2, 3]), msgpack.packb({"schema": "Odom/1", "pose": "x"}),
-               msgs.encode(msgs.Odom(stamp=1.0, pose=[float("nan"), 0.0, 0.0], twist=[0.0, 0.0])),
-               msgpack.packb({"schema": "Odom/1", "stamp": 1.0, "pose": [0, 0], "twist": [0, 0]})]
-    for g in garbage:
+    garbage = [b"\x00\xff not msgpack",                                                    # not msgpack
+               msgpack.packb([1, 2, 3]),                                                   # not a map
+               msgpack.packb({"schema": "Odom/1", "pose": "x"}),                           # wrong types
+               msgs.encode(msgs.Odom(stamp=1.0, pose=[float("nan"), 0.0, 0.0], twist=[0.0, 0.0])),  # NaN
+               msgpack.packb({"schema": "Odom/1", "stamp": 1.0, "pose": [0, 0], "twist": [0, 0]})]  # short pose
+    for g in garbage:           # each is malformed on every key (an Odom is the wrong schema elsewhere)
         s.put(keys.odom("r1"), g)
         s.put(keys.detections("r1"), g)
         s.put(keys.landmarks("r2"), g)
         s.put(keys.pose("r2"), g)
     s.put(keys.detections("r1"), msgpack.packb({"schema": "Detections/1", "stamp": 3.0,
                                                 "detections": [{"id": 1, "range": -1.0, "bearing": 0.0}]}))
+    expected = {keys.odom("r1"): 5, keys.detections("r1"): 6, keys.landmarks("r2"): 5, keys.pose("r2"): 5}
     bench.drive_step(10)
-    st = bench.wait(lambda: (s := bench.last_stats()) and sum(s["dropped"].values()) >= 15 and s["steps"] > steps_before and s,
-                    30, "drops counted and steps continuing")
+    st = bench.wait(lambda: (s := bench.last_stats()) and sum(s["dropped"].values()) >= 21 and s["steps"] > steps_before + 5 and s,
+                    30, "21 drops counted and steps continuing")
+    assert st["dropped"] == expected          # every one dropped, each counted once, nothing else
     assert st["landmarks"] == 2
-    assert set(st["dropped"]) >= {keys.odom("r1"), keys.detections("r1"), keys.landmarks("r2"), keys.pose("r2")}
     m = bench.wait(lambda: bench.maps and bench.maps[-1]["stamp"] >= bench.t - 0.5 and bench.maps[-1], 20, "a fresh map")
     for l in m["landmarks"]:
         truth = {1: (2.0, 0.5), 2: (2.0, -0.5)}[l["id"]]
-        assert math.dist(l["mean"], truth) < 0.05
+        assert math.dist(l["mean"], truth) < 0.02
+    # logged once per sender and key (all of them came from this test's one session)
+    log = bench.log.read_text()
+    for k in expected:
+        assert log.count(f"dropped malformed message on {k} from") == 1, (k, log[-3000:])
 
     # a hostile peer: shares both landmarks, answers the posterior query with NaN
     def hostile(query):
@@ -122,8 +130,13 @@ def test_malformed_and_hostile_input_is_dropped_and_the_map_survives(bench):
     q = s.declare_queryable(keys.posterior("r2"), hostile)
     s.put(keys.landmarks("r2"), msgs.encode(msgs.Landmarks(stamp=1.0, ids=[1, 2], version=1, frame="world")))
     bench.drive_step(5)
-    st = bench.wait(lambda: (x := bench.last_stats()) and x["merge_rejections"] >= 1 and x, 30, "the hostile posterior rejected")
+    post_key = keys.posterior("r2")
+    st = bench.wait(lambda: (x := bench.last_stats()) and x["merge_rejections"] >= 2
+                    and x["dropped"].get(post_key) == x["merge_rejections"] and x, 30,
+                    "the hostile posterior rejected twice, each rejection a drop")
     assert st["merges"] == 0 and st["landmarks"] == 2
+    assert {k: v for k, v in st["dropped"].items() if k != post_key} == expected
+    assert bench.log.read_text().count(f"dropped malformed message on {post_key} from") == 1
     q.undeclare()
     # still alive and mapping; SIGTERM ends it cleanly with 143
     assert bench.proc.poll() is None
