@@ -11,6 +11,7 @@ Memory: tracemalloc's count of what the filter holds after the lap, divided by N
 
 from __future__ import annotations
 
+import copy
 import gc
 import math
 import time
@@ -84,24 +85,13 @@ def run_one(kind: str, n: int, obs_per_step: int = 4, timed_steps: int = 200, ma
         "landmarks": int(f.n_landmarks),
         "timed_steps": len(times),
     }
-    # memory held by the filter: rebuild the same object graph size under tracemalloc
-    gc.collect()
-    tracemalloc.start()
-    snap0 = tracemalloc.get_traced_memory()[0]
-    clone = _deep_copy_filter(f)
-    size = tracemalloc.get_traced_memory()[0] - snap0
-    tracemalloc.stop()
-    del clone, base
+    # memory held by the filter: what a deep copy of it allocates, under tracemalloc
+    size = held_bytes(f)
+    del base
     out["bytes_per_landmark"] = float(size / max(1, f.n_landmarks))
     # the fixed part (an empty filter: Python objects, config, noise matrices) and the slope
-    gc.collect()
-    tracemalloc.start()
-    e0 = tracemalloc.get_traced_memory()[0]
-    empty = _deep_copy_filter(SEIF(pose0=pose0, Q=Q, config=SEIFConfig(max_active=max_active)) if kind == "seif"
-                              else EKF(pose0=pose0, Q=Q))
-    fixed = tracemalloc.get_traced_memory()[0] - e0
-    tracemalloc.stop()
-    del empty
+    fixed = held_bytes(SEIF(pose0=pose0, Q=Q, config=SEIFConfig(max_active=max_active)) if kind == "seif"
+                       else EKF(pose0=pose0, Q=Q))
     out["fixed_bytes"] = int(fixed)
     out["bytes_per_landmark_marginal"] = float((size - fixed) / max(1, f.n_landmarks))
     if kind == "seif":
@@ -110,10 +100,19 @@ def run_one(kind: str, n: int, obs_per_step: int = 4, timed_steps: int = 200, ma
     return out
 
 
-def _deep_copy_filter(f):
-    import copy
-
-    return copy.deepcopy(f)
+def held_bytes(obj) -> int:
+    """The bytes ``obj`` holds: what tracemalloc counts while a deep copy of it is made (the
+    figure ``fleet bench seif`` and the README report; tests/unit/test_seif.py checks it)."""
+    gc.collect()
+    tracemalloc.start()
+    try:
+        s0 = tracemalloc.get_traced_memory()[0]
+        clone = copy.deepcopy(obj)
+        size = tracemalloc.get_traced_memory()[0] - s0
+    finally:
+        tracemalloc.stop()
+    del clone
+    return int(size)
 
 
 def run(counts=(10, 100, 1000, 2000, 10000), ekf_max: int = 2000, obs_per_step: int = 4, timed_steps: int = 200,

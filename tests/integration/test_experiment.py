@@ -144,8 +144,10 @@ def test_three_robots_every_merged_map_covers_the_union(tmp_path):
 
 
 # Real time (not lockstep): under load an agent may skip frames and the merge rounds come at
-# other instants, so the table varies run to run. Measured (this machine, loaded, N runs):
-# see UP_MAX_M. The bound still tells a working pipeline (centimetres) from a broken one.
+# other instants, so the table varies run to run. Measured (this machine, load 50-250, two
+# runs): own maps worst 0.019 m, merged worst 0.036 m, merged RMSE worst 0.024 m (README:
+# 0.010-0.016 m RMSE). The bounds (about 3x) hold under load and still tell a working pipeline
+# (centimetres) from a broken one (decimetres).
 UP_OWN_MAX_M = 0.10
 UP_MERGED_MAX_M = 0.10
 UP_MERGED_RMSE_M = 0.05

@@ -1,9 +1,12 @@
-"""`fleet replay`: a short `fleet up` recording played twice into fresh agents gives the same maps.
+"""`fleet replay`: a short `fleet up` recording played into fresh agents gives the maps of the
+source run, and twice gives the same maps.
 
-Same to within 1 cm, not bit for bit: the agent's measurement gate uses landmark marginals
-that it refreshes on a wall-clock timer (the map rate, robot_agent/core.py), so a rare
-measurement near the gate can be accepted in one replay and not in the other. Observed
-differences are ~0.1 mm.
+The replay plays the detections the source agents published (one per filter step) and their
+odometry, so the replayed filters take the same steps. Measured: replay against the source run
+and replay against replay agree to better than 1e-5 m. Not bit for bit by construction: without
+a camera the replaying agent also steps on odometry alone when no detections came for 0.15 s
+(robot_agent/core.py, IDLE_STEP_S), which a source agent that skipped frames under load did
+not; the bounds (5 mm against the source, 1 mm between replays) leave room for that.
 """
 
 from __future__ import annotations
@@ -23,6 +26,8 @@ pytestmark = pytest.mark.slow
 
 FLEET = ROOT / "fleet.toml"
 NAMES = ["turtlebot1", "turtlebot2"]
+REPLAY_VS_SOURCE_M = 0.005
+REPLAY_VS_REPLAY_M = 0.001
 
 
 def fleet(*args: str, cwd: Path, timeout: float = 240) -> subprocess.CompletedProcess:
@@ -66,11 +71,19 @@ def test_replay_twice_gives_the_same_maps(tmp_path):
             assert (d / "estimate.tum").stat().st_size > 0 and (d / "truth.tum").stat().st_size > 0
         assert "camera off" in (rd / "fleet.toml").read_text()
     assert (tmp_path / "replay1" / "report.json").exists()
+    source = own_maps(src)
+    for n in NAMES:
+        assert maps[0][n].keys() == source[n].keys(), (n, sorted(maps[0][n]), sorted(source[n]))
+        diff = max(float(np.hypot(*(maps[0][n][j] - source[n][j]))) for j in source[n])
+        print(f"{n}: replay vs source run, largest landmark difference {diff:.2e} m")
+        for lid in source[n]:
+            np.testing.assert_allclose(maps[0][n][lid], source[n][lid], rtol=0, atol=REPLAY_VS_SOURCE_M,
+                                       err_msg=f"{n} landmark {lid}: replay vs the source run")
     for n in NAMES:
         assert maps[0][n], f"{n} mapped nothing"
         assert maps[0][n].keys() == maps[1][n].keys()
         for lid in maps[0][n]:
-            np.testing.assert_allclose(maps[0][n][lid], maps[1][n][lid], rtol=0, atol=0.01,
+            np.testing.assert_allclose(maps[0][n][lid], maps[1][n][lid], rtol=0, atol=REPLAY_VS_REPLAY_M,
                                        err_msg=f"{n} landmark {lid}")
 
 

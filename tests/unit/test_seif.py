@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from fleetlib.se2 import compose, transform_points, wrap_angle
-from robot_agent.bench import _measurements, corridor
+from robot_agent.bench import _measurements, corridor, held_bytes
 from robot_agent.eif import EIF
 from robot_agent.ekf import EKF
 from robot_agent.seif import SEIF, SEIFConfig
@@ -253,7 +253,16 @@ def test_step_cost_and_storage_do_not_grow_with_the_map():
     per_lm_small = small.nnz_blocks() / small.n_landmarks
     per_lm_large = large.nnz_blocks() / large.n_landmarks
     assert abs(per_lm_large - per_lm_small) < 1.0
-    assert large.state_bytes() / large.n_landmarks < 1024
+    # storage as the README reports it (robot_agent.bench.held_bytes: tracemalloc on a deep copy,
+    # as `fleet bench seif`): under 1 KiB per landmark from 100 landmarks on, and linear. Measured
+    # here: 100 landmarks 847 B each, 1000: 715 B each, 700 B per landmark added in between; the
+    # fixed part (an empty filter) 5.4 KB.
+    b_small, b_large = held_bytes(small), held_bytes(large)
+    empty = held_bytes(SEIF(pose0=(10.0, 0.0, math.pi / 2), config=SEIFConfig(max_active=8)))
+    print(b_small / small.n_landmarks, b_large / large.n_landmarks, (b_large - b_small) / 900, empty)
+    assert b_small / small.n_landmarks < 1024 and b_large / large.n_landmarks < 1024
+    assert 500 < (b_large - b_small) / (large.n_landmarks - small.n_landmarks) < 900
+    assert 4_000 < empty < 7_000
 
 
 def _snapshot(f):
