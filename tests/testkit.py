@@ -31,7 +31,10 @@ from fleetlib import bus, config, keys, msgs, se2
 
 ROOT = Path(__file__).resolve().parents[1]
 DATASET1 = os.environ.get("MRCLAM_DATASET1", str(ROOT.parent / "shared" / "data" / "mrclam" / "Dataset1"))
-need_data = pytest.mark.skipif(not os.path.isdir(DATASET1), reason="MR.CLAM Dataset 1 not present")
+need_data = pytest.mark.skipif(
+    not os.path.isdir(DATASET1),
+    reason=f"MR.CLAM Dataset 1 not found at {DATASET1}: download and unpack it (README, 'Real data'), then "
+           "point MRCLAM_DATASET1 at the directory holding Robot1_Odometry.dat ...")
 
 
 def free_port() -> int:

@@ -15,15 +15,7 @@ from fleetlib.bus import NetConfig, open_session
 
 foxglove = pytest.importorskip("foxglove", reason="foxglove-sdk is not installed (pip install 'mrslam[viewer]')")
 
-from fleet.viewer import LiveViewer, ellipse_points  # noqa: E402
-
-
-def test_ellipse_points_lie_on_the_95_percent_contour():
-    cov = np.array([[0.04, 0.01], [0.01, 0.02]])
-    pts = np.array(ellipse_points([1.0, 2.0], cov))
-    d = pts - [1.0, 2.0]
-    m = np.einsum("ni,ij,nj->n", d, np.linalg.inv(cov), d)
-    np.testing.assert_allclose(m, 5.991464547107979, rtol=1e-9)
+from fleet.viewer import LiveViewer  # noqa: E402
 
 
 def test_viewer_forwards_the_fleet_and_speaks_websocket():

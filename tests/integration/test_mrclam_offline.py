@@ -2,7 +2,7 @@
 ``fleet dataset mrclam --offline`` -> ``fleet eval --json`` pipeline.
 
 Bounds are relative to the EKF on the same data (same noise, same gate, same linearisation
-points): the SEIF with sparsification (max_active 6) and amortized recovery is an
+points): the SEIF with sparsification (the default max_active, 8) and block recovery is an
 approximation of the same posterior, so it may be somewhat worse than the EKF, but not much:
 per robot within 25 % (+2 cm / +5 cm slack for the few-landmark case), the merged map within
 10 % (+1 cm). The absolute sanity bound (EKF merged map, after the SE(2) fit, under 0.15 m)

@@ -108,7 +108,13 @@ def test_closed_form_is_never_a_reflection():
     q_reflected = p * np.array([1.0, -1.0])  # a mirror image: no rotation maps p onto it
     pairs = [A.LandmarkPair(k, q_reflected[k], np.eye(2) * 1e-4, p[k], np.eye(2) * 1e-4) for k in range(6)]
     T = A._procrustes(A._constraints(pairs, [], "self", "peer"))
-    assert T.shape == (3,)  # (x, y, alpha): a proper rotation by construction
+    # the best rotation and translation leave metres of residual: a mirror image is not explained
+    res = np.hypot(*(transform_points(T, p) - q_reflected).T)
+    assert np.sqrt(np.mean(res ** 2)) > 1.0
+    # whereas the same points rotated (not mirrored) are fitted exactly
+    T_true = np.array([0.4, -1.2, 0.7])
+    pairs_ok = [A.LandmarkPair(k, transform_points(T_true, p[k]), np.eye(2) * 1e-4, p[k], np.eye(2) * 1e-4) for k in range(6)]
+    np.testing.assert_allclose(A._procrustes(A._constraints(pairs_ok, [], "self", "peer")), T_true, atol=1e-9)
     # a reflection cannot be explained: no majority of consistent pairs, no merge
     assert A.align(pairs) is None
 

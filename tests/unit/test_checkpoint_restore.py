@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import logging
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -77,6 +78,46 @@ def test_a_checkpoint_restores_the_filter_exactly_and_it_continues_identically(t
                  {k: v for k, v in core.state_dict().items() if k != "core.version"})
 
 
+def test_save_creates_missing_directories(tmp_path):
+    path = tmp_path / "a" / "b" / "c" / "checkpoint.npz"
+    checkpoint.save(path, {"a": np.arange(3)})
+    np.testing.assert_array_equal(checkpoint.load(path)["a"], np.arange(3))
+
+
+def test_the_temporary_file_lives_beside_the_checkpoint(tmp_path, monkeypatch):
+    """Written next to the target (same file system: the rename is atomic), named after it."""
+    seen = []
+    real = checkpoint.os.replace
+
+    def replace(src, dst):
+        seen.append((Path(src), Path(dst)))
+        real(src, dst)
+
+    monkeypatch.setattr(checkpoint.os, "replace", replace)
+    path = tmp_path / "state" / "checkpoint.npz"
+    checkpoint.save(path, {"a": np.arange(3)})
+    [(src, dst)] = seen
+    assert dst == path and src.parent == path.parent
+    assert src.name.startswith("checkpoint.npz.") and src.name.endswith(".tmp") and src.name != path.name
+
+
+def test_an_interrupt_right_after_the_rename_propagates_unchanged(tmp_path, monkeypatch):
+    """A signal between the rename and the return: the new checkpoint stands, the interrupt
+    propagates (cleaning up the already renamed temporary file must not mask it)."""
+    real = checkpoint.os.replace
+
+    def replace(src, dst):
+        real(src, dst)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(checkpoint.os, "replace", replace)
+    path = tmp_path / "checkpoint.npz"
+    with pytest.raises(KeyboardInterrupt):
+        checkpoint.save(path, {"a": np.arange(7)})
+    np.testing.assert_array_equal(checkpoint.load(path)["a"], np.arange(7))
+    assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.npz"]
+
+
 def test_saving_again_replaces_the_checkpoint(tmp_path):
     path = tmp_path / "checkpoint.npz"
     checkpoint.save(path, {"a": np.arange(3)})
@@ -111,7 +152,9 @@ def test_a_torn_checkpoint_is_refused_and_logged(tmp_path, caplog, content):
     path.write_bytes(content)
     with caplog.at_level(logging.ERROR, logger="robot_agent.checkpoint"):
         assert checkpoint.load(path) is None
-    assert any("unreadable" in r.getMessage() and str(path) in r.getMessage() for r in caplog.records)
+    [msg] = [r.getMessage() for r in caplog.records]
+    head = f"checkpoint {path} unreadable: "
+    assert msg.startswith(head) and msg[len(head):] not in ("", "None"), msg   # says why
 
 
 def test_a_checkpoint_holding_pickled_objects_is_refused(tmp_path):

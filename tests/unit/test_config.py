@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import re
 import subprocess
 import sys
 
@@ -407,8 +408,18 @@ def test_default_markers_distinct_from_any_landmarks(landmark_colors, n_robots):
 def test_check_reports_whenever_a_default_marker_is_too_close(landmark_colors, n_robots):
     """Whatever the file holds: a config that passes the marker check has clearly distinct markers."""
     cfg = _fleet(landmark_colors, n_robots)
-    if not config.check_marker_colors(cfg):
+    problems = config.check_marker_colors(cfg)
+    if not problems:
         _assert_distinct(cfg)
+        return
+    # every report is a real clash: that robot's marker is too close to a landmark or to an
+    # earlier robot's marker
+    markers = [config.robot_marker_color(cfg, r.name) for r in cfg.robots]
+    for path, _why in problems:
+        i = int(re.fullmatch(r"robots\[(\d+)\](\.marker_color)?", path).group(1))
+        m = markers[i]
+        assert (any(marker_distance(m, lm.color) < MARKER_COLOR_MIN_DIST for lm in cfg.world.landmarks)
+                or any(marker_distance(m, markers[j]) < MARKER_MARKER_MIN_DIST for j in range(i))), (path, _why)
 
 
 @pytest.mark.parametrize("adversary", [

@@ -139,11 +139,10 @@ def test_targets_of_the_example_fleets_are_detectable():
     from fleetlib import config
     root = str(ROOT)
     for name in ("fleet.toml", "examples/three_turtlebots.toml", "examples/five_turtlebots.toml"):
-        path = os.path.join(root, name)
-        if os.path.exists(path):
-            fleet = config.load(path)
-            for rb in fleet.robots:
-                check_targets(targets_from_fleet(fleet, rb.name))
+        fleet = config.load(os.path.join(root, name))        # they ship with the repository
+        assert fleet.robots
+        for rb in fleet.robots:
+            check_targets(targets_from_fleet(fleet, rb.name))
 
 
 def test_segment_handles_red_hue_wrap():

@@ -110,9 +110,8 @@ def _write(path, header_lines, rows):
             fh.write(" \t".join(str(v) for v in r) + "\n")
 
 
-def test_synthetic_directory_generic(tmp_path):
+def _synthetic(d):
     """Three robots, other barcodes, no swapped file: nothing specific to Dataset 1."""
-    d = tmp_path
     bc = [(1, 11), (2, 12), (3, 13), (4, 21), (5, 22)]
     _write(d / "Barcodes.dat", ["a", "b", "c", "d"], bc)
     _write(d / "Landmark_Groundtruth.dat", ["a", "b", "c", "d"], [(4, 1.0, 2.0, 0, 0), (5, -1.0, 0.5, 0, 0)])
@@ -125,6 +124,13 @@ def test_synthetic_directory_generic(tmp_path):
         _write(d / f"Robot{s}_Measurement.dat", ["a", "b", "c", "d"], mea)
         gt = [(T0 + 0.02 * k, 0.1 * 0.02 * k, 0.0, 0.0) for k in range(300)]
         _write(d / f"Robot{s}_Groundtruth.dat", ["a", "b", "c", "d", "e"], gt)
+    return T0
+
+
+def test_synthetic_directory_generic(tmp_path):
+    """Three robots, other barcodes, no swapped file: nothing specific to Dataset 1."""
+    d = tmp_path
+    T0 = _synthetic(d)
     ds = mrclam.load(str(d))
     assert sorted(ds.robots) == ["robot1", "robot2", "robot3"]
     assert ds.stats["swapped_landmark_file"] is False and sorted(ds.landmarks) == [4, 5]
@@ -154,10 +160,14 @@ def test_pure_cores_import_without_zenoh():
 
 
 def test_cli_bad_input_exits_2(tmp_path, capsys):
+    """On a synthetic dataset directory (no skip when Dataset 1 is missing)."""
     from fleet import cli
 
     assert cli.main(["dataset", "mrclam", str(tmp_path / "missing"), "--offline", "--run-dir", str(tmp_path / "r")]) == 2
-    if os.path.isdir(DATASET1):
-        assert cli.main(["dataset", "mrclam", DATASET1, "--offline", "--robots", "9", "--run-dir", str(tmp_path / "r")]) == 2
-        assert cli.main(["dataset", "mrclam", DATASET1, "--offline", "--speed", "0", "--run-dir", str(tmp_path / "r")]) == 2
-        assert cli.main(["dataset", "mrclam", DATASET1, "--offline", "--robots", "a,b", "--run-dir", str(tmp_path / "r")]) == 2
+    d = tmp_path / "ds"
+    d.mkdir()
+    _synthetic(d)
+    capsys.readouterr()
+    for bad, needle in ((["--robots", "9"], "robot"), (["--speed", "0"], "speed"), (["--robots", "a,b"], "robots")):
+        assert cli.main(["dataset", "mrclam", str(d), "--offline", *bad, "--run-dir", str(tmp_path / "r")]) == 2, bad
+        assert needle in capsys.readouterr().err.lower(), bad

@@ -50,7 +50,9 @@ def test_core_imports_no_zenoh():
     interpreter, so that nothing imported earlier by the test session hides an import)."""
     code = ("import sys; sys.modules['zenoh'] = None\n"
             "import merger.align, merger.fusion, merger.graph, merger.posterior, merger.exchange\n"
-            "import robot_agent.seif, robot_agent.core, robot_agent.sparsification\n"
+            "import robot_agent.seif, robot_agent.core, robot_agent.sparsification, robot_agent.checkpoint\n"
+            "import robot_agent.models, robot_agent.gating, robot_agent.eif, robot_agent.ekf, robot_agent.detect\n"
+            "import robot_agent.behaviour, robot_agent.simworld\n"
             "import fleetlib.config, fleetlib.keys, fleetlib.msgs, fleetlib.se2, fleetlib.constants\n")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert p.returncode == 0, p.stderr
@@ -168,7 +170,7 @@ KINDS = {
     "wrong_shape": "shape", "ids_vs_omega": "entries", "index_out_of_range": "out of range",
     "duplicate_triplet": "duplicate triplets", "asymmetric": "asymmetric",
     "indefinite": "not positive definite", "singular": "not positive definite",
-    "absurd_mean": "absurd", "wrong_frame": "frame", "empty_robot": "",
+    "absurd_mean": "absurd", "wrong_frame": "frame", "empty_robot": "empty robot name",
 }
 
 
