@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # module -> the unit tests that exercise it (tests/unit only: no processes)
 MODULES: dict[str, list[str]] = {
     "robot_agent/checkpoint.py": ["tests/unit/test_checkpoint_restore.py"],
-    "robot_agent/models.py": ["tests/unit/test_models.py", "tests/unit/test_seif.py"],
+    "robot_agent/models.py": ["tests/unit/test_models.py", "tests/unit/test_gating.py"],
     "merger/posterior.py": ["tests/unit/test_posterior.py"],
     "merger/fusion.py": ["tests/unit/test_fusion.py", "tests/unit/test_peer_protocol.py"],
     "merger/exchange.py": ["tests/unit/test_peer_protocol.py"],

@@ -140,3 +140,30 @@ def test_cli_offline_then_eval_json_contract(tmp_path):
             assert e["landmark_rmse_m"] is None or e["landmark_rmse_m"] >= 0.0
     assert out["robots"]["robot1"]["ate_m"] > 0.0 and "ekf" in out["baselines"]
     assert (run / "eval.json").exists()
+
+
+@pytest.mark.skipif(not offline.gtsam_available(),
+                    reason="gtsam is not installed: the batch reference is optional (pip install 'mrslam[batch]')")
+def test_gtsam_batch_reference_is_the_better_estimate(ds300, known):
+    """The batch full-SLAM reference that docs/mrclam.md quotes (datasets.offline.run_gtsam, as
+    `fleet dataset mrclam --offline` runs it): on the same data, noise and gate, the optimum over
+    the whole trajectory maps at least as well as the filters, per robot and jointly."""
+    runs = known["seif"]["runs"]
+    for name in ("robot1", "robot2"):
+        b = offline.run_gtsam(ds300, [name], runs, initial_pose="known")
+        assert b.frame == "world" and set(b.poses) == {name}
+        stamps, poses = b.poses[name]
+        np.testing.assert_allclose(stamps, runs[name].stamps)       # poses at the filter's step instants
+        lb = _lm(ds300, b.landmarks)
+        ls, le = _lm(ds300, runs[name].landmarks), _lm(ds300, known["ekf"]["runs"][name].landmarks)
+        print(name, "batch", lb, "seif", ls, "ekf", le)
+        assert lb["landmarks"] == ls["landmarks"]
+        assert lb["landmark_rmse_m"] <= min(ls["landmark_rmse_m"], le["landmark_rmse_m"]) + 0.01, (name, lb, ls, le)
+        for C in (c for _m, c in b.landmarks.values()):
+            assert np.all(np.linalg.eigvalsh(C) > 0)
+    joint = offline.run_gtsam(ds300, ["robot1", "robot2"], runs, initial_pose="known")
+    lj = _lm(ds300, joint.landmarks)
+    lm_seif = _lm(ds300, known["seif"]["merged"]["robot1"].fused.landmarks)
+    print("joint batch", lj, "seif merged", lm_seif)
+    assert lj["landmarks"] == 15
+    assert lj["landmark_rmse_m"] <= lm_seif["landmark_rmse_m"] + 0.01, (lj, lm_seif)
