@@ -137,8 +137,6 @@ class Merged(Msg, kw_only=True):
     T_self_peer: dict[str, list[float]]
     peer_poses: dict[str, list[float]] = {}
     bytes_exchanged: int = 0
-    # per merged peer, the robots its transform was chained through ([] = aligned directly)
-    paths: dict[str, list[str]] = {}
 
 
 class SparseMatrix(msgspec.Struct, kw_only=True):

@@ -106,7 +106,6 @@ class PeerBook:
         self.merges = 0
         self.rejections = 0
         self.last_failures: dict = {}
-        self.paths: dict[str, list[str]] = {}   # last merge: peer -> robots chained through
 
     def peer(self, name: str) -> PeerState:
         return self.peers.setdefault(name, PeerState())
@@ -216,7 +215,6 @@ class PeerBook:
                                                 f"{np.round(al.T_self_peer, 3).tolist()}: not fused")
                     continue
                 peers.append((posts[n], np.zeros(3)))
-            paths = {p.robot: [] for p, _ in peers}
         else:
             try:
                 als = graph.pairwise_alignments(posts, sights, failures=failures,
@@ -226,9 +224,7 @@ class PeerBook:
                 als = {}
             chains = graph.chain_transforms(own.robot, als)
             peers = [(posts[n], ch.T_self_x) for n, ch in sorted(chains.items())]
-            paths = {n: list(ch.path[1:-1]) for n, ch in chains.items()}
         self.last_failures = failures
-        self.paths = paths
         if not peers:
             return None
         try:

@@ -406,10 +406,7 @@ class Agent:
             if fused is not None:
                 self._last_why = None
                 self.merged_with = list(fused.merged_with)
-                msg = to_merged_msg(fused, stamp=stamp, bytes_exchanged=nbytes)
-                with self.lock:
-                    msg.paths = {n: list(self.peers.paths.get(n, [])) for n in msg.merged_with}
-                self.pub["merged"].put(msgs.encode(msg))
+                self.pub["merged"].put(msgs.encode(to_merged_msg(fused, stamp=stamp, bytes_exchanged=nbytes)))
 
     def run(self, duration_s: float = 0.0) -> None:
         self._open()
