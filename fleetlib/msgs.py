@@ -137,6 +137,9 @@ class Merged(Msg, kw_only=True):
     T_self_peer: dict[str, list[float]]
     peer_poses: dict[str, list[float]] = {}
     bytes_exchanged: int = 0
+    # extensions (defaults keep old decoders and old senders working):
+    excluded: dict[str, str] = {}      # robots whose posterior is held but not fused -> reason
+    versions: dict[str, int] = {}      # posterior version of every fused origin (self included)
 
 
 class SparseMatrix(msgspec.Struct, kw_only=True):

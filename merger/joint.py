@@ -63,6 +63,7 @@ OVERCONFIDENCE_RATIO = 4.0  # a map may be this much more overconfident than the
 MAX_LANDMARKS = 200    # landmarks used by the offset estimate (most-shared first): bounded cost
 MIN_COMMON = 2         # common landmarks a free map needs (one fixes no rotation)
 SCALE_TOL = 1.0e-4
+PRIOR_SCALE = "common"
 
 
 @dataclass(frozen=True, eq=False)
@@ -430,12 +431,20 @@ def _variance_components(pb, theta, m, s2, k2, St, Stm, Smm, parts):
     new_s2[ok] = np.maximum(1.0, chi2[ok] / r[ok])
     new_k2 = k2.copy()
     ep = pb.prior_residuals(theta)
-    for i in np.nonzero(pb.has_prior)[0]:
-        Wp = pb.Pinv[i] / k2[i]
-        rp = 3.0 - float(np.sum(Wp * St[3 * i:3 * i + 3, 3 * i:3 * i + 3]))
+    idx = np.nonzero(pb.has_prior)[0]
+    if PRIOR_SCALE == "per_map":
+        for i in idx:
+            Wp = pb.Pinv[i] / k2[i]
+            rp = 3.0 - float(np.sum(Wp * St[3 * i:3 * i + 3, 3 * i:3 * i + 3]))
+            if rp > 0.3:
+                # kappa_i^2 = theta_i^T P_i^-1 theta_i / r_i
+                new_k2[i] = max(1.0, float(ep[i] @ pb.Pinv[i] @ ep[i]) / rp)
+    elif len(idx):
+        q = sum(float(ep[i] @ pb.Pinv[i] @ ep[i]) for i in idx)
+        rp = sum(3.0 - float(np.sum(pb.Pinv[i] / k2[i] * St[3 * i:3 * i + 3, 3 * i:3 * i + 3])) for i in idx)
         if rp > 0.3:
-            # kappa_i^2 = theta_i^T P_i^-1 theta_i / r_i
-            new_k2[i] = max(1.0, float(ep[i] @ pb.Pinv[i] @ ep[i]) / rp)
+            # kappa^2 = sum_i theta_i^T P_i^-1 theta_i / sum_i r_i  (one component for all priors)
+            new_k2[idx] = max(1.0, q / rp)
     return new_s2, new_k2
 
 

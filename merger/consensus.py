@@ -1,0 +1,452 @@
+"""Consensus merging: every robot fuses the same set of posteriors the same way.
+
+Pure core (numpy/scipy, no I/O). Book symbols (Thrun, Burgard & Fox, *Probabilistic
+Robotics*, ch. 12): ``Omega`` information matrix, ``xi`` information vector, ``mu`` mean
+(R motion noise and Q measurement noise do not appear). ``T_a_b`` is frame b in frame a.
+
+Given the latest local posterior of every robot it holds (its own included), a robot:
+
+1. prepares each posterior once per version (``Prepared``, cached): its exact mean
+   ``mu = Omega^-1 xi``, every landmark's marginal covariance and, for a world-frame map,
+   the width ``P_i = (G^T Omega G)^-1`` of the prior on its residual frame offset
+   (merger.joint);
+2. groups the maps whose offsets are jointly observable (``joint.components``), screens each
+   group for a map inconsistent with the others and estimates every included map's offset
+   ``T_canon_i`` with the joint covariance ``Sigma_theta`` (``joint.screen``). Maps are taken
+   in name order and the canonical frame is ``world`` (known start poses) or the first
+   robot's start frame: the result depends on the *set* of posteriors only;
+3. fuses the included posteriors in the canonical frame and layout (robot poses in name
+   order, landmarks in id order), each transformed by its offset and weighted by its shape
+   factor ``1 / s_i^2`` (joint.py's variance components: a map shown overconfident by its
+   disagreement with the others counts for less, and its information is deflated):
+
+       Omega_i' = A_i Omega_i A_i^T / s_i^2,  xi_i' = (A_i xi_i + A_i Omega_i A_i^T Tvec_i) / s_i^2
+       Omega = sum_i M_i^T Omega_i' M_i,  xi = sum_i M_i^T xi_i',  mu = Omega^-1 xi
+
+   (seif.md section 7, E8/E9, as merger.fusion); independent posteriors add (the local SEIF
+   never absorbs a peer's information). Posteriors whose ``sources`` overlap (each contains
+   information of the other's origin: a relayed or fused map, or a filter that used the
+   peer's robot-to-robot measurements) cannot be shown independent; each such group is
+   combined by covariance intersection, ``Omega_g = sum_{i in g} w_i Omega_i'`` with
+   ``sum w_i = 1`` (Julier & Uhlmann 1997; equal weights, consistent for any correlation);
+4. propagates the offsets' uncertainty to first order: the fused mean moves with the offsets
+   as ``d mu / d theta_i = Omega^-1 M_i^T Omega_i' G_i`` (G_i = d(T_i (+) mu_i)/dT_i: rows
+   ``[I, J R mu_xy]`` per position, ``[0, 0, 1]`` for the heading), so with
+   ``K = [d mu / d theta_1 ...]``
+
+       Sigma = Omega^-1 + K Sigma_theta K^T
+
+   which is the exact joint-MAP covariance of a linear-Gaussian problem in which the offsets
+   are estimated with covariance Sigma_theta (block inverse of the joint information);
+5. expresses the result in its own frame (``view``): ``m_a = T_a_canon (+) m`` with the
+   first-order covariance ``R_a^T [Sigma_ll + (K_l - E_l) Sigma_theta (K_l - E_l)^T] R_a``,
+   ``E_l = [I, J (m_l - t_a)]`` at robot a's offset columns (the gauge moved to its frame).
+
+Every robot connected to the same others therefore holds the same fused estimates up to its
+frame, whatever order the posteriors arrived in (tested to 1e-9). A peer is never rejected
+because its frame is off: its offset is estimated; only a map whose *shape* is inconsistent
+with the others' is excluded, and the reason is reported (``excluded``).
+
+Robot-to-robot measurements are not used (docs/merging.md): every robot must reach the same
+result from the same data, and a sighting is held only by the two robots involved, with pose
+estimates from posteriors that are fused as well (double counting).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from fleetlib.errors import GeometryError, MergeError
+from fleetlib.se2 import compose, inverse, rot, wrap_angle
+
+from . import joint
+from .fusion import FusedMap, transform_information
+from .posterior import LocalPosterior, Solver, check_frame
+
+J2 = joint.J2
+
+
+@dataclass(frozen=True, eq=False)
+class Prepared:
+    """A posterior with what merging needs of it, computed once per version."""
+
+    post: LocalPosterior
+    mu: np.ndarray                 # exact Omega^-1 xi
+    pose_cov: np.ndarray           # 3x3 marginal of the robot pose
+    map_input: joint.MapInput
+    sources: frozenset
+
+    @property
+    def key(self) -> tuple:
+        return post_key(self.post)
+
+
+def post_key(post: LocalPosterior) -> tuple:
+    """What identifies a posterior's content: origin, version, stamp, frame, size."""
+    return (post.robot, int(post.version), float(post.stamp), post.frame, int(post.n))
+
+
+def prepare(post: LocalPosterior, sources=None) -> Prepared:
+    """Exact mean, landmark marginals and (world frame) the offset prior of ``post``."""
+    check_frame(post.robot, post.frame)
+    solver = Solver(post.Omega)
+    # mu = Omega^-1 xi   (seif.md section 7: one exact sparse solve)
+    mu = solver.mean(post.xi)
+    N = len(post.ids)
+    blocks = solver.marginals([0] + [3 + 2 * k for k in range(N)], [3] + [2] * N)
+    prior = None
+    if post.frame == "world":
+        # P_i = (G^T Omega G)^-1: how well the start pose pins the map (merger.joint)
+        I = joint.rigid_information(post.Omega, mu)
+        try:
+            np.linalg.cholesky(I)
+            prior = np.linalg.inv(I)
+            prior = 0.5 * (prior + prior.T)
+        except np.linalg.LinAlgError:
+            prior = None   # no absolute information at all: a free offset
+    covs = np.array(blocks[1:]).reshape(N, 2, 2)
+    mi = joint.MapInput(post.robot, post.ids, mu[3:].reshape(-1, 2), covs, prior)
+    src = frozenset(sources) if sources else frozenset([post.robot])
+    return Prepared(post=post, mu=mu, pose_cov=blocks[0], map_input=mi, sources=src)
+
+
+@dataclass
+class Consensus:
+    """The fused map of one group of robots, in the group's canonical frame."""
+
+    frame: str                               # "world" or "<first robot>/start"
+    members: tuple[str, ...]                 # every map of the group, name order
+    included: tuple[str, ...]                # fused
+    excluded: dict[str, str]                 # name -> reason
+    T: dict[str, np.ndarray]                 # T_canon_i for every member with an estimate
+    T_cov: dict[str, np.ndarray]
+    Sigma_theta: np.ndarray                  # (3M, 3M), order ``included``
+    shape_scale: dict[str, float]
+    prior_scale: dict[str, float]
+    Omega: sp.csr_matrix
+    xi: np.ndarray
+    mu: np.ndarray
+    slices: dict[tuple, slice]
+    base_cov: dict[tuple, np.ndarray]        # diagonal blocks of Omega^-1
+    K: np.ndarray                            # (n, 3M) d mu / d theta
+    versions: dict[str, int]
+    fit: joint.JointFit | None = None
+    posts: dict[str, LocalPosterior] = field(default_factory=dict)
+    ci_groups: list = field(default_factory=list)
+
+    def theta_cols(self, name: str) -> slice:
+        i = self.included.index(name)
+        return slice(3 * i, 3 * i + 3)
+
+    def covariance(self, key: tuple) -> np.ndarray:
+        """Sigma_ll = (Omega^-1)_ll + K_l Sigma_theta K_l^T for a variable of the fused map."""
+        s = self.slices[key]
+        Kl = self.K[s]
+        return self.base_cov[key] + Kl @ self.Sigma_theta @ Kl.T
+
+
+def _state_jacobian(mu_t: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """G = d(T (+) state)/dT at the transformed mean mu_t: [I, J (mu_xy - t)] per position."""
+    n = mu_t.shape[0]
+    G = np.zeros((n, 3))
+    pos = np.r_[0, np.arange(3, n, 2)]
+    G[pos, 0] = 1.0
+    G[pos + 1, 1] = 1.0
+    # d(R p + t)/dalpha = J R p = J (p' - t)
+    G[pos, 2] = -(mu_t[pos + 1] - t[1])
+    G[pos + 1, 2] = mu_t[pos] - t[0]
+    G[2, 2] = 1.0
+    return G
+
+
+def _ci_groups(preps: list[Prepared]) -> list[list[int]]:
+    """Groups of posteriors linked by overlapping sources (connected components)."""
+    n = len(preps)
+    parent = list(range(n))
+
+    def find(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for a in range(n):
+        for b in range(a + 1, n):
+            if preps[a].sources & preps[b].sources:
+                ra, rb = find(a), find(b)
+                parent[max(ra, rb)] = min(ra, rb)
+    groups: dict[int, list[int]] = {}
+    for i in range(n):
+        groups.setdefault(find(i), []).append(i)
+    return [groups[k] for k in sorted(groups)]
+
+
+def _fuse(preps: list[Prepared], T: dict, s2: dict, Sigma_theta: np.ndarray, frame: str, members, excluded,
+          T_all, T_cov_all, fit, k2) -> Consensus:
+    names = tuple(p.post.robot for p in preps)
+    slices: dict[tuple, slice] = {}
+    n = 0
+    for nm in names:
+        slices[("robot", nm)] = slice(n, n + 3)
+        n += 3
+    for j in sorted({int(j) for p in preps for j in p.post.ids}):
+        slices[("landmark", j)] = slice(n, n + 2)
+        n += 2
+    groups = _ci_groups(preps)
+    weight = {}
+    for g in groups:
+        for i in g:
+            # covariance intersection with equal weights inside a group of dependent posteriors
+            weight[i] = 1.0 / len(g)
+    Omega = sp.csr_matrix((n, n))
+    xi = np.zeros(n)
+    B = np.zeros((n, 3 * len(preps)))
+    for i, p in enumerate(preps):
+        post = p.post
+        Ti = np.asarray(T[post.robot], dtype=float)
+        # Omega_i' = A Omega A^T,  xi_i' = A xi + Omega_i' Tvec   (fusion.transform_information, E8)
+        Om_t, xi_t = transform_information(post.Omega, post.xi, Ti)
+        w = weight[i] / s2[post.robot]
+        target = [slices[("robot", post.robot)].start + r for r in range(3)]
+        for j in post.ids:
+            s = slices[("landmark", int(j))].start
+            target += [s, s + 1]
+        Msel = sp.csr_matrix((np.ones(post.n), (np.arange(post.n), np.array(target))), shape=(post.n, n))
+        # Omega = sum_i M_i^T Omega_i' M_i,  xi = sum_i M_i^T xi_i'   (E9, exact collapse)
+        Omega = Omega + w * (Msel.T @ Om_t @ Msel)
+        xi = xi + w * (Msel.T @ xi_t)
+        mu_t = np.asarray(p.mu, dtype=float).copy()
+        mu_t = rotation_apply(mu_t, Ti)
+        G = _state_jacobian(mu_t, Ti[:2])
+        # B_i = M_i^T Omega_i' G_i  (so that d mu / d theta_i = Omega^-1 B_i)
+        B[:, 3 * i:3 * i + 3] = w * (Msel.T @ (Om_t @ G))
+    Omega = sp.csr_matrix(0.5 * (Omega + Omega.T))
+    solver = Solver(Omega)
+    # mu = Omega^-1 xi
+    mu = solver.mean(xi)
+    # K = Omega^-1 B  (3M sparse solves)
+    K = solver.lu.solve(B) if B.shape[1] else np.zeros((n, 0))
+    keys = list(slices)
+    covs = solver.marginals([slices[k].start for k in keys], [slices[k].stop - slices[k].start for k in keys])
+    return Consensus(frame=frame, members=members, included=names, excluded=excluded, T=T_all, T_cov=T_cov_all,
+                     Sigma_theta=Sigma_theta, shape_scale=dict(s2), prior_scale=dict(k2), Omega=Omega, xi=xi, mu=mu,
+                     slices=slices, base_cov=dict(zip(keys, covs)), K=K,
+                     versions={p.post.robot: int(p.post.version) for p in preps}, fit=fit,
+                     posts={p.post.robot: p.post for p in preps},
+                     ci_groups=[[names[i] for i in g] for g in groups if len(g) > 1])
+
+
+def rotation_apply(mu: np.ndarray, T) -> np.ndarray:
+    """T (+) state: positions rotated and shifted, the heading rotated (mu' = A mu + Tvec)."""
+    out = mu.copy()
+    R = rot(float(T[2]))
+    pos = np.r_[0, np.arange(3, mu.shape[0], 2)]
+    P = np.stack([mu[pos], mu[pos + 1]], axis=1) @ R.T + np.asarray(T[:2], dtype=float)
+    out[pos], out[pos + 1] = P[:, 0], P[:, 1]
+    out[2] = mu[2] + float(T[2])
+    return out
+
+
+def solve(preps: dict[str, Prepared]) -> list[Consensus]:
+    """Every group's consensus from the prepared posteriors (keyed by robot name)."""
+    names = sorted(preps)
+    maps = [preps[nm].map_input for nm in names]
+    out: list[Consensus] = []
+    queue = [g for g in joint.components(maps)]
+    excluded_all: dict[str, str] = {}
+    while queue:
+        group = queue.pop(0)
+        gnames = tuple(mp.name for mp in group)
+        if len(group) < 2:
+            continue
+        try:
+            sc = joint.screen(group)
+        except GeometryError as e:
+            for nm in gnames:
+                excluded_all[nm] = f"offsets not observable: {e}"
+            continue
+        if sc.excluded:
+            excluded_all.update(sc.excluded)
+            inc = [mp for mp in group if mp.name in sc.included]
+            sub = joint.components(inc)
+            if len(sub) > 1:
+                queue = sub + queue
+                continue
+        f = sc.fit
+        if f is None or len(sc.included) < 2:
+            continue
+        frame = "world" if any(preps[nm].post.frame == "world" for nm in sc.included) else f"{sc.included[0]}/start"
+        T = {nm: f.T_of(nm) for nm in f.names}
+        T_cov = {nm: f.cov_of(nm) for nm in f.names}
+        s2 = {nm: float(f.shape_scale[i]) for i, nm in enumerate(f.names)}
+        k2 = {nm: float(f.prior_scale[i]) for i, nm in enumerate(f.names)}
+        T_all, Tc_all = dict(T), dict(T_cov)
+        for nm in gnames:
+            if nm in T:
+                continue
+            one = joint.fit_one(preps[nm].map_input, f, 1.0)
+            if one is not None:
+                T_all[nm], Tc_all[nm] = one["T"], one["cov"]
+        exc = {nm: excluded_all[nm] for nm in gnames if nm in excluded_all}
+        out.append(_fuse([preps[nm] for nm in f.names], T, s2, f.cov, frame, gnames, exc, T_all, Tc_all, f, k2))
+    return out
+
+
+def view(cons: Consensus, self_name: str, own: Prepared | None = None) -> FusedMap:
+    """The consensus expressed in ``self_name``'s own frame (module docstring, step 5)."""
+    own_post = own.post if own is not None else cons.posts.get(self_name)
+    own_frame = own_post.frame if own_post is not None else cons.frame
+    world = cons.frame == "world" and own_frame == "world"
+    nth = cons.Sigma_theta.shape[0]
+    if world:
+        T_a = np.zeros(3)
+        E_cols = None
+        Sa = None
+    else:
+        if self_name not in cons.T:
+            raise MergeError(f"{self_name!r} has no offset estimate in this group")
+        T_a = np.asarray(cons.T[self_name], dtype=float)
+        E_cols = cons.theta_cols(self_name) if self_name in cons.included else None
+        Sa = None if E_cols is not None else cons.T_cov[self_name]
+    Ra = rot(float(T_a[2]))
+    ta = T_a[:2]
+
+    def express(key, mean, is_pose):
+        """Mean and covariance of one fused variable in the own frame."""
+        s = cons.slices[key]
+        Kl = cons.K[s].copy()
+        d = len(mean)
+        if world:
+            C = cons.base_cov[key] + Kl @ cons.Sigma_theta @ Kl.T
+            m = mean.copy()
+            if is_pose:
+                m[2] = wrap_angle(m[2])
+            return m, 0.5 * (C + C.T)
+        E = np.zeros((d, 3))
+        E[0:2, 0:2] = np.eye(2)
+        E[0:2, 2] = J2 @ (mean[:2] - ta)
+        if is_pose:
+            E[2, 2] = 1.0
+        # delta m_a = A_a^T (delta m - E delta theta_a),  delta m = delta m0 + K delta theta
+        if E_cols is not None:
+            Kl[:, E_cols] -= E
+            C = cons.base_cov[key] + Kl @ cons.Sigma_theta @ Kl.T
+        else:
+            C = cons.base_cov[key] + Kl @ cons.Sigma_theta @ Kl.T + E @ Sa @ E.T
+        A = np.eye(d)
+        A[0:2, 0:2] = Ra.T
+        C = A @ C @ A.T
+        m = mean.copy()
+        m[0:2] = Ra.T @ (mean[0:2] - ta)
+        if is_pose:
+            m[2] = wrap_angle(mean[2] - T_a[2])
+        return m, 0.5 * (C + C.T)
+
+    landmarks = {}
+    for key in cons.slices:
+        if key[0] == "landmark":
+            landmarks[key[1]] = express(key, cons.mu[cons.slices[key]], False)
+    poses = {nm: express(("robot", nm), cons.mu[cons.slices[("robot", nm)]], True) for nm in cons.included}
+    if self_name in poses:
+        pose, pose_cov = poses.pop(self_name)
+    elif own is not None:
+        pose = own.mu[:3].copy()
+        pose[2] = wrap_angle(pose[2])
+        pose_cov = own.pose_cov.copy()
+    else:
+        pose, pose_cov = np.zeros(3), np.full((3, 3), np.nan)
+    T_self_canon = inverse(T_a) if not world else np.zeros(3)
+    T_self_peer = {}
+    for nm, T in cons.T.items():
+        if nm == self_name:
+            continue
+        T_self_peer[nm] = compose(T_self_canon, T) if not world else np.asarray(T, dtype=float).copy()
+    if world:
+        Omega, xi, mu = cons.Omega, cons.xi, cons.mu
+    else:
+        Omega, xi = transform_information(cons.Omega, cons.xi, T_self_canon)
+        mu = rotation_apply_all(cons.mu, cons.slices, T_self_canon)
+    frame = own_frame if own_post is not None else cons.frame
+    return FusedMap(robot=self_name, frame=frame, pose=pose, pose_cov=pose_cov, peer_poses=poses,
+                    landmarks=landmarks, merged_with=tuple(nm for nm in cons.included if nm != self_name),
+                    T_self_peer=T_self_peer, Omega=sp.csr_matrix(Omega), xi=np.asarray(xi), mu=mu,
+                    slices=dict(cons.slices), versions=dict(cons.versions), excluded=dict(cons.excluded))
+
+
+def rotation_apply_all(mu: np.ndarray, slices: dict, T) -> np.ndarray:
+    """T (+) every pose and landmark of a fused state laid out by ``slices``."""
+    out = mu.copy()
+    R = rot(float(T[2]))
+    t = np.asarray(T[:2], dtype=float)
+    for key, s in slices.items():
+        out[s.start:s.start + 2] = R @ mu[s.start:s.start + 2] + t
+        if key[0] == "robot":
+            out[s.start + 2] = mu[s.start + 2] + float(T[2])
+    return out
+
+
+class Merger:
+    """A robot's merging state: prepared posteriors and the last consensus, cached by version.
+
+    ``merge(own, peers)`` recomputes only what changed: a posterior is prepared once per
+    version (its marginals: the expensive sparse solves), and the offsets and the fused map
+    are recomputed only when the set of versions differs from the last call's.
+    """
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self._prep: dict[str, Prepared] = {}
+        self._last_key: tuple | None = None
+        self._last: tuple[FusedMap | None, list[Consensus]] = (None, [])
+        self.stats = {"prepared": 0, "solved": 0, "cached": 0}
+
+    def prepared(self, post: LocalPosterior, sources=None) -> Prepared:
+        p = self._prep.get(post.robot)
+        src = frozenset(sources) if sources else frozenset([post.robot])
+        if p is None or p.key != post_key(post) or p.sources != src:
+            p = prepare(post, src)
+            self._prep[post.robot] = p
+            self.stats["prepared"] += 1
+        return p
+
+    def merge(self, own: LocalPosterior, peers: dict[str, LocalPosterior] | list,
+              sources: dict | None = None) -> tuple[FusedMap | None, bool]:
+        """(the fused map in the own frame or None, whether it was recomputed)."""
+        sources = sources or {}
+        plist = list(peers.values()) if isinstance(peers, dict) else list(peers)
+        posts = {own.robot: own}
+        for p in plist:
+            if p.robot in posts:
+                raise MergeError(f"origin {p.robot!r} given twice: each origin is counted exactly once")
+            posts[p.robot] = p
+        for nm in list(self._prep):
+            if nm not in posts:
+                del self._prep[nm]
+        preps = {nm: self.prepared(p, sources.get(nm)) for nm, p in posts.items()}
+        key = tuple(sorted((nm, p.key, tuple(sorted(p.sources))) for nm, p in preps.items()))
+        if key == self._last_key:
+            self.stats["cached"] += 1
+            return self._last[0], False
+        groups = solve(preps)
+        self.stats["solved"] += 1
+        fused = None
+        for g in groups:
+            if own.robot in g.members and (own.robot in g.T or g.frame == "world"):
+                fused = view(g, own.robot, preps[own.robot])
+                others = {nm: r for gg in groups if gg is not g for nm, r in gg.excluded.items()}
+                for nm in sorted(set(posts) - set(g.members)):
+                    others.setdefault(nm, "no common landmarks with this robot's group "
+                                          f"(a free map needs {joint.MIN_COMMON} shared with it)")
+                fused.excluded.update(others)
+                break
+        self._last_key = key
+        self._last = (fused, groups)
+        return fused, True
+
+    @property
+    def groups(self) -> list[Consensus]:
+        return self._last[1]
