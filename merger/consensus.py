@@ -99,19 +99,48 @@ def prepare(post: LocalPosterior, sources=None) -> Prepared:
     N = len(post.ids)
     blocks = solver.marginals([0] + [3 + 2 * k for k in range(N)], [3] + [2] * N)
     prior = None
-    if post.frame == "world":
-        # P_i = (G^T Omega G)^-1: how well the start pose pins the map (merger.joint)
-        I = joint.rigid_information(post.Omega, mu)
-        try:
-            np.linalg.cholesky(I)
-            prior = np.linalg.inv(I)
-            prior = 0.5 * (prior + prior.T)
-        except np.linalg.LinAlgError:
-            prior = None   # no absolute information at all: a free offset
     covs = np.array(blocks[1:]).reshape(N, 2, 2)
+    if post.frame == "world":
+        prior = frame_covariance(solver, mu, covs) if N >= 2 else None
     mi = joint.MapInput(post.robot, post.ids, mu[3:].reshape(-1, 2), covs, prior)
     src = frozenset(sources) if sources else frozenset([post.robot])
     return Prepared(post=post, mu=mu, pose_cov=blocks[0], map_input=mi, sources=src)
+
+
+def frame_covariance(solver: Solver, mu: np.ndarray, covs: np.ndarray) -> np.ndarray | None:
+    """P_i = W Sigma W^T: the covariance of the map's frame as merger.joint fits it.
+
+    joint.py fits a map's offset by weighting its landmarks with their marginal information
+    D = blockdiag(C_l^-1); the linearised fit of a rigid displacement is
+    dT = W dm with W = (G^T D G)^-1 G^T D (G rows [1, 0, -y], [0, 1, x] per landmark), so the
+    uncertainty of the frame the fit sees, given the posterior's joint covariance Sigma =
+    Omega^-1 (shape errors that bend the map included), is W Sigma W^T: three sparse solves.
+    """
+    n = mu.shape[0]
+    N = covs.shape[0]
+    m = mu[3:].reshape(-1, 2)
+    G = np.zeros((N, 2, 3))
+    G[:, 0, 0] = 1.0
+    G[:, 1, 1] = 1.0
+    G[:, 0, 2] = -m[:, 1]
+    G[:, 1, 2] = m[:, 0]
+    D = np.linalg.inv(covs)
+    DG = D @ G                                            # (N, 2, 3)
+    GDG = np.einsum("kia,kib->ab", G, DG)
+    try:
+        Winv = np.linalg.inv(GDG)
+    except np.linalg.LinAlgError:
+        return None
+    Wf = np.zeros((3, n))
+    Wf[:, 3:] = (Winv @ np.swapaxes(DG, 1, 2).transpose(1, 0, 2).reshape(3, -1))  # W = (G^T D G)^-1 G^T D
+    X = solver.lu.solve(Wf.T)                             # Sigma W^T
+    P = Wf @ X
+    P = 0.5 * (P + P.T)
+    try:
+        np.linalg.cholesky(P)
+    except np.linalg.LinAlgError:
+        return None
+    return P
 
 
 @dataclass
@@ -292,7 +321,7 @@ def solve(preps: dict[str, Prepared]) -> list[Consensus]:
             if one is not None:
                 T_all[nm], Tc_all[nm] = one["T"], one["cov"]
         exc = {nm: excluded_all[nm] for nm in gnames if nm in excluded_all}
-        out.append(_fuse([preps[nm] for nm in f.names], T, s2, f.cov, frame, gnames, exc, T_all, Tc_all, f, k2))
+        out.append(_fuse([preps[nm] for nm in f.names], T, s2, f.cov_excess, frame, gnames, exc, T_all, Tc_all, f, k2))
     return out
 
 
@@ -387,6 +416,19 @@ def rotation_apply_all(mu: np.ndarray, slices: dict, T) -> np.ndarray:
         if key[0] == "robot":
             out[s.start + 2] = mu[s.start + 2] + float(T[2])
     return out
+
+
+def joint_landmark_cov(cons: Consensus, ids) -> np.ndarray:
+    """Sigma_LL = (Omega^-1)_LL + K_L Sigma_theta K_L^T of the landmarks ``ids`` (canonical
+    frame, in that order): for NEES over a whole map; dense, small maps only."""
+    idx = np.concatenate([np.arange(cons.slices[("landmark", int(j))].start, cons.slices[("landmark", int(j))].stop)
+                          for j in ids])
+    E = np.zeros((cons.Omega.shape[0], len(idx)))
+    E[idx, np.arange(len(idx))] = 1.0
+    S = Solver(cons.Omega).lu.solve(E)[idx, :]
+    KL = cons.K[idx]
+    S = S + KL @ cons.Sigma_theta @ KL.T
+    return 0.5 * (S + S.T)
 
 
 class Merger:

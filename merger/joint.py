@@ -63,7 +63,8 @@ OVERCONFIDENCE_RATIO = 4.0  # a map may be this much more overconfident than the
 MAX_LANDMARKS = 200    # landmarks used by the offset estimate (most-shared first): bounded cost
 MIN_COMMON = 2         # common landmarks a free map needs (one fixes no rotation)
 SCALE_TOL = 1.0e-4
-PRIOR_SCALE = "common"
+PRIOR_SCALE_MIN = 1.0
+EXCESS_MIN = 1e-6
 
 
 @dataclass(frozen=True, eq=False)
@@ -108,6 +109,7 @@ class JointFit:
     chi2: np.ndarray               # (M,) e_i^T C_i^-1 e_i (unscaled)
     redundancy: np.ndarray         # (M,) r_i of each map's landmark group
     n_landmarks: np.ndarray        # (M,) landmarks of each map used
+    cov_excess: np.ndarray | None = None  # (3M, 3M) with the priors at (kappa^2 - 1) P_i (module docstring)
     iterations: int = 0
     converged: bool = True
 
@@ -390,13 +392,21 @@ def fit(maps: list[MapInput], *, extra_ids=(), estimate_scales: bool = True, pri
             if stable and converged:
                 break
     St, Stm, Smm = pb.covariance(Hred, parts)
+    # The offsets' uncertainty beyond what the posteriors carry themselves: a world map's
+    # information already holds its anchoring P_i (fused as is, merger.consensus), so the
+    # part to propagate is the fit with the priors at their excess width (kappa^2 - 1) P_i.
+    if np.any(pb.has_prior):
+        H_ex, _g, parts_ex = pb.normal(theta, m, s2, np.maximum(k2 - 1.0, EXCESS_MIN))
+        St_ex = pb.covariance(H_ex, parts_ex)[0]
+    else:
+        St_ex = St
     e, _, _ = pb.residuals(theta, m)
     q = np.einsum("ki,kij,kj->k", e, pb.Ci, e)
     chi2 = np.bincount(pb.om, weights=q, minlength=M)
     nl = np.bincount(pb.om, minlength=M)
     red = _redundancy(pb, s2, St, Stm, Smm, parts)
     return JointFit(names=names, T=theta, cov=St, gauge=None if gauge is None else names[gauge], landmark_ids=pb.L,
-                    landmarks=m, landmark_cov=Smm, shape_scale=s2, prior_scale=k2, chi2=chi2, redundancy=red,
+                    landmarks=m, landmark_cov=Smm, shape_scale=s2, prior_scale=k2, chi2=chi2, redundancy=red, cov_excess=St_ex,
                     n_landmarks=nl, iterations=iters, converged=converged)
 
 
@@ -432,19 +442,12 @@ def _variance_components(pb, theta, m, s2, k2, St, Stm, Smm, parts):
     new_k2 = k2.copy()
     ep = pb.prior_residuals(theta)
     idx = np.nonzero(pb.has_prior)[0]
-    if PRIOR_SCALE == "per_map":
-        for i in idx:
-            Wp = pb.Pinv[i] / k2[i]
-            rp = 3.0 - float(np.sum(Wp * St[3 * i:3 * i + 3, 3 * i:3 * i + 3]))
-            if rp > 0.3:
-                # kappa_i^2 = theta_i^T P_i^-1 theta_i / r_i
-                new_k2[i] = max(1.0, float(ep[i] @ pb.Pinv[i] @ ep[i]) / rp)
-    elif len(idx):
+    if len(idx):
         q = sum(float(ep[i] @ pb.Pinv[i] @ ep[i]) for i in idx)
         rp = sum(3.0 - float(np.sum(pb.Pinv[i] / k2[i] * St[3 * i:3 * i + 3, 3 * i:3 * i + 3])) for i in idx)
         if rp > 0.3:
             # kappa^2 = sum_i theta_i^T P_i^-1 theta_i / sum_i r_i  (one component for all priors)
-            new_k2[idx] = max(1.0, q / rp)
+            new_k2[idx] = max(PRIOR_SCALE_MIN, q / rp)
     return new_s2, new_k2
 
 
