@@ -22,10 +22,9 @@ with a relative error and an absolute (lag, slip) error, correlated over ``tau_s
 mean error has variance sigma^2 tau / dt (for dt << tau this is the random-walk limit), so the
 pose covariance grows like sigma^2 tau T whatever the step rate.
 
-Merging: each robot's final posterior becomes a merger.posterior.LocalPosterior; peers are
-aligned into the self frame with merger.align.align_posteriors (landmark pairs with marginal
-covariances; in the known mode all frames are "world" and the transform is the identity) and
-fused with merger.fusion.fuse.
+Merging: each robot's final posterior becomes a merger.posterior.LocalPosterior; all of them
+are merged once by merger.consensus (joint frame offsets, screening, fusion with the offsets'
+uncertainty) and the result expressed in every robot's frame (``merge_all``).
 """
 
 from __future__ import annotations
@@ -36,9 +35,8 @@ from typing import Callable
 
 import numpy as np
 
-from fleetlib.se2 import between, inverse, wrap_angle
-from merger import align as malign
-from merger import fusion, posterior
+from fleetlib.se2 import between, inverse
+from merger import consensus, fusion, posterior
 from robot_agent import gating, models
 from robot_agent.eif import EIF
 from robot_agent.ekf import EKF
@@ -122,6 +120,7 @@ class MergedRun:
     T_self_peer: dict[str, np.ndarray]
     bytes_exchanged: int
     failed: list[str] = field(default_factory=list)
+    excluded: dict[str, str] = field(default_factory=dict)   # name -> reason (self included)
 
 
 def step_times(rec: RobotRecord, max_step_s: float) -> tuple[np.ndarray, list]:
@@ -245,49 +244,33 @@ def run_filter(rec: RobotRecord, kind: str = "seif", noise: NoiseModel | None = 
                      pose_cov=Pxx, landmarks=lms, post=post, stats=stats)
 
 
-WORLD_GATE = (1.0, 0.35)   # m, rad: a world-frame peer map this far from the own is a gross failure
+def merge_all(runs: dict[str, FilterRun]) -> dict[str, MergedRun]:
+    """For every robot, the consensus merge of all robots' final posteriors (merger.consensus).
 
-
-def merge_all(runs: dict[str, FilterRun], rng_seed: int = 0,
-              world_gate: tuple[float, float] | None = WORLD_GATE) -> dict[str, MergedRun]:
-    """For every robot: align each peer's posterior into its frame and fuse them all.
-
-    Two world-frame posteriors are fused with the identity transform (fusion requires it), but
-    only if aligning them anyway gives a transform within ``world_gate`` (translation m,
-    rotation rad) of the identity: a robot whose map is rotated by a gross heading failure
-    (20 degrees puts a landmark 5 m away 1.7 m off) is not merged (``failed``). The chi-square
-    test of the transform against the identity is useless here: every filter's covariance is
-    overconfident about the map's rotation (docs/mrclam.md).
+    The same set of posteriors is merged once, in a canonical frame (``world`` with known
+    start poses, the first robot's start frame otherwise), and expressed in each robot's own
+    frame: every robot of a connected group holds the same fused map up to its frame. Each
+    map's residual frame offset is estimated jointly from the common landmarks (known start
+    poses: anchored by every robot's start pose as a prior, merger.joint); a map whose shape
+    is inconsistent with the others' (a diverged filter) is left out, with the reason, in
+    ``excluded`` (and its name in ``failed``).
     """
     out: dict[str, MergedRun] = {}
     names = sorted(runs)
+    preps = {n: consensus.prepare(runs[n].post) for n in names}
+    groups = consensus.solve(preps)
     for me in names:
-        self_post = runs[me].post
-        peers, Ts, failed, nbytes = [], {}, [], 0
-        for other in names:
-            if other == me:
-                continue
-            peer = runs[other].post
-            if self_post.frame == peer.frame == "world":
-                T = np.zeros(3)
-                if world_gate is not None:
-                    a = malign.align_posteriors(self_post, peer, rng=np.random.default_rng(rng_seed))
-                    if a is None or (np.hypot(*a.T_self_peer[:2]) > world_gate[0]
-                                     or abs(wrap_angle(a.T_self_peer[2])) > world_gate[1]):
-                        failed.append(other)
-                        continue
-            else:
-                a = malign.align_posteriors(self_post, peer, rng=np.random.default_rng(rng_seed))
-                if a is None:
-                    failed.append(other)
-                    continue
-                T = a.T_self_peer
-            peers.append((peer, T))
-            Ts[other] = np.asarray(T, dtype=float)
-            nbytes += posterior.encoded_size(peer)
-        fused = fusion.fuse(self_post, peers)
-        out[me] = MergedRun(robot=me, kind=runs[me].kind, frame=self_post.frame, fused=fused, T_self_peer=Ts,
-                            bytes_exchanged=nbytes, failed=failed)
+        g = next((g for g in groups if me in g.members and (me in g.T or g.frame == "world")), None)
+        if g is None:
+            continue
+        fused = consensus.view(g, me, preps[me])
+        for n in names:
+            if n not in g.members:
+                fused.excluded.setdefault(n, "no common landmarks with this robot's group")
+        nbytes = sum(posterior.encoded_size(runs[n].post) for n in g.members if n != me)
+        out[me] = MergedRun(robot=me, kind=runs[me].kind, frame=fused.frame, fused=fused,
+                            T_self_peer=dict(fused.T_self_peer), bytes_exchanged=nbytes,
+                            failed=sorted(n for n in fused.excluded if n != me), excluded=dict(fused.excluded))
     return out
 
 

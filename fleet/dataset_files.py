@@ -44,11 +44,12 @@ def map_payload(frame: str, pose, pose_cov, landmarks: dict, stamp: float) -> di
 
 
 def merged_payload(frame: str, pose, pose_cov, landmarks: dict, stamp: float, merged_with, T_self_peer: dict,
-                   bytes_exchanged: int) -> dict:
+                   bytes_exchanged: int, excluded: dict | None = None, versions: dict | None = None) -> dict:
     p = map_payload(frame, pose, pose_cov, landmarks, stamp)
     p.update({"schema": "Merged/1", "merged_with": sorted(merged_with),
               "T_self_peer": {k: [float(v) for v in T] for k, T in T_self_peer.items()},
-              "bytes_exchanged": int(bytes_exchanged)})
+              "bytes_exchanged": int(bytes_exchanged), "excluded": dict(excluded or {}),
+              "versions": {k: int(v) for k, v in (versions or {}).items()}})
     return p
 
 
@@ -70,7 +71,7 @@ def write_offline(run_dir: str, ds: mrclam.Dataset, results: dict, batch: dict |
                 nbytes = m.bytes_exchanged
                 write_json(os.path.join(d, "merged.json"),
                        merged_payload(f.frame, f.pose, f.pose_cov, f.landmarks, run.stamps[-1], f.merged_with,
-                                      f.T_self_peer, nbytes))
+                                      f.T_self_peer, nbytes, m.excluded, f.versions))
             write_json(os.path.join(d, "stats.json"), {
                 "schema": "AgentStats/1", "stamp": float(run.stamps[-1]), "robot": name, "steps": run.stats["steps"],
                 "landmarks": len(run.landmarks), "detections": run.stats["accepted"] + run.stats["rejected"]

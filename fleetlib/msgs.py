@@ -76,6 +76,7 @@ class Landmarks(Msg, kw_only=True):
     ids: list[int]
     version: int
     frame: str = ""
+    revision: int = -1   # extension: version of the posterior the agent serves now (-1: not announced)
 
 
 class LandmarkEstimate(msgspec.Struct, kw_only=True):

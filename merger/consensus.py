@@ -54,7 +54,6 @@ estimates from posteriors that are fused as well (double counting).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -330,7 +329,6 @@ def view(cons: Consensus, self_name: str, own: Prepared | None = None) -> FusedM
     own_post = own.post if own is not None else cons.posts.get(self_name)
     own_frame = own_post.frame if own_post is not None else cons.frame
     world = cons.frame == "world" and own_frame == "world"
-    nth = cons.Sigma_theta.shape[0]
     if world:
         T_a = np.zeros(3)
         E_cols = None

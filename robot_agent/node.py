@@ -2,12 +2,19 @@
 
 It reads only its own robot's sensor keys (``robot/<name>/odom``, ``/camera``, or
 ``/detections`` when the robot has no camera, e.g. a dataset replay) and its peers' agent
-keys (``robot/*/landmarks``, ``/pose``, ``/detections``, ``/posterior``); never
+keys (``robot/*/landmarks``, ``/posterior``); never
 ``sim/truth`` or ``sim/world``. It publishes ``robot/<name>/detections`` (its perception),
 ``/pose`` (every step), ``/map`` (``slam.map_rate_hz``), ``/landmarks`` (when the
 correspondence list changes, and every 2 s for late joiners), ``/merged``, ``/stats``,
 ``/cmd_vel`` (its behaviour), ``/frame_ack`` (lockstep), holds the liveliness token
 ``/alive`` and serves ``/posterior`` as a queryable.
+
+Merging (merger.exchange, merger.consensus): the posterior served carries a content
+revision (``version``, bumped whenever the filter has stepped since the last one) that the
+``/landmarks`` message announces (``revision``); peers pull a posterior when its revision
+changes, and the merge thread recomputes the consensus map only when the set of revisions
+held changes. ``/merged`` is published when it changes (and every 2 s for late joiners), with
+``versions`` (the set fused) and ``excluded`` (peers held but not fused, with the reason).
 
 The math lives in ``robot_agent.core`` (SEIF steps), ``robot_agent.detect`` (OpenCV),
 ``robot_agent.behaviour`` (driving) and ``merger`` (alignment, fusion, the peer protocol).
@@ -108,7 +115,9 @@ class Agent:
         self.published_version = -1
         from merger.exchange import PeerBook
 
-        self.peers = PeerBook(name, Q_sighting=np.diag([(2 * slam.range_sigma_m) ** 2, (2 * slam.bearing_sigma_rad) ** 2]))
+        self.peers = PeerBook(name)
+        self.post_revision = 0
+        self._post_steps = -1
         self.bytes_sent = 0
         self.merged_with: list[str] = []
         # the Zenoh side, set by start()
@@ -121,7 +130,8 @@ class Agent:
         self._last_frame = -1
         self._lm_at = 0.0
         self._own_post = None
-        self._last_why: str | None = None
+        self._last_why: dict | None = None
+        self._last_excluded: dict | None = None
         if self.state_dir is not None:
             self._restore()
 
@@ -168,7 +178,7 @@ class Agent:
         s = self.session = open_session(self.net)
         n = self.name
         dec_odom, dec_cam, dec_det = self._decoder(msgs.Odom), self._decoder(msgs.Camera), self._decoder(msgs.Detections)
-        dec_lm, dec_pose = self._decoder(msgs.Landmarks), self._decoder(msgs.PoseEstimate)
+        dec_lm = self._decoder(msgs.Landmarks)
 
         def on_odom(sample):
             _, m = dec_odom(sample)
@@ -202,14 +212,8 @@ class Agent:
                         apply(peer, m)
             return callback
 
-        def sightings_of_self(peer, m):
-            for d in m.detections:
-                if d.robot == n:
-                    self.peers.on_sighting(m.stamp, peer, n, d.range, d.bearing)
-
-        on_peer_landmarks = from_peer(dec_lm, lambda peer, m: self.peers.on_landmarks(peer, m.ids, m.version, m.frame))
-        on_peer_pose = from_peer(dec_pose, lambda peer, m: self.peers.on_pose(peer, m.stamp, m.pose, m.pose_cov))
-        on_peer_detections = from_peer(dec_det, sightings_of_self)
+        on_peer_landmarks = from_peer(dec_lm, lambda peer, m: self.peers.on_landmarks(peer, m.ids, m.version, m.frame,
+                                                                                     m.revision))
 
         def on_query(query):
             with self.lock:
@@ -224,15 +228,11 @@ class Agent:
         self.subs = [
             s.declare_subscriber(keys.odom(n), on_odom),
             s.declare_subscriber(keys.ALL_ROBOTS_LANDMARKS, on_peer_landmarks),
-            s.declare_subscriber(keys.ALL_ROBOTS_POSE, on_peer_pose),
         ]
         if self.camera_on:
             self.subs.append(s.declare_subscriber(keys.camera(n), on_camera))
-            self.subs.append(s.declare_subscriber(keys.ALL_ROBOTS_DETECTIONS, on_peer_detections))
         else:
-            self.subs.append(s.declare_subscriber(keys.ALL_ROBOTS_DETECTIONS,
-                                                  lambda smp: (on_own_detections(smp) if keys.robot_of(str(smp.key_expr)) == n
-                                                               else on_peer_detections(smp))))
+            self.subs.append(s.declare_subscriber(keys.detections(n), on_own_detections))
         self.queryable = s.declare_queryable(keys.posterior(n), on_query)
         block = zenoh.CongestionControl.BLOCK
         self.pub = {
@@ -264,7 +264,6 @@ class Agent:
         self.last_step_stamp = stamp
         with self.lock:
             pose_msg = self.core.pose_msg(stamp)
-            self.peers.on_pose(self.name, stamp, pose_msg.pose, pose_msg.pose_cov)
         self.pub["pose"].put(msgs.encode(pose_msg))
         return self._drive()
 
@@ -298,9 +297,7 @@ class Agent:
             return None
         with self.lock:
             self.core.on_detections(m.stamp, odom_pose, m.detections)
-            for s in list(self.core.sightings):
-                self.peers.on_sighting(s.stamp, self.name, s.robot, s.range_m, s.bearing_rad)
-            self.core.sightings.clear()
+            self.core.sightings.clear()   # robot-to-robot sightings are not used (merger.consensus)
         return self._after_step(m.stamp)
 
     def _drain_odom(self) -> None:
@@ -327,12 +324,18 @@ class Agent:
             stamp = self.stamp
             map_msg = self.core.map_msg(stamp)
             lm_msg = self.core.landmarks_msg(stamp)
-            post = self._posterior(stamp)
-            self.posterior_cache = msgs.encode(post)
+            if self.core.stats.steps != self._post_steps or self.posterior_cache is None:
+                # a new posterior content: a new revision (peers pull on revision changes)
+                self._post_steps = self.core.stats.steps
+                self.post_revision += 1
+                post = self._posterior(stamp)
+                self.posterior_cache = msgs.encode(post)
+            lm_msg.revision = self.post_revision
         self.pub["map"].put(msgs.encode(map_msg))
-        if lm_msg.version != self.published_version or time.monotonic() - self._lm_at > 2.0:
+        key = (lm_msg.version, lm_msg.revision)
+        if key != self.published_version or time.monotonic() - self._lm_at > 2.0:
             self.pub["landmarks"].put(msgs.encode(lm_msg))
-            self.published_version = lm_msg.version
+            self.published_version = key
             self._lm_at = time.monotonic()
 
     def _posterior(self, stamp: float) -> msgs.Posterior:
@@ -341,7 +344,7 @@ class Agent:
         Omega, xi = self.core.seif.information()
         mu = self.core.seif.exact_mean()
         post = LocalPosterior(robot=self.name, frame=self.frame, ids=np.asarray(self.core.seif.ids, dtype=np.int64),
-                              Omega=Omega, xi=xi, mu=mu, version=self.core.version, stamp=stamp)
+                              Omega=Omega, xi=xi, mu=mu, version=self.post_revision, stamp=stamp)
         self._own_post = post
         return to_msg(post)
 
@@ -361,24 +364,29 @@ class Agent:
 
     # ----------------------------------------------------------------- merge
     def _merge_loop(self) -> None:
-        from merger.posterior import from_msg
         from merger.fusion import to_merged_msg
+        from merger.posterior import from_msg
 
+        last_pub = -1e9
         while not self.stop_event.wait(0.5):
             now = time.monotonic()
             with self.lock:
                 own = self._own_post
-                todo = self.peers.peers_to_pull(self.core.seif.ids, now) if own is not None else []
+                todo = self.peers.peers_to_pull(self.core.seif.ids, now, self.frame) if own is not None else []
             for peer in todo:
                 try:
                     replies = list(self.session.get(keys.posterior(peer), timeout=2.0))
                 except Exception as e:  # noqa: BLE001 - a Zenoh error must not stop the agent
                     log.warning("query of %s failed: %s", peer, e)
+                    with self.lock:
+                        self.peers.on_failed(peer, now)
                     continue
+                got = False
                 for r in replies:
                     if r.ok is None:
                         continue
                     data = r.ok.payload.to_bytes()
+                    got = True
                     try:
                         post = from_msg(msgs.decode(data, msgs.Posterior))
                         if post.robot != peer:
@@ -390,23 +398,33 @@ class Agent:
                         continue
                     with self.lock:
                         self.peers.on_posterior(peer, post, len(data), now)
+                if not got:
+                    with self.lock:
+                        self.peers.on_failed(peer, now)
             with self.lock:
                 own = self._own_post
-                if own is None:
-                    continue
-                fused = self.peers.merge(own)
                 stamp = self.stamp
                 nbytes = self.peers.bytes_received + self.bytes_sent
+            if own is None:
+                continue
+            # the consensus is computed outside the lock (the filter keeps stepping meanwhile);
+            # it is recomputed only when the set of posterior versions held has changed
+            fused, changed = self.peers.merge(own)
             if fused is None:
-                with self.lock:
-                    why = dict(self.peers.last_failures)
+                why = dict(self.peers.last_failures)
                 if why and why != self._last_why:
                     log.info("no merge this round: %s", "; ".join(f"{k}: {v}" for k, v in why.items()))
                     self._last_why = why
-            if fused is not None:
-                self._last_why = None
+                continue
+            self._last_why = None
+            if changed and fused.excluded != self._last_excluded:
+                if fused.excluded:
+                    log.info("not fused: %s", "; ".join(f"{k}: {v}" for k, v in sorted(fused.excluded.items())))
+                self._last_excluded = dict(fused.excluded)
+            if changed or now - last_pub >= 2.0:
                 self.merged_with = list(fused.merged_with)
                 self.pub["merged"].put(msgs.encode(to_merged_msg(fused, stamp=stamp, bytes_exchanged=nbytes)))
+                last_pub = now
 
     def run(self, duration_s: float = 0.0) -> None:
         self._open()

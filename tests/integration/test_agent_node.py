@@ -102,10 +102,11 @@ def test_malformed_and_hostile_input_is_dropped_and_the_map_survives(bench):
     s.put(keys.detections("r1"), msgpack.packb({"schema": "Detections/1", "stamp": 3.0,
                                                 "detections": [{"id": 1, "range": -1.0, "bearing": 0.0}]}))
     bench.drive_step(10)
-    st = bench.wait(lambda: (s := bench.last_stats()) and sum(s["dropped"].values()) >= 15 and s["steps"] > steps_before and s,
+    st = bench.wait(lambda: (s := bench.last_stats()) and sum(s["dropped"].values()) >= 12 and s["steps"] > steps_before and s,
                     30, "drops counted and steps continuing")
     assert st["landmarks"] == 2
-    assert set(st["dropped"]) >= {keys.odom("r1"), keys.detections("r1"), keys.landmarks("r2"), keys.pose("r2")}
+    # (peers' poses and detections are not subscribed to: robot-to-robot sightings are not used)
+    assert set(st["dropped"]) >= {keys.odom("r1"), keys.detections("r1"), keys.landmarks("r2")}
     m = bench.wait(lambda: bench.maps and bench.maps[-1]["stamp"] >= bench.t - 0.5 and bench.maps[-1], 20, "a fresh map")
     for l in m["landmarks"]:
         truth = {1: (2.0, 0.5), 2: (2.0, -0.5)}[l["id"]]

@@ -84,8 +84,12 @@ def test_seed_experiment_known_initial_poses(tmp_path):
         merged = exp.obs.merged[name]
         errs = exp.landmark_errors(merged, name)
         assert set(errs) == {1, 2, 3, 4, 5, 6} and max(errs.values()) < 0.10, (name, errs)
+        # frames agree up to the residual offset of the maps, estimated (not assumed zero):
+        # a few cm / mrad here, where both robots see landmarks from their start
         peer = next(iter(merged["T_self_peer"]))
-        assert np.allclose(merged["T_self_peer"][peer], 0.0)  # frames already agree: no estimate
+        T = np.asarray(merged["T_self_peer"][peer])
+        assert np.hypot(*T[:2]) < 0.05 and abs(T[2]) < 0.02, T
+        assert merged["excluded"] == {} and set(merged["versions"]) == {"turtlebot1", "turtlebot2"}
 
 
 def test_three_robots_every_merged_map_covers_the_union(tmp_path):
