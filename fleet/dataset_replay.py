@@ -9,7 +9,8 @@ Publishes, in recorded-time order and scaled by ``--speed`` (recorded seconds si
   ``sim/world`` (landmark truth and the robots' true start poses, once a second).
 It starts the agents as subprocesses (``python -m fleet agent FLEET --robot robotN
 --connect EP``), waits for their liveliness tokens, replays, waits for each agent's map to
-catch up with the last scan, stops them (SIGINT, then SIGKILL after a grace period). The run
+catch up with the last scan and for their merged maps to settle on one set of posteriors
+(the same ``versions``), stops them (SIGINT, then SIGKILL after a grace period). The run
 directory (recording.mcap of every key expression, and robot/*/pose, map, merged, stats as
 files) is written by fleet.recorder.RunRecorder, as for ``fleet up``; truth.tum is then
 rewritten from the dataset's full-rate groundtruth.
@@ -179,6 +180,15 @@ def run_live(run_dir: str, ds: mrclam.Dataset, args, listen: list[str], connect:
 
         if not _wait(caught_up, 30.0):
             log.warning("not every agent published a final map")
+
+        def merged_agree():
+            # every agent has fused the same set of posterior versions (merger.consensus: then
+            # their merged maps agree up to frame); the agents' own posteriors no longer change
+            vs = [(rec.robots[n].merged or {}).get("versions") for n in names if n in rec.robots]
+            return len(vs) == len(names) and bool(vs[0]) and all(v == vs[0] for v in vs)
+
+        if len(names) > 1 and not _wait(merged_agree, 30.0):
+            log.warning("the agents' merged maps did not settle on one set of posteriors")
         _wait(lambda: all(rec.robots[n].stats is not None for n in names if n in rec.robots), 3.0)
     except KeyboardInterrupt:
         rc = 130

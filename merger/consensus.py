@@ -320,7 +320,8 @@ def solve(preps: dict[str, Prepared]) -> list[Consensus]:
             if one is not None:
                 T_all[nm], Tc_all[nm] = one["T"], one["cov"]
         exc = {nm: excluded_all[nm] for nm in gnames if nm in excluded_all}
-        out.append(_fuse([preps[nm] for nm in f.names], T, s2, f.cov_excess, frame, gnames, exc, T_all, Tc_all, f, k2))
+        cons = _fuse([preps[nm] for nm in f.names], T, s2, f.cov_excess, frame, gnames, exc, T_all, Tc_all, f, k2)
+        out.append(cons)
     return out
 
 

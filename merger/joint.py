@@ -64,6 +64,7 @@ MAX_LANDMARKS = 200    # landmarks used by the offset estimate (most-shared firs
 MIN_COMMON = 2         # common landmarks a free map needs (one fixes no rotation)
 SCALE_TOL = 1.0e-4
 PRIOR_SCALE_MIN = 1.0
+PRIOR_NU = 4.0          # Student-t degrees of freedom of the offset priors (Lange et al.'s choice)
 EXCESS_MIN = 1e-6
 
 
@@ -129,7 +130,7 @@ class Screened:
     fit: JointFit | None
     included: tuple[str, ...]
     excluded: dict[str, str]                       # name -> reason
-    tests: dict[str, dict]                         # name -> the last leave-one-out test
+    tests: dict[str, dict]                         # name -> the last shape test
 
 
 def rigid_information(Omega, mu: np.ndarray) -> np.ndarray:
@@ -210,6 +211,7 @@ class _Problem:
         self.free = np.array([i for i in range(self.M) if i != gauge], dtype=np.int64)
         self.fidx = (3 * self.free[:, None] + np.arange(3)).reshape(-1)
         self.has_prior = np.array([mp.prior_cov is not None for mp in maps]) & (np.arange(self.M) != (gauge if gauge is not None else -1))
+        self.prior_scale_common = 1.0
         self.Pinv = np.array([np.linalg.inv(np.asarray(mp.prior_cov, float)) if mp.prior_cov is not None else np.zeros((3, 3))
                               for mp in maps])
 
@@ -443,11 +445,20 @@ def _variance_components(pb, theta, m, s2, k2, St, Stm, Smm, parts):
     ep = pb.prior_residuals(theta)
     idx = np.nonzero(pb.has_prior)[0]
     if len(idx):
-        q = sum(float(ep[i] @ pb.Pinv[i] @ ep[i]) for i in idx)
-        rp = sum(3.0 - float(np.sum(pb.Pinv[i] / k2[i] * St[3 * i:3 * i + 3, 3 * i:3 * i + 3])) for i in idx)
-        if rp > 0.3:
-            # kappa^2 = sum_i theta_i^T P_i^-1 theta_i / sum_i r_i  (one component for all priors)
-            new_k2[idx] = max(PRIOR_SCALE_MIN, q / rp)
+        # Priors with a common scale and Student-t tails (EM / iteratively reweighted, Lange,
+        # Little & Taylor 1989): kappa_i^2 = kappa^2 / w_i with
+        #   w_i = (nu + 3) / (nu + d_i^2 / kappa^2),   d_i^2 = theta_i^T P_i^-1 theta_i,
+        #   kappa^2 = sum_i w_i d_i^2 / sum_i r_i      (r_i the prior groups' redundancy)
+        # A start pose far off its map (a 0.2 rad heading error) loses weight instead of
+        # pulling every map's anchoring; the others keep the weight their filters give them.
+        d2 = np.array([float(ep[i] @ pb.Pinv[i] @ ep[i]) for i in idx])
+        rp = np.array([3.0 - float(np.sum(pb.Pinv[i] / k2[i] * St[3 * i:3 * i + 3, 3 * i:3 * i + 3])) for i in idx])
+        w = pb.prior_scale_common / k2[idx]
+        if rp.sum() > 0.3:
+            pb.prior_scale_common = max(PRIOR_SCALE_MIN, float(np.sum(w * d2) / rp.sum()))
+        kc2 = pb.prior_scale_common
+        w = (PRIOR_NU + 3.0) / (PRIOR_NU + d2 / kc2)
+        new_k2[idx] = np.maximum(PRIOR_SCALE_MIN, kc2 / w)
     return new_s2, new_k2
 
 
