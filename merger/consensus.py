@@ -97,11 +97,10 @@ def prepare(post: LocalPosterior, sources=None) -> Prepared:
     mu = solver.mean(post.xi)
     N = len(post.ids)
     blocks = solver.marginals([0] + [3 + 2 * k for k in range(N)], [3] + [2] * N)
-    prior = None
     covs = np.array(blocks[1:]).reshape(N, 2, 2)
-    if post.frame == "world":
-        prior = frame_covariance(solver, mu, covs) if N >= 2 else None
-    mi = joint.MapInput(post.robot, post.ids, mu[3:].reshape(-1, 2), covs, prior)
+    fcov = frame_covariance(solver, mu, covs) if N >= 2 else None
+    prior = fcov if post.frame == "world" else None
+    mi = joint.MapInput(post.robot, post.ids, mu[3:].reshape(-1, 2), covs, prior, fcov)
     src = frozenset(sources) if sources else frozenset([post.robot])
     return Prepared(post=post, mu=mu, pose_cov=blocks[0], map_input=mi, sources=src)
 

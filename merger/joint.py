@@ -77,6 +77,7 @@ class MapInput:
     means: np.ndarray                    # (N, 2)
     covs: np.ndarray                     # (N, 2, 2) marginal covariance of each landmark
     prior_cov: np.ndarray | None = None  # 3x3 P_i: a prior N(0, P_i) on T_ref_i (world frame); None: free
+    frame_cov: np.ndarray | None = None  # 3x3: the map's own frame uncertainty (a free map's offset adds it)
     _pos: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -371,7 +372,7 @@ def fit(maps: list[MapInput], *, extra_ids=(), estimate_scales: bool = True, pri
     if not maps:
         raise ValueError("no maps")
     if not priors:
-        maps = [MapInput(mp.name, mp.ids, mp.means, mp.covs, None) for mp in maps]
+        maps = [MapInput(mp.name, mp.ids, mp.means, mp.covs, None, mp.frame_cov) for mp in maps]
     names = tuple(mp.name for mp in maps)
     if len(set(names)) != len(names):
         raise ValueError(f"a map given twice: {names}")
@@ -380,8 +381,10 @@ def fit(maps: list[MapInput], *, extra_ids=(), estimate_scales: bool = True, pri
     theta, m = _initial(pb, maps)
     M = len(maps)
     s2, k2 = np.ones(M), np.ones(M)
-    # Gauss-Newton to convergence with unit scales, then steps interleaved with variance
-    # component updates until both the estimate and the scales are stable.
+    if estimate_scales:
+        k2 = _robust_start(pb, theta, m, s2)
+    # Gauss-Newton to convergence, then steps interleaved with variance component updates
+    # until both the estimate and the scales are stable.
     theta, m, Hred, parts, iters, converged = _gauss_newton(pb, theta, m, s2, k2)
     if estimate_scales:
         for _outer in range(max_outer):
@@ -402,14 +405,76 @@ def fit(maps: list[MapInput], *, extra_ids=(), estimate_scales: bool = True, pri
         St_ex = pb.covariance(H_ex, parts_ex)[0]
     else:
         St_ex = St
+    red = _redundancy(pb, s2, St, Stm, Smm, parts)
+    St = _with_frame_uncertainty(St, theta, maps, gauge)
     e, _, _ = pb.residuals(theta, m)
     q = np.einsum("ki,kij,kj->k", e, pb.Ci, e)
     chi2 = np.bincount(pb.om, weights=q, minlength=M)
     nl = np.bincount(pb.om, minlength=M)
-    red = _redundancy(pb, s2, St, Stm, Smm, parts)
     return JointFit(names=names, T=theta, cov=St, gauge=None if gauge is None else names[gauge], landmark_ids=pb.L,
                     landmarks=m, landmark_cov=Smm, shape_scale=s2, prior_scale=k2, chi2=chi2, redundancy=red, cov_excess=St_ex,
                     n_landmarks=nl, iterations=iters, converged=converged)
+
+
+def _robust_start(pb: _Problem, theta, m, s2) -> np.ndarray:
+    """Initial prior weights of the Student-t iteration, from leave-one-out (robust start).
+
+    Started from equal weights, one start pose far off its map pulls the others' offsets off
+    their priors too, and the iteration settles with everybody inflated (masking). So each
+    world map's prior is first checked against the others': the fit without that prior gives
+    theta_i and d_i^2 = theta_i^T (P_i + Sigma_ii)^-1 theta_i, and the iteration starts from
+    w_i = (nu + 3) / (nu + d_i^2), i.e. kappa_i^2 = 1 / w_i (the filters' own scale)."""
+    k2 = np.ones(pb.M)
+    idx = np.nonzero(pb.has_prior)[0]
+    if len(idx) < 3:
+        return k2
+    for i in idx:
+        keep = pb.has_prior.copy()
+        pb.has_prior = keep.copy()
+        pb.has_prior[i] = False
+        try:
+            th, _m, H, parts, _it, _ok = _gauss_newton(pb, theta, m, s2, np.ones(pb.M), max_iter=10)
+            St = pb.covariance(H, parts)[0]
+        except GeometryError:
+            pb.has_prior = keep
+            continue
+        pb.has_prior = keep
+        e = th[i].copy()
+        e[2] = wrap_angle(e[2])
+        d2 = float(e @ np.linalg.solve(np.linalg.inv(pb.Pinv[i]) + St[3 * i:3 * i + 3, 3 * i:3 * i + 3], e))
+        k2[i] = (PRIOR_NU + d2) / (PRIOR_NU + 3.0)
+    return np.maximum(k2, PRIOR_SCALE_MIN)
+
+
+def _with_frame_uncertainty(St: np.ndarray, theta: np.ndarray, maps: list[MapInput], gauge: int | None) -> np.ndarray:
+    """The covariance of the offsets between the maps' *frames*, from that of their landmarks.
+
+    The least squares places the maps' landmarks; a free map's frame (its start frame) sits
+    in its map with the posterior's own frame uncertainty F_i (``frame_cov``), a rigid error
+    that moves all its landmarks alike and that no comparison of landmarks can see. With
+    T_ref_i = T_ref,map_ref (+) T_map_ref,map_i (+) T_map_i,i to first order:
+        Sigma_theta_ij += J_ref,i F_ref J_ref,j^T  (the gauge map's own error, common to all)
+        Sigma_theta_ii += J_i F_i J_i^T            (J_i = blockdiag(R_i, 1), right composition)
+    with J_ref,i = [[1, 0, -y_i], [0, 1, x_i], [0, 0, 1]] (left composition). World maps are
+    anchored by their priors instead: nothing is added for them."""
+    St = St.copy()
+    free = [i for i, mp in enumerate(maps) if mp.prior_cov is None and i != gauge and mp.frame_cov is not None]
+    for i in free:
+        Ji = np.eye(3)
+        Ji[:2, :2] = rot(theta[i, 2])
+        St[3 * i:3 * i + 3, 3 * i:3 * i + 3] += Ji @ np.asarray(maps[i].frame_cov, float) @ Ji.T
+    if gauge is not None and maps[gauge].frame_cov is not None:
+        Fg = np.asarray(maps[gauge].frame_cov, float)
+        Jl = {}
+        for i in range(len(maps)):
+            if i != gauge:
+                J = np.eye(3)
+                J[0, 2], J[1, 2] = -theta[i, 1], theta[i, 0]
+                Jl[i] = J
+        for i in Jl:
+            for j in Jl:
+                St[3 * i:3 * i + 3, 3 * j:3 * j + 3] += Jl[i] @ Fg @ Jl[j].T
+    return 0.5 * (St + St.T)
 
 
 def _redundancy(pb: _Problem, s2, St, Stm, Smm, parts) -> np.ndarray:
@@ -453,12 +518,12 @@ def _variance_components(pb, theta, m, s2, k2, St, Stm, Smm, parts):
         # pulling every map's anchoring; the others keep the weight their filters give them.
         d2 = np.array([float(ep[i] @ pb.Pinv[i] @ ep[i]) for i in idx])
         rp = np.array([3.0 - float(np.sum(pb.Pinv[i] / k2[i] * St[3 * i:3 * i + 3, 3 * i:3 * i + 3])) for i in idx])
-        w = pb.prior_scale_common / k2[idx]
+        # E-step (weights at the current scale, which starts at the filters' own claim, 1),
+        # then M-step (the scale given the weights)
+        w = (PRIOR_NU + 3.0) / (PRIOR_NU + d2 / pb.prior_scale_common)
         if rp.sum() > 0.3:
             pb.prior_scale_common = max(PRIOR_SCALE_MIN, float(np.sum(w * d2) / rp.sum()))
-        kc2 = pb.prior_scale_common
-        w = (PRIOR_NU + 3.0) / (PRIOR_NU + d2 / kc2)
-        new_k2[idx] = np.maximum(PRIOR_SCALE_MIN, kc2 / w)
+        new_k2[idx] = np.maximum(PRIOR_SCALE_MIN, pb.prior_scale_common / w)
     return new_s2, new_k2
 
 

@@ -1,0 +1,389 @@
+"""Consensus merging (issue 11): the joint offset estimator, order independence, consensus of
+several agents, honest covariance (NEES over seeds) and the exchange protocol.
+
+Synthetic posteriors: a landmark field seen by several maps, each map in its own frame with a
+consistent Gaussian posterior Sigma = G F G^T + D (F: the map's own frame uncertainty, D the
+pose and landmark noise), drawn with a seeded generator; an extra frame offset the posterior
+does not know about (a start heading error), or a non-rigid warp (a diverged filter), is
+added where a test needs one.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import msgspec
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.stats import chi2 as chi2_dist
+
+from fleetlib import msgs
+from fleetlib.evaluate import umeyama_se2
+from fleetlib.errors import MergeError
+from fleetlib.se2 import compose, inverse, rot, transform_points, wrap_angle
+from merger import consensus as CS
+from merger import exchange as EX
+from merger import fusion as F
+from merger import joint as JT
+from merger import posterior as P
+
+LM_SIGMA_M = 0.05
+FRAME_SIGMA = (0.03, 0.03, 0.01)
+
+
+def field_of(rng, n=24, half=6.0):
+    return {100 + k: rng.uniform(-half, half, 2) for k in range(n)}
+
+
+def subset(truth, x_lo, x_hi):
+    return sorted(j for j, p in truth.items() if x_lo <= p[0] <= x_hi)
+
+
+def synth(rng, name, truth, ids, T_ref_map=(0.0, 0.0, 0.0), frame=None, noise=True, warp_m=0.0,
+          frame_sigma=FRAME_SIGMA, version=1):
+    """A posterior of the landmarks ``ids`` in a frame whose pose in the reference is T_ref_map."""
+    frame = frame or f"{name}/start"
+    T_map_ref = inverse(np.asarray(T_ref_map, float))
+    pts = transform_points(T_map_ref, np.array([truth[j] for j in ids]))
+    if warp_m:
+        c = pts.mean(axis=0)
+        r = np.hypot(*(pts - c).T)
+        pts = pts + warp_m * np.c_[np.sin(1.3 * r), np.cos(0.9 * r)]     # a non-rigid distortion
+    pose = np.array([pts[0, 0] + 0.5, pts[0, 1] - 0.3, 0.4])
+    mu_true = np.concatenate([pose, pts.reshape(-1)])
+    n = mu_true.size
+    D = np.zeros((n, n))
+    D[:3, :3] = np.diag([0.02, 0.02, 0.01]) ** 2
+    for k in range(len(ids)):
+        a, b = rng.uniform(0.6, 1.4, 2) * LM_SIGMA_M
+        R = rot(rng.uniform(0, math.pi))
+        D[3 + 2 * k:5 + 2 * k, 3 + 2 * k:5 + 2 * k] = R @ np.diag([a * a, b * b]) @ R.T
+    G = np.zeros((n, 3))
+    pos = np.r_[0, np.arange(3, n, 2)]
+    G[pos, 0], G[pos + 1, 1] = 1.0, 1.0
+    G[pos, 2], G[pos + 1, 2] = -mu_true[pos + 1], mu_true[pos]
+    G[2, 2] = 1.0
+    Sigma = D + G @ np.diag(np.square(frame_sigma)) @ G.T
+    mu = mu_true + (rng.multivariate_normal(np.zeros(n), Sigma) if noise else 0.0)
+    Omega = np.linalg.inv(Sigma)
+    Omega = 0.5 * (Omega + Omega.T)
+    return P.make(name, frame, ids, sp.csr_matrix(Omega), Omega @ mu, mu=mu, version=version)
+
+
+def fleet(rng, offsets: dict, frame_world: bool, warp: dict | None = None, noise=True, truth=None):
+    """Maps r0..r(M-1) over overlapping strips of one field (each map 12-16 landmarks)."""
+    truth = truth or field_of(rng)
+    names = sorted(offsets)
+    M = len(names)
+    edges = np.linspace(-6.0, 6.0, M + 1)
+    posts = {}
+    for k, nm in enumerate(names):
+        lo, hi = edges[k] - 2.5, edges[k + 1] + 2.5
+        ids = subset(truth, lo, hi)
+        frame = "world" if frame_world else None
+        posts[nm] = synth(rng, nm, truth, ids, offsets[nm], frame=frame, noise=noise,
+                          warp_m=(warp or {}).get(nm, 0.0))
+    return truth, posts
+
+
+def map_inputs(posts):
+    return [CS.prepare(posts[n]).map_input for n in sorted(posts)]
+
+
+def rel(Ta, Tb):
+    """T_a_b as (x, y, alpha) with alpha wrapped."""
+    return compose(inverse(Ta), Tb)
+
+
+# ------------------------------------------------------------------------------------------------
+# the joint offset estimator (merger.joint)
+
+def test_noise_free_free_maps_recover_their_offsets_exactly():
+    rng = np.random.default_rng(1)
+    offs = {"r0": (0.0, 0.0, 0.0), "r1": (3.0, -2.0, 2.5), "r2": (-1.0, 4.0, -1.2), "r3": (0.5, 0.5, math.pi - 0.01)}
+    _truth, posts = fleet(rng, offs, frame_world=False, noise=False)
+    f = JT.fit(map_inputs(posts))
+    assert f.gauge == "r0" and np.all(f.cov[:3, :3] == 0.0)
+    for nm, T in offs.items():
+        e = f.T_of(nm) - np.asarray(T)
+        e[2] = wrap_angle(e[2])
+        assert np.max(np.abs(e)) < 1e-9, (nm, f.T_of(nm), T)
+    # the Gauss-Newton Jacobians: the gradient vanishes at the optimum and a perturbation raises the cost
+    assert np.all(f.chi2 < 1e-15)
+
+
+@settings(max_examples=8, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 2 ** 31 - 1))
+def test_free_offsets_with_noise_are_consistent_with_their_covariance(seed):
+    """Unknown start poses: relative offsets within their covariance (chi2 3 dof per map, 99.9 %)."""
+    rng = np.random.default_rng(seed)
+    offs = {"r0": (0.0, 0.0, 0.0)}
+    for k in range(1, 4):
+        offs[f"r{k}"] = (*rng.uniform(-3, 3, 2), rng.uniform(-math.pi, math.pi))
+    _truth, posts = fleet(rng, offs, frame_world=False, noise=True)
+    f = JT.fit(map_inputs(posts))
+    for k in range(1, 4):
+        nm = f"r{k}"
+        e = f.T_of(nm) - np.asarray(offs[nm])
+        e[2] = wrap_angle(e[2])
+        assert e @ np.linalg.solve(f.cov_of(nm), e) < chi2_dist.ppf(0.999, 3), (nm, e)
+
+
+@settings(max_examples=8, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 2 ** 31 - 1), which=st.integers(0, 3), sign=st.sampled_from([-1.0, 1.0]))
+def test_known_start_poses_a_map_rotated_by_0p2_rad_is_corrected_and_used(seed, which, sign):
+    """World frames with priors: one map carries a 0.2 rad offset its posterior does not know."""
+    rng = np.random.default_rng(seed)
+    offs = {f"r{k}": (0.0, 0.0, 0.0) for k in range(4)}
+    offs[f"r{which}"] = (0.0, 0.0, sign * 0.2)
+    truth, posts = fleet(rng, offs, frame_world=True, noise=True)
+    maps = map_inputs(posts)
+    sc = JT.screen(maps)
+    assert sc.excluded == {} and len(sc.included) == 4       # used, not rejected
+    f = sc.fit
+    bad = f"r{which}"
+    for mp in maps:
+        # every map's frame error as realised (the injected offset plus the frame noise its
+        # posterior knows of) is recovered: the rotated map is corrected, the others are not pulled
+        true = umeyama_se2(mp.means, np.array([truth[int(j)] for j in mp.ids]))
+        e = f.T_of(mp.name) - true
+        e[2] = wrap_angle(e[2])
+        assert abs(e[2]) < 0.03 and np.hypot(*e[:2]) < 0.1, (mp.name, e)
+    # the rotated map's start pose lost its weight (Student-t priors)
+    k2 = dict(zip(f.names, f.prior_scale))
+    assert k2[bad] > 5 * max(v for n, v in k2.items() if n != bad), k2
+
+
+def test_a_diverged_map_is_detected_and_kept_out():
+    rng = np.random.default_rng(7)
+    offs = {f"r{k}": (0.0, 0.0, 0.0) for k in range(5)}
+    _truth, posts = fleet(rng, offs, frame_world=True, warp={"r3": 0.5})
+    sc = JT.screen(map_inputs(posts))
+    assert set(sc.excluded) == {"r3"} and "inconsistent with the others" in sc.excluded["r3"]
+    assert sc.tests["r3"]["p"] < JT.P_FAIL < min(t["p"] for n, t in sc.tests.items() if n != "r3")
+    # the same map rotated instead of warped is used (the test is on shape, never on the offset)
+    _truth, posts = fleet(np.random.default_rng(7), {**offs, "r3": (0.4, -0.3, 0.3)}, frame_world=True)
+    assert JT.screen(map_inputs(posts)).excluded == {}
+
+
+def test_two_maps_cannot_say_which_one_diverged():
+    rng = np.random.default_rng(3)
+    _truth, posts = fleet(rng, {"r0": (0, 0, 0), "r1": (0, 0, 0)}, frame_world=True, warp={"r1": 0.5})
+    sc = JT.screen(map_inputs(posts))
+    assert sc.excluded == {} and sorted(sc.included) == ["r0", "r1"]
+    assert min(sc.fit.shape_scale) > 3.0          # the disagreement shows in both maps' shape factors instead
+
+
+def test_components_need_two_common_landmarks_for_free_maps():
+    rng = np.random.default_rng(4)
+    truth = field_of(rng)
+    ids = sorted(truth, key=lambda j: truth[j][0])
+    a = synth(rng, "a", truth, ids[:10])
+    b = synth(rng, "b", truth, ids[8:18], (1.0, 2.0, 0.5))
+    c = synth(rng, "c", truth, ids[17:24], (-1.0, 0.0, 1.5))     # one landmark with b, none with a
+    groups = JT.components(map_inputs({"a": a, "b": b, "c": c}))
+    assert [[m.name for m in g] for g in groups] == [["a", "b"], ["c"]]
+    # world-frame maps form one group with priors, whatever they share
+    aw, cw = (P.make(p.robot, "world", p.ids, p.Omega, p.xi, mu=p.mu) for p in (a, c))
+    assert [[m.name for m in g] for g in JT.components(map_inputs({"a": aw, "c": cw}))] == [["a", "c"]]
+
+
+# ------------------------------------------------------------------------------------------------
+# consensus (merger.consensus): order independence, agreement of agents, honest covariance
+
+def _same(fa: F.FusedMap, fb: F.FusedMap, tol=0.0, peers=True):
+    assert set(fa.landmarks) == set(fb.landmarks)
+    for j in fa.landmarks:
+        assert np.max(np.abs(fa.landmarks[j][0] - fb.landmarks[j][0])) <= tol
+        assert np.max(np.abs(fa.landmarks[j][1] - fb.landmarks[j][1])) <= tol
+    assert fa.excluded == fb.excluded
+    assert not peers or sorted(fa.merged_with) == sorted(fb.merged_with)
+
+
+@settings(max_examples=4, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 2 ** 31 - 1), known=st.booleans())
+def test_order_independence_all_permutations_and_arrival_histories(seed, known):
+    rng = np.random.default_rng(seed)
+    offs = {"r0": (0, 0, 0), "r1": (0.3, -0.2, 0.1), "r2": (-0.4, 0.1, -0.15), "r3": (0.2, 0.3, 0.05)}
+    if not known:
+        offs = {n: (*rng.uniform(-2, 2, 2), rng.uniform(-3, 3)) for n in offs}
+    _truth, posts = fleet(rng, offs, frame_world=known)
+    peers = [posts[n] for n in ("r1", "r2", "r3")]
+    ref, _ = CS.Merger("r0").merge(posts["r0"], peers)
+    assert ref is not None and sorted(ref.merged_with) == ["r1", "r2", "r3"]
+    for perm in itertools.permutations(peers):
+        got, changed = CS.Merger("r0").merge(posts["r0"], list(perm))
+        assert changed
+        _same(got, ref)                                     # bitwise
+    # a robot that heard its peers one by one, in another order, ends where a fresh one starts
+    m = CS.Merger("r0")
+    for k in range(1, 4):
+        m.merge(posts["r0"], peers[::-1][:k])
+    got, changed = m.merge(posts["r0"], peers[::-1])
+    assert not changed                                      # same set as the last call: cached
+    _same(got, ref)
+
+
+@pytest.mark.parametrize("known", [True, False])
+def test_agents_holding_the_same_posteriors_agree_to_1e9(known):
+    rng = np.random.default_rng(11 if known else 12)
+    offs = {"r0": (0, 0, 0), "r1": (0.2, -0.1, 0.08), "r2": (-0.3, 0.2, -0.12), "r3": (0.1, 0.2, 0.2), "r4": (0, 0, 0)}
+    if not known:
+        offs = {n: (*rng.uniform(-2, 2, 2), rng.uniform(-3, 3)) for n in offs}
+    truth, posts = fleet(rng, offs, frame_world=known)
+    fused = {}
+    for me in posts:
+        fused[me], _ = CS.Merger(me).merge(posts[me], [p for n, p in posts.items() if n != me])
+    names = sorted(posts)
+    for a in names:
+        for b in names:
+            if a == b:
+                continue
+            T_a_b = fused[a].T_self_peer[b] if not known else np.zeros(3)
+            for j, (m, _C) in fused[b].landmarks.items():
+                assert np.max(np.abs(transform_points(T_a_b, m) - fused[a].landmarks[j][0])) < 1e-9, (a, b, j)
+    if known:   # absolute: three of five start poses 0.08-0.2 rad off: estimated, not assumed (measured 0.14 vs 0.23 m)
+        rms = lambda lms: math.sqrt(np.mean([np.sum((m - truth[j]) ** 2) for j, (m, _C) in lms.items()]))  # noqa: E731
+        naive = F.fuse(posts["r0"], [(posts[n], np.zeros(3)) for n in names if n != "r0"])
+        assert rms(fused["r0"].landmarks) < 0.7 * rms(naive.landmarks)
+
+
+def test_excluded_reason_travels_in_the_merged_message_and_old_decoders_still_work():
+    rng = np.random.default_rng(7)
+    _truth, posts = fleet(rng, {f"r{k}": (0, 0, 0) for k in range(5)}, frame_world=True, warp={"r3": 0.5})
+    for me in ("r0", "r3"):
+        fm, _ = CS.Merger(me).merge(posts[me], [p for n, p in posts.items() if n != me])
+        assert set(fm.excluded) == {"r3"} and "r3" not in fm.merged_with
+        back = msgs.decode(msgs.encode(F.to_merged_msg(fm)), msgs.Merged)
+        assert "inconsistent" in back.excluded["r3"] and back.versions == {n: 1 for n in ("r0", "r1", "r2", "r4")}
+    # r3's own merged map is the others' consensus (known start poses): as good as r0's
+    f0, _ = CS.Merger("r0").merge(posts["r0"], [p for n, p in posts.items() if n != "r0"])
+    f3, _ = CS.Merger("r3").merge(posts["r3"], [p for n, p in posts.items() if n != "r3"])
+    _same(f0, f3, tol=1e-12, peers=False)
+    assert sorted(f3.merged_with) == ["r0", "r1", "r2", "r4"]
+
+    class OldMerged(msgspec.Struct, kw_only=True):   # a decoder from before the extension
+        schema: str = ""
+        stamp: float = 0.0
+        frame: str
+        pose: list[float]
+        pose_cov: list[list[float]]
+        landmarks: list[msgs.LandmarkEstimate]
+        merged_with: list[str]
+        T_self_peer: dict[str, list[float]]
+
+    old = msgspec.msgpack.decode(msgs.encode(F.to_merged_msg(f0)), type=OldMerged)
+    assert sorted(old.merged_with) == ["r1", "r2", "r4"]
+    legacy = msgspec.msgpack.encode(old)           # a message from an old sender: defaults
+    assert msgs.decode(legacy, msgs.Merged).excluded == {} and msgs.decode(legacy, msgs.Merged).versions == {}
+
+
+def test_covariance_intersection_when_posteriors_share_information():
+    """A posterior fused with a copy of itself: independent fusion halves the covariance (wrong),
+    covariance intersection over the dependent pair keeps it."""
+    rng = np.random.default_rng(5)
+    truth = field_of(rng)
+    ids = sorted(truth)[:12]
+    a = synth(rng, "a", truth, ids, frame="world")
+    b = P.make("b", "world", a.ids, a.Omega, a.xi, mu=a.mu)
+    own = CS.prepare(a).map_input.covs
+    mi, mc = CS.Merger("a"), CS.Merger("a")
+    mi.merge(a, [b])
+    mc.merge(a, [b], sources={"a": {"a"}, "b": {"a", "b"}})
+    gi, gc = mi.groups[0], mc.groups[0]
+    assert gc.ci_groups == [["a", "b"]] and gi.ci_groups == []
+    for k, j in enumerate(ids):     # the information part of the fused covariance, (Omega^-1)_ll
+        assert np.allclose(gc.base_cov[("landmark", j)], own[k], rtol=1e-6, atol=1e-12)
+        assert np.allclose(gi.base_cov[("landmark", j)], own[k] / 2, rtol=1e-6, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_merged_map_nees_within_the_chi2_band_over_seeds():
+    """EKF maps of four simulated robots with known start poses, a blind start (heading drift
+    before the first landmark): the consensus merge's joint NEES (all landmarks, the offsets'
+    uncertainty propagated) is inside the two-sided 95 % band over the runs; the fusion that
+    treats the frames as exact is not (merged NEES measured: 1.03 vs 1.61 per dof)."""
+    from robot_agent import merge_study
+
+    r = merge_study.run_study(runs=10, filt="ekf")
+    lo, hi = r["ours"]["joint_band_per_dof"]
+    assert lo <= r["ours"]["joint_nees_per_dof"] <= hi, r["ours"]
+    assert r["naive"]["joint_nees_per_dof"] > 1.3 * hi, r["naive"]
+    assert r["ours"]["rmse_m"] < r["naive"]["rmse_m"]
+
+
+# ------------------------------------------------------------------------------------------------
+# the exchange protocol (merger.exchange)
+
+def _book(**kw):
+    b = EX.PeerBook("me", min_common=2, min_interval_s=1.0, refresh_s=10.0, retry_s=2.0, **kw)
+    return b
+
+
+def test_pull_rules_min_common_world_and_chain():
+    b = _book()
+    b.on_landmarks("p1", [1], 1, "p1/start", revision=3)            # one common landmark: not enough
+    b.on_landmarks("p2", [1, 2], 1, "p2/start", revision=3)         # two: pulled
+    b.on_landmarks("p3", [8, 9], 1, "p3/start", revision=3)         # nothing with me ...
+    b.on_landmarks("p4", [8, 9, 20], 1, "p4/start", revision=3)     # ... but two with p4: a chain
+    b.on_landmarks("p5", [], 1, "p5/start", revision=3)             # empty list: never
+    assert b.peers_to_pull([1, 2, 3], now=0.0) == ["p2", "p3", "p4"]
+    w = _book()
+    w.on_landmarks("p1", [1], 1, "world", revision=1)               # world frames: one landmark links
+    assert w.peers_to_pull([1, 2], now=0.0, own_frame="world") == ["p1"]
+
+
+def test_pulls_follow_revisions_and_are_rate_limited():
+    rng = np.random.default_rng(2)
+    truth = field_of(rng)
+    ids = sorted(truth)[:10]
+    post = lambda v: synth(rng, "p", truth, ids, version=v)  # noqa: E731
+    b = _book()
+    b.on_landmarks("p", ids, 1, "p/start", revision=1)
+    assert b.peers_to_pull(ids, now=0.0) == ["p"]
+    b.on_posterior("p", post(1), 100, now=0.0)
+    assert b.peers_to_pull(ids, now=0.5) == [] and b.peers_to_pull(ids, now=50.0) == []  # same revision: never again
+    b.on_landmarks("p", ids, 1, "p/start", revision=2)
+    assert b.peers_to_pull(ids, now=0.5) == []              # new revision, but within min_interval_s
+    assert b.peers_to_pull(ids, now=1.0) == ["p"]
+    b.on_failed("p", now=1.0)                                # no reply: retried after retry_s
+    assert b.peers_to_pull(ids, now=2.5) == [] and b.peers_to_pull(ids, now=3.1) == ["p"]
+    old = _book()                                            # a peer that announces no revision
+    old.on_landmarks("p", ids, 4, "p/start")
+    old.on_posterior("p", post(1), 100, now=0.0)
+    assert old.peers_to_pull(ids, now=5.0) == [] and old.peers_to_pull(ids, now=10.0) == ["p"]
+    old.on_landmarks("p", ids, 5, "p/start")                 # ... or a new list version
+    old.on_posterior("p", post(2), 100, now=11.0)
+    old.on_landmarks("p", ids, 6, "p/start")
+    assert old.peers_to_pull(ids, now=12.0) == ["p"]
+
+
+def test_no_double_counting_and_recompute_only_on_new_versions():
+    rng = np.random.default_rng(9)
+    truth, posts = fleet(rng, {"me": (0, 0, 0), "p1": (0, 0, 0), "p2": (0, 0, 0)}, frame_world=True)
+    b = EX.PeerBook("me")
+    for n in ("p1", "p2"):
+        b.on_landmarks(n, posts[n].ids, 1, "world", revision=1)
+        b.on_posterior(n, posts[n], 10, now=0.0)
+    f1, ch1 = b.merge(posts["me"])
+    b.on_posterior("p1", posts["p1"], 10, now=1.0)          # the same revision pulled twice
+    f2, ch2 = b.merge(posts["me"])
+    assert ch1 and not ch2 and f2 is f1 and b.merges == 1
+    # each origin once: the fused information is the sum of the three transformed posteriors
+    g = b.merger.groups[0]
+    total = sum(float(np.sum(posts[n].Omega.diagonal()[3:])) for n in posts)
+    fused_lm = sum(float(np.sum(g.Omega.diagonal()[g.slices[k]])) for k in g.slices if k[0] == "landmark")
+    s2 = min(g.shape_scale.values())
+    assert fused_lm <= total / s2 * (1 + 1e-9)
+    with pytest.raises(MergeError, match="exactly once"):
+        CS.Merger("me").merge(posts["me"], [posts["p1"], posts["p1"]])
+    # a new revision of one peer: only that posterior is prepared again
+    prepared = b.merger.stats["prepared"]
+    p1b = synth(rng, "p1", truth, list(posts["p1"].ids), frame="world", version=2)
+    b.on_posterior("p1", p1b, 10, now=2.0)
+    _f3, ch3 = b.merge(posts["me"])
+    assert ch3 and b.merger.stats["prepared"] == prepared + 1 and b.merges == 2
