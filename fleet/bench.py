@@ -4,6 +4,8 @@
 - ``consistency``: Monte-Carlo NEES, error and time of the filter variants (robot_agent.study).
 - ``sim``: simulator real-time factor and CPU per robot (sim_server.bench).
 - ``ros2``: the ROS 2 bridge's conversion cost per sample (ros2_bridge.bench).
+- ``merge``: one agent's merge cycle CPU, before and after consensus merging, and the NEES of
+  merged maps over seeded runs (robot_agent.merge_study).
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ def _print(result: dict, as_json: bool) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="fleet bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", choices=["seif", "consistency", "sim", "ros2"])
+    ap.add_argument("what", choices=["seif", "consistency", "sim", "ros2", "merge"])
     ap.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     ap.add_argument("--counts", default="10,100,1000,2000,10000", help="seif: landmark counts (the EKF runs up to --ekf-max)")
     ap.add_argument("--ekf-max", type=int, default=2000, help="seif: largest map for the EKF")
@@ -70,6 +72,22 @@ def main(argv: list[str] | None = None) -> int:
 
         result = ros2_bench.run(rest)
         rest = []
+    elif args.what == "merge":
+        from robot_agent import merge_study
+
+        _progress("merge cases (two posteriors, 10-200 landmarks)")
+        cases = merge_study.bench_cases()
+        cycle = []
+        for n in (3, 5, 10):
+            _progress(f"one agent's merge cycle, {n} robots")
+            cycle.append(merge_study.bench_merge(robots=n, cycles=6, progress=_progress))
+        nees = {}
+        for filt in ("ekf", "seif"):
+            _progress(f"merged-map NEES, {filt}, {args.runs} runs")
+            nees[filt] = merge_study.run_study(runs=args.runs, filt=filt)
+            nees[filt + "_heading_error_0.2"] = merge_study.run_study(runs=args.runs, filt=filt,
+                                                                      heading_error_rad={"r1": 0.2})
+        result = {"cases": cases, "agent_cycle": cycle, "nees": nees}
     else:
         from sim_server import bench as sim_bench
 

@@ -131,7 +131,7 @@ def frame_covariance(solver: Solver, mu: np.ndarray, covs: np.ndarray) -> np.nda
         return None
     Wf = np.zeros((3, n))
     Wf[:, 3:] = (Winv @ np.swapaxes(DG, 1, 2).transpose(1, 0, 2).reshape(3, -1))  # W = (G^T D G)^-1 G^T D
-    X = solver.lu.solve(Wf.T)                             # Sigma W^T
+    X = solver.solve(Wf.T)                             # Sigma W^T
     P = Wf @ X
     P = 0.5 * (P + P.T)
     try:
@@ -229,7 +229,7 @@ def _fuse(preps: list[Prepared], T: dict, s2: dict, Sigma_theta: np.ndarray, fra
         for i in g:
             # covariance intersection with equal weights inside a group of dependent posteriors
             weight[i] = 1.0 / len(g)
-    Omega = sp.csr_matrix((n, n))
+    rows, cols, vals = [], [], []
     xi = np.zeros(n)
     B = np.zeros((n, 3 * len(preps)))
     for i, p in enumerate(preps):
@@ -242,21 +242,25 @@ def _fuse(preps: list[Prepared], T: dict, s2: dict, Sigma_theta: np.ndarray, fra
         for j in post.ids:
             s = slices[("landmark", int(j))].start
             target += [s, s + 1]
-        Msel = sp.csr_matrix((np.ones(post.n), (np.arange(post.n), np.array(target))), shape=(post.n, n))
-        # Omega = sum_i M_i^T Omega_i' M_i,  xi = sum_i M_i^T xi_i'   (E9, exact collapse)
-        Omega = Omega + w * (Msel.T @ Om_t @ Msel)
-        xi = xi + w * (Msel.T @ xi_t)
-        mu_t = np.asarray(p.mu, dtype=float).copy()
-        mu_t = rotation_apply(mu_t, Ti)
+        target = np.asarray(target, dtype=np.int64)
+        # Omega = sum_i M_i^T Omega_i' M_i,  xi = sum_i M_i^T xi_i'   (E9, exact collapse; M_i maps the
+        # origin's variables to the fused ones, so M_i^T X M_i is X with rows and columns renamed)
+        C = Om_t.tocoo()
+        rows.append(target[C.row])
+        cols.append(target[C.col])
+        vals.append(w * C.data)
+        np.add.at(xi, target, w * xi_t)
+        mu_t = rotation_apply(np.asarray(p.mu, dtype=float), Ti)
         G = _state_jacobian(mu_t, Ti[:2])
         # B_i = M_i^T Omega_i' G_i  (so that d mu / d theta_i = Omega^-1 B_i)
-        B[:, 3 * i:3 * i + 3] = w * (Msel.T @ (Om_t @ G))
+        np.add.at(B[:, 3 * i:3 * i + 3], target, w * (Om_t @ G))
+    Omega = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
     Omega = sp.csr_matrix(0.5 * (Omega + Omega.T))
     solver = Solver(Omega)
     # mu = Omega^-1 xi
     mu = solver.mean(xi)
     # K = Omega^-1 B  (3M sparse solves)
-    K = solver.lu.solve(B) if B.shape[1] else np.zeros((n, 0))
+    K = solver.solve(B) if B.shape[1] else np.zeros((n, 0))
     keys = list(slices)
     covs = solver.marginals([slices[k].start for k in keys], [slices[k].stop - slices[k].start for k in keys])
     return Consensus(frame=frame, members=members, included=names, excluded=excluded, T=T_all, T_cov=T_cov_all,
@@ -423,7 +427,7 @@ def joint_landmark_cov(cons: Consensus, ids) -> np.ndarray:
                           for j in ids])
     E = np.zeros((cons.Omega.shape[0], len(idx)))
     E[idx, np.arange(len(idx))] = 1.0
-    S = Solver(cons.Omega).lu.solve(E)[idx, :]
+    S = Solver(cons.Omega).solve(E)[idx, :]
     KL = cons.K[idx]
     S = S + KL @ cons.Sigma_theta @ KL.T
     return 0.5 * (S + S.T)

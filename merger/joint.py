@@ -309,32 +309,39 @@ def _initial(pb: _Problem, maps: list[MapInput]) -> tuple[np.ndarray, np.ndarray
     theta = np.zeros((M, 3))
     placed = [i for i, mp in enumerate(maps) if mp.prior_cov is not None or i == pb.gauge]
     todo = [i for i in range(M) if i not in placed]
+    ids_all = np.unique(np.concatenate([mp.ids for mp in maps])) if M else np.zeros(0, np.int64)
+    pos = {int(j): k for k, j in enumerate(ids_all)}
+
+    def consensus_of(which):
+        """(sum of placed positions, count) per landmark of ``ids_all``."""
+        acc = np.zeros((len(ids_all), 2))
+        cnt = np.zeros(len(ids_all))
+        for i in which:
+            k = np.array([pos[int(j)] for j in maps[i].ids], dtype=np.int64)
+            np.add.at(acc, k, maps[i].means @ rot(theta[i, 2]).T + theta[i, :2])
+            np.add.at(cnt, k, 1.0)
+        return acc, cnt
+
+    acc, cnt = consensus_of(placed)
     while todo:
-        acc: dict[int, list] = {}
-        for i in placed:
-            for j, p in zip(maps[i].ids, maps[i].means):
-                acc.setdefault(int(j), []).append(rot(theta[i, 2]) @ p + theta[i, :2])
-        cons = {j: np.mean(v, axis=0) for j, v in acc.items()}
         for i in todo:
-            common = [k for k, j in enumerate(maps[i].ids) if int(j) in cons]
+            k = np.array([pos[int(j)] for j in maps[i].ids], dtype=np.int64)
+            common = np.nonzero(cnt[k] > 0)[0]
             if len(common) >= MIN_COMMON:
-                P = maps[i].means[common]
-                Q = np.array([cons[int(maps[i].ids[k])] for k in common])
-                w = np.array([2.0 / max(np.trace(maps[i].covs[k]), 1e-300) for k in common])
-                theta[i] = _procrustes(P, Q, w)
+                Q = acc[k[common]] / cnt[k[common], None]
+                w = 2.0 / np.maximum(np.trace(maps[i].covs[common], axis1=1, axis2=2), 1e-300)
+                theta[i] = _procrustes(maps[i].means[common], Q, w)
                 placed.append(i)
                 todo.remove(i)
+                a2, c2 = consensus_of([i])
+                acc, cnt = acc + a2, cnt + c2
                 break
         else:
             raise GeometryError(f"map {maps[todo[0]].name!r} shares fewer than {MIN_COMMON} landmarks with the "
                                 f"others: its offset is not observable")
-    acc = {}
-    lpos = {int(j): k for k, j in enumerate(pb.L)}
-    for i in range(M):
-        for j, p in zip(maps[i].ids, maps[i].means):
-            if int(j) in lpos:
-                acc.setdefault(int(j), []).append(rot(theta[i, 2]) @ p + theta[i, :2])
-    m = np.array([np.mean(acc[int(j)], axis=0) for j in pb.L]).reshape(-1, 2)
+    acc, cnt = consensus_of(range(M))
+    sel = np.array([pos[int(j)] for j in pb.L], dtype=np.int64)
+    m = (acc[sel] / cnt[sel, None]).reshape(-1, 2) if len(sel) else np.zeros((0, 2))
     return theta, m
 
 
@@ -586,11 +593,13 @@ def screen(maps: list[MapInput], p_fail: float = P_FAIL, ratio: float = OVERCONF
     included = list(maps)
     excluded: dict[str, str] = {}
     tests: dict[str, dict] = {}
+    last = None
     while len(included) >= 3 and _connected(included):
         try:
             f = fit(included, priors=False)
         except GeometryError:
             break
+        last = f
         ok = f.redundancy > 0.5
         if np.count_nonzero(ok) < 3:
             break
@@ -614,7 +623,10 @@ def screen(maps: list[MapInput], p_fail: float = P_FAIL, ratio: float = OVERCONF
             f"redundant dof after its best offset, {t['factor']:.1f} times its covariance where the fleet's "
             f"median map shows {s2:.1f} (p = {p:.1e} for at most {ratio:g} times)")
         included = [o for k, o in enumerate(included) if k != i]
-    f = fit(included) if included else None
+    if last is not None and last.names == tuple(mp.name for mp in included) and all(mp.prior_cov is None for mp in included):
+        f = last            # no priors: the shape fit of the last round is the final fit
+    else:
+        f = fit(included) if included else None
     return Screened(fit=f, included=tuple(mp.name for mp in included), excluded=excluded, tests=tests)
 
 

@@ -225,9 +225,13 @@ class Solver:
             raise MergeError(f"information matrix is singular: {e}") from None
         self.n = Omega.shape[0]
 
+    def solve(self, B: np.ndarray) -> np.ndarray:
+        """Omega^-1 B for a vector or a matrix of right-hand sides."""
+        return self.lu.solve(np.asarray(B, dtype=float))
+
     def mean(self, xi: np.ndarray) -> np.ndarray:
         # mu = Omega^-1 xi   (seif.md section 7: one exact sparse solve for mu)
-        return self.lu.solve(np.asarray(xi, dtype=float))
+        return self.solve(xi)
 
     def marginals(self, starts: list[int], sizes: list[int], chunk_cols: int = 256) -> list[np.ndarray]:
         """Diagonal blocks Sigma[s:s+k, s:s+k] of Sigma = Omega^-1, solving only their columns."""
@@ -243,7 +247,7 @@ class Solver:
             E = np.zeros((self.n, len(cc)))
             E[cc, np.arange(len(cc))] = 1.0
             # Sigma[:, cc] = Omega^-1 E
-            X = self.lu.solve(E)
+            X = self.solve(E)
             for j, c in enumerate(cc):
                 blocks[c0 + j] = X[:, j]
         for (o, k), s in zip(spans, starts):

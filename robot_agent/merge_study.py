@@ -166,3 +166,113 @@ def summarize(rows: list[dict], runs: int) -> dict:
     out["shape_scale_median"] = float(np.median([v for r in rows for v in r["shape_scale"].values()]))
     out["prior_scale_median"] = float(np.median([v for r in rows for v in r["prior_scale"].values()]))
     return out
+
+
+def bench_merge(robots: int = 10, cycles: int = 10, seed: int = 0, steps: int = 120, progress=None) -> dict:
+    """CPU of one agent's merge cycle, before and after (``fleet bench merge``).
+
+    ``before``: what the agent did on every merge until issue 11: align every pair of held
+    posteriors from scratch (merger.graph.pairwise_alignments: marginals and RANSAC per pair),
+    chain the transforms from itself and fuse (merger.fusion.fuse). ``after``: merger.consensus
+    through ``Merger.merge`` when one peer's posterior changed since the last cycle (the usual
+    case: peers' revisions arrive one at a time), when all of them changed (the worst case),
+    and when nothing changed (cached). Process CPU time (time.process_time, BLAS threads
+    included), median over cycles; run it with ``OPENBLAS_NUM_THREADS=1`` as the agent does.
+    """
+    import time
+
+    from merger import graph
+
+    fr = simulate(seed, 0, robots=robots, steps=steps, filt="seif",
+                  landmarks=max(40, 10 * robots))
+    # unknown start poses (each map in its start frame, the seed's default): the old merge
+    # aligned every pair there; the data are the same, only the frames are relabelled
+    posts = {n: mpost.LocalPosterior(robot=p.robot, frame=f"{p.robot}/start", ids=p.ids, Omega=p.Omega, xi=p.xi,
+                                     mu=p.mu, version=1, stamp=p.stamp) for n, p in fr.posts.items()}
+    names = sorted(posts)
+    own = posts[names[0]]
+    peers = [posts[n] for n in names[1:]]
+    nlm = len({int(j) for p in posts.values() for j in p.ids})
+
+    def bumped(p, v):
+        return mpost.LocalPosterior(robot=p.robot, frame=p.frame, ids=p.ids, Omega=p.Omega, xi=p.xi, mu=p.mu,
+                                    version=v, stamp=p.stamp)
+
+    def cpu(fn) -> float:
+        t0 = time.process_time()
+        fn()
+        return time.process_time() - t0
+
+    before = []
+    for c in range(max(2, cycles // 3)):
+        if progress:
+            progress(f"merge bench: before, cycle {c}")
+        def old():
+            held = {p.robot: p for p in [own] + peers}
+            als = graph.pairwise_alignments(held, rng=np.random.default_rng(0))
+            chains = graph.chain_transforms(own.robot, als)
+            fusion.fuse(own, [(held[n], ch.T_self_x) for n, ch in sorted(chains.items())])
+        before.append(cpu(old))
+    m = consensus.Merger(own.robot)
+    m.merge(own, peers)
+    one, allc, cached = [], [], []
+    v = 1
+    for c in range(cycles):
+        if progress:
+            progress(f"merge bench: after, cycle {c}")
+        v += 1
+        k = c % len(peers)
+        peers[k] = bumped(peers[k], v)
+        one.append(cpu(lambda: m.merge(own, peers)))
+        cached.append(cpu(lambda: m.merge(own, peers)))
+    for c in range(max(2, cycles // 3)):
+        v += 1
+        peers = [bumped(p, v) for p in peers]
+        allc.append(cpu(lambda: m.merge(own, peers)))
+    return {"robots": robots, "landmarks": nlm, "cycles": cycles,
+            "before_ms": 1e3 * float(np.median(before)),
+            "after_one_changed_ms": 1e3 * float(np.median(one)),
+            "after_all_changed_ms": 1e3 * float(np.median(allc)),
+            "after_unchanged_ms": 1e3 * float(np.median(cached)),
+            "prepared": m.stats["prepared"], "solved": m.stats["solved"], "cached": m.stats["cached"]}
+
+
+def bench_cases(counts=(10, 50, 200), seed: int = 0, repeat: int = 3) -> list[dict]:
+    """The contract's ``fleet bench merge`` cases: two robots' SEIF posteriors with about
+    ``N`` landmarks in total; ``align_ms`` = preparing both (marginals, frame covariance) and
+    the joint offset estimate with screening, ``fuse_ms`` = the fusion with the offsets'
+    uncertainty, ``wire_bytes_per_landmark`` of the posterior message, msgpack encode and
+    decode (with validation) times. Process CPU time, best of ``repeat``."""
+    import time
+
+    from fleetlib import msgs as _msgs
+    from merger import joint
+
+    out = []
+    for n in counts:
+        fr = simulate(seed, 0, robots=2, landmarks=int(n), steps=100, filt="seif")
+        posts = {k: mpost.LocalPosterior(robot=p.robot, frame=f"{p.robot}/start", ids=p.ids, Omega=p.Omega,
+                                         xi=p.xi, mu=p.mu, version=1, stamp=p.stamp) for k, p in fr.posts.items()}
+        a = posts[sorted(posts)[0]]
+        best = {"align": 1e9, "fuse": 1e9, "enc": 1e9, "dec": 1e9}
+        for _ in range(repeat):
+            t0 = time.process_time()
+            preps = {k: consensus.prepare(p) for k, p in posts.items()}
+            joint.screen([preps[k].map_input for k in sorted(preps)])
+            t1 = time.process_time()
+            consensus.solve(preps)
+            t2 = time.process_time()
+            best["align"] = min(best["align"], t1 - t0)
+            # solve() prepares nothing (done above) but screens again: the fusion is the rest
+            best["fuse"] = min(best["fuse"], (t2 - t1) - (t1 - t0))
+            t0 = time.process_time()
+            data = _msgs.encode(mpost.to_msg(a))
+            t1 = time.process_time()
+            mpost.from_msg(_msgs.decode(data, _msgs.Posterior))
+            t2 = time.process_time()
+            best["enc"], best["dec"] = min(best["enc"], t1 - t0), min(best["dec"], t2 - t1)
+        nl = len({int(j) for p in posts.values() for j in p.ids})
+        out.append({"landmarks": nl, "align_ms": 1e3 * best["align"], "fuse_ms": 1e3 * max(best["fuse"], 0.0),
+                    "wire_bytes_per_landmark": len(data) / max(len(a.ids), 1),
+                    "encode_ms": 1e3 * best["enc"], "decode_ms": 1e3 * best["dec"]})
+    return out

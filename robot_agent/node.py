@@ -25,6 +25,14 @@ per sender and dropped. SIGINT/SIGTERM stop it cleanly (exit 130/143).
 
 from __future__ import annotations
 
+import os
+
+# One agent is one process: a multi-threaded BLAS in every agent oversubscribes the cores
+# (measured on 2 loaded cores: a 230x230 Cholesky 0.35 ms single-threaded, 5.8 ms threaded).
+# Set before numpy is first imported (python -m fleetlib.cli agent imports no numpy before).
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 import argparse
 import logging
 import math
