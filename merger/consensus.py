@@ -23,7 +23,7 @@ Given the latest local posterior of every robot it holds (its own included), a r
        Omega_i' = A_i Omega_i A_i^T / s_i^2,  xi_i' = (A_i xi_i + A_i Omega_i A_i^T Tvec_i) / s_i^2
        Omega = sum_i M_i^T Omega_i' M_i,  xi = sum_i M_i^T xi_i',  mu = Omega^-1 xi
 
-   (seif.md section 7, E8/E9, as merger.fusion); independent posteriors add (the local SEIF
+   (docs/seif.md, map fusion E8/E9, as merger.fusion); independent posteriors add (the local SEIF
    never absorbs a peer's information). Posteriors whose ``sources`` overlap (each contains
    information of the other's origin: a relayed or fused map, or a filter that used the
    peer's robot-to-robot measurements) cannot be shown independent; each such group is
@@ -93,7 +93,7 @@ def prepare(post: LocalPosterior, sources=None) -> Prepared:
     """Exact mean, landmark marginals and (world frame) the offset prior of ``post``."""
     check_frame(post.robot, post.frame)
     solver = Solver(post.Omega)
-    # mu = Omega^-1 xi   (seif.md section 7: one exact sparse solve)
+    # mu = Omega^-1 xi   (docs/seif.md, map fusion: one exact sparse solve)
     mu = solver.mean(post.xi)
     N = len(post.ids)
     blocks = solver.marginals([0] + [3 + 2 * k for k in range(N)], [3] + [2] * N)

@@ -258,13 +258,14 @@ def bench_cases(counts=(10, 50, 200), seed: int = 0, repeat: int = 3) -> list[di
         for _ in range(repeat):
             t0 = time.process_time()
             preps = {k: consensus.prepare(p) for k, p in posts.items()}
-            joint.screen([preps[k].map_input for k in sorted(preps)])
             t1 = time.process_time()
-            consensus.solve(preps)
+            joint.screen([preps[k].map_input for k in sorted(preps)])
             t2 = time.process_time()
-            best["align"] = min(best["align"], t1 - t0)
-            # solve() prepares nothing (done above) but screens again: the fusion is the rest
-            best["fuse"] = min(best["fuse"], (t2 - t1) - (t1 - t0))
+            consensus.solve(preps)
+            t3 = time.process_time()
+            best["align"] = min(best["align"], t2 - t0)
+            # solve() screens again, then fuses: the fusion is the rest
+            best["fuse"] = min(best["fuse"], (t3 - t2) - (t2 - t1))
             t0 = time.process_time()
             data = _msgs.encode(mpost.to_msg(a))
             t1 = time.process_time()

@@ -29,7 +29,7 @@ import os
 
 # One agent is one process: a multi-threaded BLAS in every agent oversubscribes the cores
 # (measured on 2 loaded cores: a 230x230 Cholesky 0.35 ms single-threaded, 5.8 ms threaded).
-# Set before numpy is first imported (python -m fleetlib.cli agent imports no numpy before).
+# Set before numpy is first imported (``python -m fleet agent`` imports no numpy before).
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 

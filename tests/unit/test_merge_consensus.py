@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 from scipy.stats import chi2 as chi2_dist
 
 from fleetlib import msgs
-from fleetlib.evaluate import umeyama_se2
+from fleet.evaluate import umeyama_se2
 from fleetlib.errors import MergeError
 from fleetlib.se2 import compose, inverse, rot, transform_points, wrap_angle
 from merger import consensus as CS
