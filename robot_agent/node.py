@@ -139,7 +139,7 @@ class Agent:
         self._lm_at = 0.0
         self._own_post = None
         self._last_why: dict | None = None
-        self._last_excluded: dict | None = None
+        self._last_excluded: set | None = None
         if self.state_dir is not None:
             self._restore()
 
@@ -425,10 +425,10 @@ class Agent:
                     self._last_why = why
                 continue
             self._last_why = None
-            if changed and fused.excluded != self._last_excluded:
-                if fused.excluded:
+            if changed and set(fused.excluded) != self._last_excluded:
+                if fused.excluded:   # logged when the set changes (the reasons' figures change every merge)
                     log.info("not fused: %s", "; ".join(f"{k}: {v}" for k, v in sorted(fused.excluded.items())))
-                self._last_excluded = dict(fused.excluded)
+                self._last_excluded = set(fused.excluded)
             if changed or now - last_pub >= 2.0:
                 self.merged_with = list(fused.merged_with)
                 self.pub["merged"].put(msgs.encode(to_merged_msg(fused, stamp=stamp, bytes_exchanged=nbytes)))
