@@ -17,6 +17,7 @@ import importlib.util
 import json
 import subprocess
 
+import numpy as np
 import pytest
 from testkit import DATASET1, fleet_cmd, need_data
 
@@ -70,3 +71,11 @@ def test_live_replay_two_robots_within_bounds_of_ekf(tmp_path):
         assert m["landmarks"] >= e_m["landmarks"] - 1
         assert m["landmark_rmse_aligned_m"] <= 1.5 * e_m["landmark_rmse_aligned_m"] + 0.10, (m, e_m)
         assert m["bytes_exchanged"] > 0
+    # consensus (issue 11): the replay ends once both agents fused the same posterior versions;
+    # then their merged maps (known start poses: both in the world frame) are the same numbers
+    mj = {n: json.loads((run / "robots" / n / "merged.json").read_text()) for n in ("robot1", "robot2")}
+    assert mj["robot1"]["versions"] == mj["robot2"]["versions"], {n: m["versions"] for n, m in mj.items()}
+    assert set(mj["robot1"]["versions"]) == {"robot1", "robot2"} and mj["robot1"]["excluded"] == {}
+    lm = {n: {l["id"]: np.asarray(l["mean"]) for l in m["landmarks"]} for n, m in mj.items()}
+    assert set(lm["robot1"]) == set(lm["robot2"])
+    assert max(np.max(np.abs(lm["robot1"][j] - lm["robot2"][j])) for j in lm["robot1"]) < 1e-9
