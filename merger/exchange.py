@@ -119,9 +119,13 @@ class PeerBook:
     def posteriors(self) -> dict[str, LocalPosterior]:
         return {n: st.posterior for n, st in sorted(self.peers.items()) if st.posterior is not None}
 
-    def merge(self, own: LocalPosterior) -> tuple[fusion.FusedMap | None, bool]:
-        """(the consensus map in the own frame, or None; whether it changed since the last call)."""
-        peers = self.posteriors()
+    def merge(self, own: LocalPosterior, peers: dict[str, LocalPosterior] | None = None
+              ) -> tuple[fusion.FusedMap | None, bool]:
+        """(the consensus map in the own frame, or None; whether it changed since the last call).
+
+        ``peers``: a snapshot of ``posteriors()`` taken under the caller's lock (the node merges
+        outside it, while its callbacks keep updating the book); default: taken now."""
+        peers = dict(self.posteriors() if peers is None else peers)
         peers.pop(own.robot, None)
         if not peers:
             return None, False

@@ -411,13 +411,15 @@ class Agent:
                         self.peers.on_failed(peer, now)
             with self.lock:
                 own = self._own_post
+                held = self.peers.posteriors()
                 stamp = self.stamp
                 nbytes = self.peers.bytes_received + self.bytes_sent
             if own is None:
                 continue
-            # the consensus is computed outside the lock (the filter keeps stepping meanwhile);
-            # it is recomputed only when the set of posterior versions held has changed
-            fused, changed = self.peers.merge(own)
+            # the consensus is computed outside the lock (the filter keeps stepping meanwhile),
+            # on the snapshot taken under it; it is recomputed only when the set of posterior
+            # versions held has changed
+            fused, changed = self.peers.merge(own, held)
             if fused is None:
                 why = dict(self.peers.last_failures)
                 if why and why != self._last_why:
