@@ -11,7 +11,7 @@ import importlib
 import logging
 import sys
 
-from fleetlib.errors import ConfigError
+from fleetlib.errors import BusError, ConfigError
 
 # name -> (module, summary). Modules are imported lazily so `fleet check` stays fast.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -76,6 +76,15 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except BusError as e:                # a Zenoh session could not open, nothing answered: one line
+        print(f"fleet {cmd}: {e}", file=sys.stderr)
+        return 1
+    except Exception as e:
+        zenoh = sys.modules.get("zenoh")
+        if zenoh is None or not isinstance(e, zenoh.ZError):
+            raise
+        print(f"fleet {cmd}: Zenoh error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 1
     return int(rc or 0)
 
 

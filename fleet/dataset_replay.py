@@ -141,6 +141,11 @@ def run_live(run_dir: str, ds: mrclam.Dataset, args, listen: list[str], connect:
         if dead:
             print(f"fleet dataset: agent(s) {dead} exited early (see {run_dir}/logs)", file=sys.stderr)
             return 1
+        # their sensor subscriptions known here too, else the first messages reach nobody
+        sensor_keys = [k for n in names for k in (keys.odom(n), keys.detections(n))]
+        if not _wait(lambda: all(pub(k).matching_status.matching for k in sensor_keys), args.agent_timeout):
+            log.warning("no subscriber of %s after %.0f s; replaying anyway",
+                        ", ".join(k for k in sensor_keys if not pub(k).matching_status.matching), args.agent_timeout)
         wall0 = time.monotonic()
         n_pub = 0
         last_scan = {n: 0.0 for n in names}

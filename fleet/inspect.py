@@ -9,6 +9,10 @@ the first ``network.listen`` of the fleet file, ``--fleet`` or ./fleet.toml when
 exists, else tcp/127.0.0.1:7447) and listens on ``--listen`` (default tcp/127.0.0.1:0).
 With the fleet file's ``[security] mode = "mtls"`` the session presents ``--identity``'s
 certificate: ``operator`` for drive, ``observer`` for keys and echo by default.
+
+None of them waits silently: when nothing answers at the endpoint within ``--wait`` seconds
+(default 5) they say so on stderr and exit 1; `fleet keys` with nothing live says so and exits
+1; `fleet echo` says when no message has come yet (and keeps waiting: that is its job).
 """
 
 from __future__ import annotations
@@ -24,10 +28,10 @@ import time
 from collections import defaultdict
 
 from fleetlib import keys, msgs
-from fleetlib.bus import NetConfig, open_session, payload_bytes
-from fleetlib.errors import ConfigError, MessageError
+from fleetlib.bus import NetConfig, connect_endpoints, open_session, payload_bytes, require_linked
+from fleetlib.errors import BusError, ConfigError, MessageError, NotAnswering
 from fleetlib.cliargs import parse_args
-from fleetlib.constants import DEFAULT_ENDPOINT
+from fleetlib.constants import DEFAULT_ENDPOINT, INSPECT_WAIT_S, NOTICE_S
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +53,10 @@ def default_connect(fleet: str = "fleet.toml") -> list[str]:
     return [FALLBACK_CONNECT]
 
 
-def _net_args(ap: argparse.ArgumentParser, identity: str = "observer") -> None:
+def _net_args(ap: argparse.ArgumentParser, identity: str = "observer", wait: bool = True) -> None:
+    if wait:
+        ap.add_argument("--wait", type=float, default=INSPECT_WAIT_S, metavar="S",
+                        help=f"seconds to wait for something to answer at the endpoint (default {INSPECT_WAIT_S:g}); then exit 1")
     ap.add_argument("--connect", action="append", metavar="ENDPOINT", help="endpoint to connect to (default: the sim's)")
     ap.add_argument("--listen", action="append", metavar="ENDPOINT", help="where this tool listens (default tcp/127.0.0.1:0)")
     ap.add_argument("--fleet", default=None, metavar="FILE",
@@ -58,7 +65,7 @@ def _net_args(ap: argparse.ArgumentParser, identity: str = "observer") -> None:
                     help=f"with [security] mode = \"mtls\": whose certificate to present (default {identity})")
 
 
-def _open(args) -> object:
+def _net(args) -> NetConfig:
     from fleetlib.config import load
     from fleetlib.security import secure_net
 
@@ -77,7 +84,31 @@ def _open(args) -> object:
             cfg = None                  # default_connect warned
         if cfg is not None:
             net = secure_net(cfg, fleet, args.identity, net)
-    return open_session(net)
+    return net
+
+
+def _connect(prog: str, args, intr: "_Interrupt"):
+    """``(session, endpoints)``: the session, linked to an endpoint within ``--wait``; else
+    ``(None, endpoints)`` after saying why on stderr (nothing answers there, or the session
+    could not open)."""
+    net = _net(args)
+    eps = connect_endpoints(net)
+    t0 = time.monotonic()
+    session = None
+    try:
+        session = open_session(net, wait_s=args.wait, stop=intr.event)
+        require_linked(session, eps, args.wait, stop=intr.event, since=t0)
+        return session, eps
+    except NotAnswering as e:
+        if not intr.signum:
+            hint = ("is the fleet running? (fleet up listens on " f"{DEFAULT_ENDPOINT} by default; --connect ENDPOINT)"
+                    if not e.accepting else "a secure fleet? (--fleet FILE with its [security] and its secrets)")
+            print(f"{prog}: {e} (waited {args.wait:g} s): {hint}", file=sys.stderr)
+    except BusError as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+    if session is not None:
+        session.close()
+    return None, eps
 
 
 def _parse(ap: argparse.ArgumentParser, argv):
@@ -145,7 +176,9 @@ def keys_main(argv: list[str] | None = None) -> int:
             s[3] = now
 
     with _Interrupt() as intr:
-        session = _open(args)
+        session, eps = _connect("fleet keys", args, intr)
+        if session is None:
+            return intr.status(1)
         try:
             sub = session.declare_subscriber(keys.EVERYTHING, on_sample)
             t0 = time.monotonic()
@@ -171,8 +204,12 @@ def keys_main(argv: list[str] | None = None) -> int:
         tokens = sorted(set(tokens))
         if args.json:
             print(json.dumps({"keys": rows, "liveliness": tokens, "seconds": elapsed}))
-        else:
+        elif rows or tokens:
             _print_table(rows, tokens, elapsed)
+        if not rows and not tokens and not intr.signum:
+            print(f"fleet keys: nothing live: no message and no liveliness token in {elapsed:.1f} s "
+                  f"(connected to {', '.join(eps)}; is the simulator running?)", file=sys.stderr)
+            return 1
         return intr.status(0)
 
 
@@ -221,13 +258,22 @@ def echo_main(argv: list[str] | None = None) -> int:
                 done.set()
 
     with _Interrupt() as intr:
-        session = _open(args)
+        session, eps = _connect("fleet echo", args, intr)
+        if session is None:
+            return intr.status(1)
         try:
             sub = session.declare_subscriber(args.keyexpr, on_sample)
-            deadline = time.monotonic() + args.seconds if args.seconds > 0 else None
+            t0 = time.monotonic()
+            deadline = t0 + args.seconds if args.seconds > 0 else None
+            told = False
             while not done.is_set() and not intr.event.is_set():
                 if deadline is not None and time.monotonic() >= deadline:
                     break
+                if not told and not printed[0] and time.monotonic() - t0 >= NOTICE_S:
+                    told = True
+                    print(f"fleet echo: connected to {', '.join(eps)}; no message on "
+                          f"{args.keyexpr} yet, still waiting" + (f" (up to {args.seconds:g} s)" if deadline else ""),
+                          file=sys.stderr, flush=True)
                 done.wait(0.1)
             done.set()
             sub.undeclare()
@@ -246,8 +292,10 @@ def drive_main(argv: list[str] | None = None) -> int:
     ap.add_argument("w", type=float, help="angular velocity rad/s")
     ap.add_argument("--seconds", type=float, default=2.0, help="how long to drive (default 2)")
     ap.add_argument("--rate", type=float, default=10.0, help="command rate Hz (default 10)")
-    ap.add_argument("--wait", type=float, default=5.0, help="seconds to wait for the simulator's subscriber")
-    _net_args(ap, identity="operator")
+    ap.add_argument("--wait", type=float, default=INSPECT_WAIT_S, metavar="S",
+                    help=f"seconds to wait for something to answer at the endpoint, then for the simulator's "
+                         f"subscriber (default {INSPECT_WAIT_S:g} each); then exit 1")
+    _net_args(ap, identity="operator", wait=False)
     args, rc = _parse(ap, argv)
     if args is None:
         return rc
@@ -255,15 +303,18 @@ def drive_main(argv: list[str] | None = None) -> int:
         print(f"fleet drive: {args.name!r} is not a valid robot name", file=sys.stderr)
         return 2
     with _Interrupt() as intr:
-        session = _open(args)
+        session, eps = _connect("fleet drive", args, intr)
+        if session is None:
+            return intr.status(1)
         try:
             pub = session.declare_publisher(keys.cmd_vel(args.name))
             deadline = time.monotonic() + args.wait
             while not pub.matching_status.matching and time.monotonic() < deadline and not intr.event.is_set():
                 time.sleep(0.02)
             if not pub.matching_status.matching:
-                print(f"fleet drive: nobody subscribes to {keys.cmd_vel(args.name)}; is the simulator running?",
-                      file=sys.stderr)
+                if not intr.signum:
+                    print(f"fleet drive: nobody subscribes to {keys.cmd_vel(args.name)} (waited {args.wait:g} s); "
+                          "is the simulator running, with a robot of that name?", file=sys.stderr)
                 return intr.status(1)
             period = 1.0 / max(args.rate, 0.1)
             end = time.monotonic() + args.seconds

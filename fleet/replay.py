@@ -45,6 +45,7 @@ from fleetlib import keys, msgs
 from fleetlib.bus import NetConfig, open_session
 from fleetlib.cliargs import parse_args
 from fleetlib.config import FleetCfg, load
+from fleetlib.constants import NOTICE_S
 from fleetlib.errors import ConfigError, MrslamError
 from robot_agent.core import IDLE_STEP_S
 
@@ -57,6 +58,7 @@ from .supervisor import ChildSpec, Signals, Supervisor, fleet_argv
 log = logging.getLogger("fleet.replay")
 
 STEP_TIMEOUT_S = 10.0
+AGENT_WAIT_S = 60.0          # for the agents to be alive and subscribed before playing
 ORDER = {"odom": 0, "truth": 1, "camera": 2, "detections": 2}
 
 
@@ -264,11 +266,26 @@ def main(argv: list[str] | None = None) -> int:
                                                  "--state-dir", str(rd / "state" / n), *args.agent_arg),
                               rd / "logs" / f"agent-{n}.log", restart=True))
             sup.start(f"agent-{n}")
-        end = time.monotonic() + 60
-        while not stop.is_set() and not set(names) <= rec.snapshot()["alive"] and time.monotonic() < end:
+        # the agents alive, and their sensor subscriptions known at the hub (else the first
+        # messages would reach nobody)
+        sensor_keys = [k for n in names for k in (keys.odom(n), keys.camera(n) if args.camera else keys.detections(n))]
+        for k in sensor_keys:
+            pubs[k] = session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
+
+        def missing() -> list[str]:
+            alive = rec.snapshot()["alive"]
+            return ([f"{n}'s liveliness" for n in names if n not in alive]
+                    + [f"a subscriber of {k}" for k in sensor_keys if not pubs[k].matching_status.matching])
+
+        t0, told = time.monotonic(), False
+        while not stop.is_set() and missing() and time.monotonic() - t0 < AGENT_WAIT_S:
             sup.poll()
-            stop.wait(0.1)
-        time.sleep(0.5)   # let the agents' subscriptions reach the hub
+            if not told and time.monotonic() - t0 >= NOTICE_S:
+                told = True
+                log.warning("replay: waiting for the agents (%s)", ", ".join(missing()))
+            stop.wait(0.05)
+        if missing() and not stop.is_set():
+            log.warning("replay: still missing after %.0f s: %s; playing anyway", AGENT_WAIT_S, ", ".join(missing()))
         meta["status"] = "running"
         write_meta()
         stream = _load_stream(rec_path, topics)

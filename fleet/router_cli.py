@@ -5,7 +5,8 @@ A Zenoh session in router mode, multicast scouting off, listening on ``--listen`
 ``tcp/127.0.0.1:7447``; ``tls/`` with ``security.mode = "mtls"``). With mutual TLS it
 presents the ``router`` identity (``--identity``) and enforces the fleet's access control on
 every client's link, so a client can send only what its identity allows. Runs until
-SIGINT/SIGTERM (status 130/143).
+SIGINT/SIGTERM (status 130/143). With ``--connect``, another router that does not answer yet
+is retried in the background, and stderr says so after a few seconds (and when it answers).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import threading
 
 from fleetlib import security
 from fleetlib.bus import NetConfig, config_entries, open_session
+from fleetlib.errors import BusError
 from fleetlib.cliargs import parse_args
 from fleetlib.config import load
 
@@ -52,12 +54,11 @@ def main(argv: list[str] | None = None) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        import zenoh
-
         try:
-            session = open_session(net)
-        except zenoh.ZError as e:
-            print(f"fleet router: cannot open the router session on {', '.join(listen)}: {e}", file=sys.stderr)
+            session = open_session(net, stop=stop,
+                                   say=lambda text: print(f"fleet router: {text}", file=sys.stderr, flush=True))
+        except BusError as e:
+            print(f"fleet router: {e}", file=sys.stderr)
             return 1
         print(f"fleet router: listening on {', '.join(listen)}"
               f"{' (mutual TLS, access control on)' if net.tls else ''}, pid {os.getpid()}", file=sys.stderr, flush=True)

@@ -4,18 +4,35 @@ Every session the project creates disables multicast scouting and listens on
 loopback only (``tcp/127.0.0.1:0``) unless the fleet file or the command line
 says otherwise; peers are found by connecting to explicit endpoints (and Zenoh's
 gossip over those connections).
+
+Endpoints that do not answer yet: a peer or router session opens at once and keeps
+connecting in the background (every 0.25 s at first, then every second); a client session
+needs its router to open, so ``open_session`` retries for ``wait_s`` (default 30 s; None: until
+``stop`` is set) and raises ``NotAnswering`` after that. With ``say`` it tells what it still
+waits for after a few seconds (``fleetlib.constants.NOTICE_S``), and for peers and routers
+when an endpoint answers at last. ``linked``, ``answering``, ``tcp_accepting`` and
+``require_linked`` tell who answers.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import re
+import socket
 import threading
+import time
 from collections import defaultdict
 from dataclasses import dataclass, field, replace
 from typing import Sequence
 
+from .constants import CONNECT_RETRY_MS, NOTICE_S, OPEN_WAIT_S
+from .errors import BusError, NotAnswering
+
 log = logging.getLogger(__name__)
+
+CLIENT_ATTEMPT_S = 1.0       # a client session's open is tried in attempts this long (signals in between)
+REMIND_S = 60.0              # a still-silent endpoint is mentioned again this often
 
 DEFAULT_LISTEN = ("tcp/127.0.0.1:0",)
 
@@ -101,21 +118,183 @@ def config_dict(net: NetConfig) -> dict:
     return root
 
 
-def zenoh_config(net: NetConfig):
+def connect_entries(net: NetConfig, attempt_s: float = CLIENT_ATTEMPT_S) -> list[tuple[str, object]]:
+    """How a session connects (on top of ``config_entries``): retry an endpoint that does not
+    answer yet every ``CONNECT_RETRY_MS[0]`` ms, backing off to ``CONNECT_RETRY_MS[1]``; a
+    client's open waits ``attempt_s`` for its router (``open_session`` repeats attempts)."""
+    first, longest = CONNECT_RETRY_MS
+    out: list[tuple[str, object]] = [("connect/retry", {"period_init_ms": first, "period_max_ms": longest,
+                                                         "period_increase_factor": 2})]
+    if net.mode == "client":
+        out += [("connect/timeout_ms", max(int(attempt_s * 1000), 1)), ("connect/exit_on_failure", True)]
+    return out
+
+
+def zenoh_config(net: NetConfig, attempt_s: float = CLIENT_ATTEMPT_S):
     """Build a ``zenoh.Config`` from a NetConfig."""
     import zenoh
 
     c = zenoh.Config()
-    for path, value in config_entries(net):
+    for path, value in config_entries(net) + connect_entries(net, attempt_s):
         c.insert_json5(path, json.dumps(value))
     return c
 
 
-def open_session(net: NetConfig):
-    """Open a Zenoh session with the project's safe defaults."""
+def connect_endpoints(net: NetConfig) -> list[str]:
+    """The endpoints a session of ``net`` connects to, as it uses them (``tls/`` with TLS)."""
+    return list(dict(config_entries(net))["connect/endpoints"])
+
+
+def open_session(net: NetConfig, *, wait_s: float | None = OPEN_WAIT_S, stop: threading.Event | None = None,
+                 say: Callable[[str], None] | None = None, notice_s: float = NOTICE_S):
+    """Open a Zenoh session with the project's safe defaults.
+
+    Peer and router sessions open at once and keep connecting to endpoints that do not answer
+    yet (with ``say``, a thread says which after ``notice_s``, and when they answer). A client
+    session needs its router: attempts of ``CLIENT_ATTEMPT_S`` until one answers, for at most
+    ``wait_s`` seconds (None: no bound) or until ``stop`` is set, then ``NotAnswering``; with
+    ``say`` it says what it waits for after ``notice_s`` and every ``REMIND_S``. Any other
+    failure (a port taken, unusable TLS files) raises ``BusError``."""
     import zenoh
 
-    return zenoh.open(zenoh_config(net))
+    eps = connect_endpoints(net)
+    t0 = time.monotonic()
+    told = None
+    while True:
+        attempt = CLIENT_ATTEMPT_S
+        if wait_s is not None:
+            attempt = max(min(attempt, wait_s - (time.monotonic() - t0)), 0.05)
+        try:
+            session = zenoh.open(zenoh_config(net, attempt))
+            break
+        except zenoh.ZError as e:
+            text = _zerror_text(e)
+            if not (net.mode == "client" and eps and "nable to connect" in text):
+                listen = dict(config_entries(net)).get("listen/endpoints", [])
+                raise BusError(f"cannot open a Zenoh session (mode {net.mode}, listen {', '.join(listen) or '-'}, "
+                               f"connect {', '.join(eps) or '-'}): {text}") from e
+            waited = time.monotonic() - t0
+            if (wait_s is not None and waited >= wait_s) or (stop is not None and stop.is_set()):
+                raise NotAnswering(eps, waited, [ep for ep in eps if tcp_accepting(ep)]) from e
+            if say is not None and waited >= notice_s and (told is None or time.monotonic() - told >= REMIND_S):
+                say(f"waiting for a router: {NotAnswering(eps, waited, [ep for ep in eps if tcp_accepting(ep)])} "
+                    f"yet (after {waited:.0f} s); still trying")
+                told = time.monotonic()
+    if told is not None and say is not None:
+        say(f"connected to the router after {time.monotonic() - t0:.0f} s")
+    if say is not None and eps and net.mode != "client":
+        watch_connects(session, eps, say, notice_s=notice_s, stop=stop)
+    return session
+
+
+def _zerror_text(e: Exception) -> str:
+    """A ZError's message without the Rust source location, on one line."""
+    text = " ".join(str(e).split())
+    return re.sub(r"\s+at /\S+:\d+\.?$", "", text)
+
+
+# ----------------------------------------------------------------------------- who answers
+
+def endpoint_address(ep: str) -> tuple[str, int] | None:
+    """("127.0.0.1", 7447) of ``tcp/127.0.0.1:7447`` (and of tls/, quic/, ws/ endpoints;
+    ``[::1]`` as ``::1``), else None."""
+    proto, sep, rest = ep.partition("/")
+    if not sep or proto not in ("tcp", "tls", "quic", "ws"):
+        return None
+    rest = rest.split("#", 1)[0].split("?", 1)[0]
+    host, _, port = rest.rpartition(":")
+    try:
+        return host.strip("[]"), int(port)
+    except ValueError:
+        return None
+
+
+def _addresses(host: str, port: int) -> set[tuple[str, int]]:
+    try:
+        return {(ai[4][0], port) for ai in socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)}
+    except OSError:
+        return {(host, port)}
+
+
+def tcp_accepting(ep: str, timeout_s: float = 0.5) -> bool:
+    """Whether something accepts a TCP connection at ``ep``'s address (a tcp/ or tls/
+    endpoint's listener is up), without speaking to it."""
+    addr = endpoint_address(ep)
+    if addr is None or addr[1] == 0:
+        return False
+    try:
+        with socket.create_connection(addr, timeout=timeout_s):
+            return True
+    except OSError:
+        return False
+
+
+def linked(session, endpoints: Sequence[str]) -> list[str]:
+    """Those of ``endpoints`` this session has a link to (a link whose remote end is there)."""
+    try:
+        remote = {a for lk in session.info.links() if (a := endpoint_address(str(lk.dst))) is not None}
+    except Exception:  # noqa: BLE001 - a closed session links to nothing
+        return []
+    out = []
+    for ep in endpoints:
+        addr = endpoint_address(ep)
+        if addr is not None and _addresses(*addr) & remote:
+            out.append(ep)
+    return out
+
+
+def answering(session, ep: str) -> bool:
+    """Something answers at ``ep``: a link there, or (the other end may have linked to us first,
+    then our own link to ``ep`` is not needed) a listener accepting there."""
+    return bool(linked(session, [ep])) or tcp_accepting(ep)
+
+
+def require_linked(session, endpoints: Sequence[str], timeout_s: float, stop: threading.Event | None = None,
+                   since: float | None = None) -> list[str]:
+    """Until the session links to at least one of ``endpoints`` (at most ``timeout_s`` after
+    ``since``, default now); the linked ones, or ``NotAnswering``. An empty list links at once."""
+    t0 = time.monotonic() if since is None else since
+    while True:
+        got = linked(session, endpoints)
+        if got or not endpoints:
+            return got
+        waited = time.monotonic() - t0
+        if waited >= timeout_s or (stop is not None and stop.is_set()):
+            raise NotAnswering(endpoints, waited, [ep for ep in endpoints if tcp_accepting(ep)])
+        time.sleep(0.02)
+
+
+def watch_connects(session, endpoints: Sequence[str], say: Callable[[str], None], *, notice_s: float = NOTICE_S,
+                   stop: threading.Event | None = None) -> threading.Thread:
+    """A daemon thread: ``say``s which of ``endpoints`` nothing answers at after ``notice_s``
+    (again every ``REMIND_S``), and when such an endpoint answers at last; it ends once every
+    endpoint answered, when ``stop`` is set or when the session is closed."""
+    ev = stop if stop is not None else threading.Event()
+
+    def run() -> None:
+        t0 = time.monotonic()
+        if ev.wait(notice_s):
+            return
+        pending, told = list(endpoints), {}
+        while pending and not ev.is_set():
+            try:
+                session.info.zid()          # raises once the session is closed
+            except Exception:  # noqa: BLE001
+                return
+            for ep in list(pending):
+                waited = time.monotonic() - t0
+                if answering(session, ep):
+                    pending.remove(ep)
+                    if ep in told:
+                        say(f"{ep} answers now (after {waited:.0f} s)")
+                elif ep not in told or time.monotonic() - told[ep] >= REMIND_S:
+                    say(f"nothing is answering at {ep} yet (after {waited:.0f} s); still trying")
+                    told[ep] = time.monotonic()
+            ev.wait(0.5)
+
+    t = threading.Thread(target=run, name="connect-watch", daemon=True)
+    t.start()
+    return t
 
 
 def net_from_args(base: NetConfig, listen: Sequence[str] | None, connect: Sequence[str] | None) -> NetConfig:

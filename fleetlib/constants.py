@@ -13,6 +13,16 @@ ROBOT_RADIUS_M = 0.177
 # `fleet keys` / `echo` / `drive` connect without a fleet file (always loopback).
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
+# Connecting (fleetlib.bus): a session retries an endpoint that does not answer yet every
+# CONNECT_RETRY_MS[0] ms at first, backing off to every CONNECT_RETRY_MS[1] ms. A client
+# session (it needs its router to open) waits up to OPEN_WAIT_S for one by default; a command
+# says on stderr what it still waits for after NOTICE_S, and `fleet keys` / `echo` / `drive`
+# give up (exit 1) after their --wait (default INSPECT_WAIT_S).
+CONNECT_RETRY_MS = (250, 1000)
+OPEN_WAIT_S = 30.0
+NOTICE_S = 3.0
+INSPECT_WAIT_S = 5.0
+
 # The words some fleet-file fields take (docs/interfaces.md, "Fleet file").
 BEHAVIORS = ("waypoints", "spin", "wander", "teleop")
 INITIAL_POSES = ("known", "unknown")

@@ -14,6 +14,11 @@ The math lives in ``robot_agent.core`` (SEIF steps), ``robot_agent.detect`` (Ope
 State a user would hate to lose, the filter, is checkpointed atomically to ``--state-dir``
 every ``--checkpoint-s`` and restored on start. Malformed messages are counted, logged once
 per sender and dropped. SIGINT/SIGTERM stop it cleanly (exit 130/143).
+
+Started before its simulator (or its router), it waits, and says so: a client session keeps
+trying its router (logging what it waits for), a peer session keeps connecting; until the
+first sensor message arrives the agent logs that it waits for the simulator, on which key and
+whether anything answers at its endpoints (after a few seconds, then every minute).
 """
 
 from __future__ import annotations
@@ -32,8 +37,10 @@ import numpy as np
 
 from fleetlib import config as fconfig
 from fleetlib import keys, msgs
-from fleetlib.bus import DropCounter, NetConfig, net_from_args, open_session, payload_bytes, sender_of
-from fleetlib.errors import ConfigError, MergeError, MessageError
+from fleetlib.bus import (REMIND_S, DropCounter, NetConfig, answering, connect_endpoints, net_from_args, open_session,
+                          payload_bytes, sender_of)
+from fleetlib.constants import NOTICE_S
+from fleetlib.errors import BusError, ConfigError, MergeError, MessageError
 from fleetlib.security import secure_net
 
 from . import behaviour, checkpoint, detect
@@ -102,6 +109,7 @@ class Agent:
         self.clearance = (math.inf, math.inf, math.inf)
         self.robot_ahead_m = math.inf
         self.last_odom: msgs.Odom | None = None
+        self.first_input_at: float | None = None     # monotonic time of the first sensor message
         self.last_step_stamp = -math.inf
         self.stamp = 0.0
         self.posterior_cache: bytes | None = None
@@ -165,7 +173,8 @@ class Agent:
     def _open(self) -> None:
         import zenoh
 
-        s = self.session = open_session(self.net)
+        s = self.session = open_session(self.net, wait_s=None, stop=self.stop_event,
+                                        say=lambda text: log.warning("agent %s: %s", self.name, text))
         n = self.name
         dec_odom, dec_cam, dec_det = self._decoder(msgs.Odom), self._decoder(msgs.Camera), self._decoder(msgs.Detections)
         dec_lm, dec_pose = self._decoder(msgs.Landmarks), self._decoder(msgs.PoseEstimate)
@@ -173,6 +182,7 @@ class Agent:
         def on_odom(sample):
             _, m = dec_odom(sample)
             if m is not None:
+                self.first_input_at = self.first_input_at or time.monotonic()
                 try:
                     self.odom_q.put_nowait(m)
                 except queue.Full:
@@ -181,12 +191,14 @@ class Agent:
         def on_camera(sample):
             _, m = dec_cam(sample)
             if m is not None:
+                self.first_input_at = self.first_input_at or time.monotonic()
                 self.camera_slot = m  # newest only
                 self.camera_event.set()
 
         def on_own_detections(sample):
             _, m = dec_det(sample)
             if m is not None:
+                self.first_input_at = self.first_input_at or time.monotonic()
                 try:
                     self.det_q.put_nowait(m)
                 except queue.Full:
@@ -408,8 +420,31 @@ class Agent:
                 self.merged_with = list(fused.merged_with)
                 self.pub["merged"].put(msgs.encode(to_merged_msg(fused, stamp=stamp, bytes_exchanged=nbytes)))
 
+    def _say_what_it_waits_for(self, t0: float) -> None:
+        """Until the first sensor message: after NOTICE_S (then every REMIND_S) log that the
+        agent waits for its simulator, on which key, and whether anything answers at its
+        endpoints; once it arrives, say when."""
+        told = None
+        key = keys.odom(self.name)
+        while not self.stop_event.wait(0.2):
+            if self.first_input_at is not None:
+                if told is not None:
+                    log.info("agent %s: first sensor message after %.0f s; mapping", self.name, self.first_input_at - t0)
+                return
+            waited = time.monotonic() - t0
+            if waited >= NOTICE_S and (told is None or time.monotonic() - told >= REMIND_S):
+                eps = connect_endpoints(self.net)
+                silent = [ep for ep in eps if not answering(self.session, ep)]
+                where = (f"nothing is answering at {', '.join(silent)}" if silent
+                         else f"{', '.join(eps) or 'its listen endpoint'} answer{'s' if len(eps) == 1 else ''}")
+                log.warning("agent %s: waiting for the simulator: no message on %s yet after %.0f s (%s); still waiting",
+                            self.name, key, waited, where)
+                told = time.monotonic()
+
     def run(self, duration_s: float = 0.0) -> None:
         self._open()
+        threading.Thread(target=self._say_what_it_waits_for, args=(time.monotonic(),), name="waiting",
+                         daemon=True).start()
         if self.merge_enabled:
             threading.Thread(target=self._merge_loop, name="merge", daemon=True).start()
         t_map = t_stats = t_ckpt = time.monotonic()
@@ -489,6 +524,10 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     try:
         agent.run()
+    except BusError as e:            # the session could not open (or no router answered before a signal)
+        if not got:
+            print(f"fleet agent: {e}", file=sys.stderr)
+            return 1
     finally:
         agent.close()
     if got:

@@ -5,7 +5,9 @@ Publishes per robot ``robot/<name>/odom`` (FIFO, congestion control BLOCK),
 and ``sim/clock``, ``sim/world`` (also a queryable), ``sim/status`` (drop counters,
 lockstep stalls); subscribes ``robot/<name>/cmd_vel`` and, for lockstep,
 ``robot/<name>/frame_ack`` and the agents' liveliness tokens ``robot/*/alive``.
-Declares the liveliness token ``sim/ready`` once it is serving.
+Declares the liveliness token ``sim/ready`` once it is serving. A ``--connect`` endpoint that
+does not answer yet is retried in the background (a client waits for its router), and the
+log says so after a few seconds.
 
 A cmd_vel that is not msgpack, not a CmdVel/1, not finite or beyond the Kobuki's
 hardware limits (0.7 m/s, 3.14 rad/s) is counted per key, logged once per sender
@@ -37,7 +39,7 @@ from fleetlib import keys, msgs
 from fleetlib.bus import DropCounter, NetConfig, net_from_args, open_session, payload_bytes, sender_of
 from fleetlib.security import secure_net
 from fleetlib.config import FleetCfg, load
-from fleetlib.errors import MessageError, SimError
+from fleetlib.errors import BusError, MessageError, SimError
 
 from .robot import KOBUKI, within_limits
 from .sim import Simulator, StepOutput
@@ -339,8 +341,6 @@ def net_of(cfg: FleetCfg) -> NetConfig:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import zenoh
-
     ap = _parser()
     args = parse_args(ap, argv)
     if isinstance(args, int):
@@ -358,9 +358,11 @@ def main(argv: list[str] | None = None) -> int:
 
     got = {"signum": 0}
     node_ref: dict[str, SimNode] = {}
+    stopping = threading.Event()
 
     def on_signal(signum, _frame) -> None:
         got["signum"] = signum
+        stopping.set()
         if "node" in node_ref:
             node_ref["node"].stop()
 
@@ -371,16 +373,20 @@ def main(argv: list[str] | None = None) -> int:
     session = None
     try:
         try:
-            session = open_session(net)
-        except zenoh.ZError as e:
-            log.error("cannot open the Zenoh session (listen %s, connect %s): %s", net.listen, net.connect, e)
+            session = open_session(net, wait_s=None, stop=stopping, say=lambda text: log.warning("fleet sim: %s", text))
+        except BusError as e:
+            if got["signum"]:
+                return 128 + got["signum"]
+            log.error("%s", e)
             return 1
         node = SimNode(sim, session, real_time_factor=rtf, lockstep=lockstep, stall_timeout_s=args.stall_timeout)
         node_ref["node"] = node
         node.serve()
         log.info(
             "simulating %d robots (%s) on %s; rtf %s, lockstep %s, duration %s s, pid %d",
-            len(sim.robots), ",".join(sim.robots), ",".join(net.listen), rtf, lockstep, duration or "inf", os.getpid(),
+            len(sim.robots), ",".join(sim.robots),
+            f"the router(s) {','.join(net.connect)}" if net.mode == "client" else ",".join(net.listen),
+            rtf, lockstep, duration or "inf", os.getpid(),
         )
         if not got["signum"]:
             try:

@@ -2,7 +2,9 @@
 and wraps the common ones in fixtures).
 
 - ``free_port``, ``fleet_cmd``, ``wait_for``: loopback ports, ``python -m fleet ...``, bounded waits
-  that name what was missing;
+  that name what was missing; ``wait_accepting``: until an endpoint accepts connections (also
+  inside a network namespace), the one way a test waits for a router or simulator to be up;
+  ``wait_line``: until a process prints a line;
 - ``num_jac``: central-difference Jacobians;
 - ``fleet_toml`` / ``write_fleet``: the one fleet-file builder (robots, landmarks, walls, tables);
 - ``DATASET1`` / ``need_data``: the real MR.CLAM Dataset 1, when present;
@@ -12,6 +14,7 @@ and wraps the common ones in fixtures).
 
 from __future__ import annotations
 
+import inspect
 import json
 import os
 import socket
@@ -49,18 +52,89 @@ def fleet_cmd(*args: str) -> list[str]:
 def wait_for(cond: Callable[[], Any], timeout_s: float = 60.0, what: str = "condition", proc=None,
              poll_s: float = 0.02, detail: Callable[[], str] | None = None):
     """``cond()``'s first truthy value within ``timeout_s``; AssertionError naming ``what`` on
-    timeout, or as soon as ``proc`` (a Popen) exits. ``detail()`` (e.g. a log's tail) is
-    appended to the message."""
+    timeout, or as soon as ``proc`` (a Popen, or a sequence of them) exits. ``detail()`` (e.g. a
+    log's tail) is appended to the message."""
+    procs = [] if proc is None else ([proc] if isinstance(proc, subprocess.Popen) else list(proc))
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         v = cond()
         if v:
             return v
-        if proc is not None and proc.poll() is not None:
-            raise AssertionError(f"the process exited ({proc.returncode}) while waiting for {what}"
-                                 + (":\n" + detail() if detail else ""))
+        for p in procs:
+            if p.poll() is not None:
+                raise AssertionError(f"{_name(p)} exited ({p.returncode}) while waiting for {what}"
+                                     + (":\n" + detail() if detail else ""))
         time.sleep(poll_s)
     raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}" + (":\n" + detail() if detail else ""))
+
+
+def _name(p: subprocess.Popen) -> str:
+    args = [str(a) for a in (p.args if isinstance(p.args, (list, tuple)) else [p.args])]
+    if "-m" in args:                                  # python -m fleet CMD ...: "fleet CMD"
+        args = args[args.index("-m") + 1:]
+    return "the process " + repr(" ".join(args[:3]))
+
+
+# `bus.tcp_accepting` in a loop, as a program (run inside a network namespace by `ip netns exec`)
+_ACCEPTING = """
+import sys, time
+from fleetlib.bus import tcp_accepting
+ep, end = sys.argv[1], time.monotonic() + float(sys.argv[2])
+while not tcp_accepting(ep):
+    if time.monotonic() > end:
+        sys.exit(1)
+    time.sleep(0.05)
+"""
+
+
+def wait_accepting(ep: str, timeout_s: float = 60.0, what: str | None = None, proc=None, netns: str | None = None,
+                   detail: Callable[[], str] | None = None) -> None:
+    """Until something accepts TCP connections at ``ep`` (``tcp/H:P`` or ``tls/H:P``: a router's,
+    a simulator's or a session's listener is up), from this process or, with ``netns``, from
+    inside that network namespace (``ip netns exec``). ``what`` names it in the failure message;
+    ``proc`` (Popen or sequence) fails the wait as soon as it exits."""
+    what = f"{what or 'a listener'} accepting at {ep}" + (f" (from network namespace {netns})" if netns else "")
+    if netns is None:
+        wait_for(lambda: bus.tcp_accepting(ep), timeout_s, what, proc=proc, poll_s=0.05, detail=detail)
+        return
+    probe = subprocess.Popen(["ip", "netns", "exec", netns, sys.executable, "-c", _ACCEPTING, ep, str(timeout_s)],
+                             cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: probe.poll() is not None, timeout_s + 30, what, proc=proc, poll_s=0.05, detail=detail)
+    finally:
+        if probe.poll() is None:
+            probe.kill()
+            probe.wait()
+    if probe.returncode != 0:
+        err = probe.stderr.read().strip()
+        raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}" + (f": {err[-1000:]}" if err else "")
+                             + (":\n" + detail() if detail else ""))
+
+
+def wait_line(proc: subprocess.Popen, text: str, timeout_s: float = 60.0, stream=None) -> str:
+    """Read ``proc``'s stdout (or ``stream``, e.g. its stderr) until a line starting with
+    ``text`` (bounded); returns what was read after that line."""
+    import selectors
+
+    stream = proc.stdout if stream is None else stream
+    fd = stream.fileno()
+    sel = selectors.DefaultSelector()
+    sel.register(fd, selectors.EVENT_READ)
+    buf = b""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        lines = buf.split(b"\n")
+        for i, line in enumerate(lines[:-1]):
+            if line.decode(errors="replace").startswith(text):
+                return b"\n".join(lines[i + 1:]).decode(errors="replace")
+        if sel.select(timeout=0.1):
+            chunk = os.read(fd, 65536)
+            if not chunk:
+                raise AssertionError(f"{_name(proc)} ended ({proc.wait()}) before printing {text!r}:\n"
+                                     + buf.decode(errors="replace")[-2000:])
+            buf += chunk
+    raise AssertionError(f"timed out after {timeout_s:g} s waiting for {text!r} from {_name(proc)}:\n"
+                         + buf.decode(errors="replace")[-2000:])
 
 
 def num_jac(f: Callable[[np.ndarray], np.ndarray], x, eps: float = 1e-6) -> np.ndarray:
@@ -133,7 +207,23 @@ class Observed:
     stats: dict = field(default_factory=dict)
     truth: dict = field(default_factory=dict)           # robot -> list of (stamp, pose)
     clock: float = 0.0
+    map_log: dict = field(default_factory=dict)         # robot -> list of (arrival, stamp) of its maps
+    merged_at: dict = field(default_factory=dict)       # robot -> arrival of its last merged map
     lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def idle_after(self, names, since: float) -> float | None:
+        """When every robot of ``names`` was seen idle after ``since`` (monotonic): two of its maps
+        in a row, both received after ``since``, with the same stamp (its input has ended and
+        it has mapped all of it); None while one is not."""
+        out = since
+        with self.lock:
+            for n in names:
+                log = [(t, s) for t, s in self.map_log.get(n, []) if t > since]
+                t_idle = next((b[0] for a, b in zip(log, log[1:]) if a[1] == b[1]), None)
+                if t_idle is None:
+                    return None
+                out = max(out, t_idle)
+        return out
 
     def on_sample(self, sample) -> None:
         k = str(sample.key_expr)
@@ -145,10 +235,12 @@ class Observed:
         with self.lock:
             if k.endswith("/map"):
                 self.maps[r] = d
+                self.map_log.setdefault(r, []).append((time.monotonic(), d["stamp"]))
                 if r not in self.merged:
                     self.before_merge[r] = d
             elif k.endswith("/merged"):
                 self.merged[r] = d
+                self.merged_at[r] = time.monotonic()
             elif k.endswith("/stats"):
                 self.stats[r] = d
             elif keys.is_truth(k):
@@ -195,20 +287,37 @@ class Experiment:
     def wait_alive(self, names: set[str], timeout_s: float = 60.0) -> None:
         """Until every agent's liveliness token is up: a lockstep simulator started then paces
         all of them from t = 0, which makes the run reproducible."""
-        end = time.time() + timeout_s
-        while time.time() < end:
-            alive = {keys.robot_of(str(r.ok.key_expr)) for r in self.session.liveliness().get(keys.ALL_ROBOTS_ALIVE, timeout=1.0)
-                     if r.ok is not None}
-            if names <= alive:
-                return
-            for n in names:
-                assert self.procs[n].poll() is None, self.log(n)[-3000:]
-            time.sleep(0.2)
-        raise AssertionError(f"agents not alive after {timeout_s} s: {names}")
+        seen: set[str] = set()
+
+        def alive() -> bool:
+            seen.clear()
+            seen.update(keys.robot_of(str(r.ok.key_expr))
+                        for r in self.session.liveliness().get(keys.ALL_ROBOTS_ALIVE, timeout=1.0) if r.ok is not None)
+            return names <= seen
+
+        wait_for(alive, timeout_s, f"the liveliness tokens of agents {sorted(names)}",
+                 proc=[self.procs[n] for n in names], poll_s=0.2,
+                 detail=lambda: f"alive: {sorted(seen)}\n" + "\n".join(f"--- {n}\n{self.log(n)[-1500:]}" for n in names))
 
     def wait_sim(self, timeout_s: float = 400.0) -> int:
+        """The simulator's exit status, once the agents are done: each idle (its last input
+        mapped, see ``Observed.idle_after``), then each agent that merges has published a merged
+        map after re-pulling every peer's final posterior (merger.exchange pulls a peer again
+        every ``refresh_s``; one merge round, 0.5 s, and 1 s for the query on top)."""
+        from merger.exchange import PeerBook
+
         rc = self.procs["sim"].wait(timeout=timeout_s)
-        time.sleep(5.0)  # the agents' last map and merge rounds, on the final posteriors
+        ended = time.monotonic()
+        names = [r.name for r in self.cfg.robots]
+        agents = [self.procs[n] for n in names]
+        tail = lambda: "\n".join(f"--- {n}\n{self.log(n)[-1500:]}" for n in names)  # noqa: E731
+        idle = wait_for(lambda: self.obs.idle_after(names, ended), 60, "every agent to map the last of its input "
+                        "(two maps in a row with the same stamp)", proc=agents, poll_s=0.1, detail=tail)
+        final = idle + inspect.signature(PeerBook).parameters["refresh_s"].default + 1.5
+        with self.obs.lock:
+            merging = set(self.obs.merged_at)
+        wait_for(lambda: all(self.obs.merged_at[n] > final for n in merging), 60,
+                 f"merged maps of {sorted(merging)} on the peers' final posteriors", proc=agents, poll_s=0.1, detail=tail)
         return rc
 
     def stop(self) -> None:

@@ -1,16 +1,16 @@
 """Helpers of the security tests: a secure fleet file with its secrets (made by the real
-`fleet secure init`), free ports, bounded waits, sessions as one identity."""
+`fleet secure init`), sessions as one identity. Ports, commands and bounded waits are
+testkit's (``free_port``, ``fleet_cmd``, ``wait_for``, ``wait_accepting``, ``wait_line``)."""
 
 from __future__ import annotations
 
 import subprocess
-import time
 from pathlib import Path
 
-from fleetlib import bus, config, security
-from testkit import fleet_cmd, free_port  # noqa: F401  (re-exported for the security tests)
+from testkit import ROOT, fleet_cmd
 
-ROOT = Path(__file__).resolve().parents[2]
+from fleetlib import bus, config, security
+
 PROBE = Path(__file__).resolve().parent / "security_probe.py"
 
 TWO_TELEOP = """\
@@ -39,8 +39,6 @@ mode = "mtls"
 """
 
 
-
-
 def secure_fleet(tmp: Path, text: str = TWO_TELEOP, name: str = "fleet.toml") -> Path:
     """A fleet file in ``tmp`` and its secrets, made by `fleet secure init`."""
     fleet = tmp / name
@@ -56,44 +54,6 @@ def session_as(fleet: Path, identity: str, *, mode: str = "peer", connect: tuple
     net = security.secure_net(config.load(fleet), fleet, identity,
                               bus.NetConfig(mode=mode, listen=listen, connect=connect))
     return bus.open_session(net)
-
-
-def wait_for(cond, timeout_s: float, what: str, procs=()):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        v = cond()
-        if v:
-            return v
-        for p in procs:
-            if p.poll() is not None:
-                raise AssertionError(f"{p.args[:5]} exited ({p.returncode}) while waiting for {what}")
-        time.sleep(0.02)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-
-
-def wait_line(proc: subprocess.Popen, text: str, timeout_s: float, stream=None) -> str:
-    """Read ``proc``'s stdout (or ``stream``) until a line starting with ``text`` (bounded);
-    returns what was read after that line."""
-    import os
-    import selectors
-
-    stream = proc.stdout if stream is None else stream
-    fd = stream.fileno()
-    sel = selectors.DefaultSelector()
-    sel.register(fd, selectors.EVENT_READ)
-    buf = b""
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        lines = buf.split(b"\n")
-        for i, line in enumerate(lines[:-1]):
-            if line.decode(errors="replace").startswith(text):
-                return b"\n".join(lines[i + 1:]).decode(errors="replace")
-        if sel.select(timeout=0.1):
-            chunk = os.read(fd, 65536)
-            if not chunk:
-                raise AssertionError(f"{proc.args[:5]} ended ({proc.wait()}) before printing {text!r}")
-            buf += chunk
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {text!r} from {proc.args[:5]}")
 
 
 def stop(procs) -> None:

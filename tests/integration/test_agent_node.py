@@ -12,7 +12,7 @@ from pathlib import Path
 
 import msgpack
 import pytest
-from testkit import ROOT, fleet_cmd, fleet_toml, free_port, wait_for
+from testkit import ROOT, fleet_cmd, fleet_toml, free_port, wait_accepting, wait_for
 
 from fleetlib import bus, keys, msgs
 
@@ -134,7 +134,13 @@ def test_killed_agent_restores_its_map_from_the_checkpoint(bench):
     bench.wait(lambda: bench.stats, 30, "first stats")
     bench.drive_step(20)
     bench.wait(lambda: (s := bench.last_stats()) and s["landmarks"] == 2, 30, "two landmarks")
-    time.sleep(1.2)  # at least one checkpoint
+    from robot_agent import checkpoint
+
+    def checkpointed() -> bool:                  # the checkpoint on disk holds both landmarks
+        d = checkpoint.load(bench.state / "checkpoint.npz")
+        return d is not None and int(d["seif.scalars"][0]) == 2
+
+    bench.wait(checkpointed, 30, "a checkpoint with the two landmarks")
     bench.proc.kill()
     bench.proc.wait(10)
     bench.stats.clear()
@@ -176,7 +182,7 @@ def test_agent_survives_a_simulator_restart(tmp_path):
         n_before, steps_before = st["landmarks"], st["steps"]
         sims[0].kill()
         sims[0].wait(10)
-        time.sleep(1.0)
+        wait_for(lambda: not bus.tcp_accepting(ep), 30, f"the killed simulator's endpoint {ep} to close")
         start_sim()
         st = wait(lambda: stats and stats[-1]["odom_resets"] >= 1 and stats[-1]["steps"] > steps_before + 20 and stats[-1],
                   60, "steps after the restart")

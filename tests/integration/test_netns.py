@@ -8,15 +8,15 @@ inside the namespaces this test creates, on veths it creates:
     ns leaf-k  veth 10.200.k.2/30  <->  10.200.k.1/30 veth  ns router
     (k = 1, 2: the agents; 3: the observer; 4: the simulator)
 
-The router (a Zenoh session in router mode, from the project's own zenoh package) listens
-on its four veth addresses; the simulator, the agents and the observer are Zenoh clients
-of the router (the fleet file's ``network.mode = "client"``). The leaves have no route to
+The router (`fleet router`) listens on its four veth addresses; the simulator, the agents
+and the observer are Zenoh clients of the router (the fleet file's ``network.mode = "client"``). The leaves have no route to
 each other, so all traffic, the sensors and the agents' merging (landmark lists,
 posterior queries), crosses the router. (Peers behind a router that cannot reach each
 other are not brokered by the router in Zenoh's default peer-to-peer routing: client mode
 is the shape for hosts without a route to each other.) The observer checks that each agent received
 odometry and camera frames (its stats count detections and steps), published maps, and
-merged with the other.
+merged with the other. Nothing races: the clients start once every leaf reaches the router's
+endpoint (``wait_accepting`` from inside each leaf's namespace).
 
 Skips (with the reason) unless root with a working ``ip netns``; the namespaces are always
 deleted in a ``finally``.
@@ -33,25 +33,13 @@ import sys
 from pathlib import Path
 
 import pytest
-from testkit import ROOT
+from testkit import ROOT, wait_accepting, wait_line
 
 pytestmark = pytest.mark.slow
 
 FLEET = ROOT / "fleet.toml"
 ROBOTS = ["turtlebot1", "turtlebot2"]
 PORT = 7447
-
-ROUTER = r"""
-import sys, time
-from fleetlib.bus import NetConfig, open_session
-s = open_session(NetConfig(mode="router", listen=tuple(sys.argv[1:]), connect=()))
-print("router up", flush=True)
-try:
-    while True:
-        time.sleep(1)
-except KeyboardInterrupt:
-    s.close()
-"""
 
 OBSERVER = r"""
 import json, sys, threading, time
@@ -145,15 +133,19 @@ def test_sim_and_agents_in_separate_network_namespaces(tmp_path):
         assert text.count("[network]\n") == 1
         fleet.write_text(text.replace("[network]\n", '[network]\nmode = "client"\n'))
 
-        def start(ns: str, name: str, *argv: str) -> subprocess.Popen:
+        def start(ns: str, name: str, *argv: str, stderr=None) -> subprocess.Popen:
             log = open(tmp_path / f"{name}.log", "w")
             logs.append(log)
             p = subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, *argv], stdout=log,
-                                 stderr=subprocess.STDOUT, cwd=ROOT)
+                                 stderr=stderr or subprocess.STDOUT, cwd=ROOT)
             procs.append(p)
             return p
 
-        start(router_ns, "router", "-c", ROUTER, *[f"tcp/10.200.{k}.1:{PORT}" for k in leaf_ns])
+        router = start(router_ns, "router", "-m", "fleet", "router", str(fleet),
+                       *[a for k in leaf_ns for a in ("--listen", f"tcp/10.200.{k}.1:{PORT}")], stderr=subprocess.PIPE)
+        wait_line(router, "fleet router: listening", 30, stream=router.stderr)
+        for k, ns in leaf_ns.items():          # each leaf reaches the router across its veth
+            wait_accepting(f"tcp/10.200.{k}.1:{PORT}", 30, "the router", proc=router, netns=ns)
         start(leaf_ns[4], "sim", "-m", "fleet", "sim", str(fleet), "--listen", f"tcp/10.200.4.2:{PORT}",
               "--connect", f"tcp/10.200.4.1:{PORT}", "--duration", "0")
         for k, name in zip((1, 2), ROBOTS):

@@ -23,7 +23,8 @@ import time
 
 import pytest
 
-from security_util import PROBE, ROOT, fleet_cmd, free_port, secure_fleet, session_as, stop, wait_for, wait_line
+from security_util import PROBE, secure_fleet, session_as, stop
+from testkit import ROOT, fleet_cmd, free_port, wait_accepting, wait_for, wait_line
 
 pytestmark = pytest.mark.slow
 
@@ -49,6 +50,7 @@ def test_forged_queryable_token_and_puts_never_reach_another_process(fleet, tmp_
                                       stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
             procs.append(router)
             wait_line(router, "fleet router: listening", 30, stream=router.stderr)
+            wait_accepting(ep, 30, "the router", proc=router)
             probe_args, mode = ["--mode", "client", "--connect", ep], "client"
         else:
             ep = f"tls/127.0.0.1:{free_port()}"
@@ -57,11 +59,13 @@ def test_forged_queryable_token_and_puts_never_reach_another_process(fleet, tmp_
                                  cwd=ROOT, text=True, stdout=subprocess.PIPE, stderr=open(tmp_path / "probe.log", "w"))
         procs.append(probe)
         rest = wait_line(probe, "READY", 30)
+        if shape == "peer":
+            wait_accepting(ep, 30, "the victim's session", proc=probe)
         robot1 = session_as(fleet, "robot1", mode=mode, connect=(ep,))
         observer = session_as(fleet, "observer", mode=mode, connect=(ep,))
         sessions += [robot1, observer]
         linked = (lambda s: list(s.info.routers_zid())) if shape == "router" else (lambda s: list(s.info.peers_zid()))
-        wait_for(lambda: linked(robot1) and linked(observer), 20, "the attackers' links")
+        wait_for(lambda: linked(robot1) and linked(observer), 20, "the attackers' links", proc=procs)
 
         robot1.declare_queryable("robot/robot2/posterior", lambda q: q.reply("robot/robot2/posterior", b"forged"))
         robot1.declare_queryable("robot/robot1/posterior", lambda q: q.reply("robot/robot1/posterior", b"genuine"))

@@ -12,7 +12,8 @@ import threading
 import pytest
 import zenoh
 
-from security_util import ROOT, fleet_cmd, free_port, secure_fleet, wait_for
+from security_util import secure_fleet
+from testkit import ROOT, fleet_cmd, free_port, wait_accepting, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -52,6 +53,7 @@ def test_seed_experiment_runs_and_merges_under_mtls(tmp_path):
                 return False
 
         wait_for(running, 90, "the run to start", [up])
+        wait_accepting(f"tls/127.0.0.1:{port}", 90, "the simulator", proc=up)
         # an outside Zenoh program, configured by `fleet secure zenoh-config` alone
         cfg_text = subprocess.run(fleet_cmd("secure", "zenoh-config", str(fleet), "--identity", "observer",
                                             "--connect", f"tls/127.0.0.1:{port}"),

@@ -26,7 +26,8 @@ from pathlib import Path
 
 import pytest
 
-from security_util import ROOT, secure_fleet, wait_line
+from security_util import secure_fleet
+from testkit import ROOT, wait_accepting, wait_line
 
 pytestmark = pytest.mark.slow
 
@@ -145,6 +146,8 @@ def test_secure_fleet_across_network_namespaces_through_a_router(tmp_path):
         router = start(router_ns, "router", "-m", "fleet", "router", str(fleet),
                        *[a for k in leaf_ns for a in ("--listen", f"tls/10.202.{k}.1:{PORT}")], stderr=subprocess.PIPE)
         wait_line(router, "fleet router: listening", 30, stream=router.stderr)
+        for k, ns in leaf_ns.items():          # each leaf reaches the router across its veth
+            wait_accepting(f"tls/10.202.{k}.1:{PORT}", 30, "the router", proc=router, netns=ns)
         start(leaf_ns[4], "sim", "-m", "fleet", "sim", str(fleet), "--listen", f"tls/10.202.4.2:{PORT}",
               "--connect", f"tls/10.202.4.1:{PORT}", "--duration", "0")
         for k, name in zip((1, 2), ROBOTS):

@@ -22,7 +22,8 @@ import zenoh
 
 from fleetlib import bus, config, keys, msgs, security
 
-from security_util import ROOT, fleet_cmd, free_port, secure_fleet, session_as, stop, wait_for
+from security_util import secure_fleet, session_as, stop
+from testkit import ROOT, fleet_cmd, free_port, wait_accepting, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -64,6 +65,7 @@ def sim(tmp_path_factory):
                          stderr=subprocess.STDOUT)
     watcher = None
     try:
+        wait_accepting(ep, 90, "the simulator", proc=p, detail=lambda: (tmp / "sim.log").read_text()[-2000:])
         watcher = session_as(fleet, "observer", connect=(ep,))
         truth = Truth(watcher)
         wait_for(lambda: truth.last("robot1") and truth.last("robot2"), 60, "the simulator's truth", [p])
@@ -147,6 +149,7 @@ def test_the_operator_drives_every_robot(sim):
     for name in ("robot1", "robot2"):
         before = truth.last(name)
         r = subprocess.run(fleet_cmd("drive", name, "0.3", "0.0", "--seconds", "1", "--fleet", str(fleet),
-                                     "--connect", ep), cwd=ROOT, capture_output=True, text=True, timeout=60)
+                                     "--connect", ep, "--wait", "30"), cwd=ROOT, capture_output=True, text=True,
+                           timeout=120)
         assert r.returncode == 0, r.stderr[-2000:]
         wait_for(lambda n=name, b=before: truth.moved(n, b) > 0.1, 15, f"{name} driven by the operator")

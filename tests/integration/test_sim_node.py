@@ -18,7 +18,7 @@ from pathlib import Path
 
 import msgspec
 import pytest
-from testkit import ROOT, fleet_cmd, fleet_toml, free_port, wait_for, write_fleet
+from testkit import ROOT, fleet_cmd, fleet_toml, free_port, wait_accepting, wait_for, write_fleet
 
 from fleetlib import keys, msgs
 from fleetlib.bus import NetConfig, open_session
@@ -39,6 +39,11 @@ class SimProc:
         self.proc = subprocess.Popen(
             fleet("sim", str(fleet_file), "--listen", self.ep, *extra), stdout=self.log, stderr=subprocess.STDOUT
         )
+
+    def wait_up(self) -> "SimProc":
+        """Until the simulator's endpoint accepts connections (its session is open)."""
+        wait_accepting(self.ep, 90, "the simulator", proc=self.proc, detail=self.output)
+        return self
 
     def stop(self, sig=signal.SIGTERM) -> int:
         if self.proc.poll() is None:
@@ -104,7 +109,7 @@ def dist(a, b) -> float:
 @pytest.fixture(scope="module")
 def five(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("sim5")
-    sim = SimProc(FIVE, tmp, "--duration", "0", "--rtf", "2")
+    sim = SimProc(FIVE, tmp, "--duration", "0", "--rtf", "2").wait_up()
     bus = Listener(sim.ep)
     try:
         for n in NAMES:
@@ -241,7 +246,7 @@ def test_safety_timeout_stops_the_robot(five):
 
 def test_inspection_commands_against_a_running_sim(five, tmp_path):
     sim, bus = five
-    out = subprocess.run(fleet("keys", "--connect", sim.ep, "--seconds", "2", "--json"),
+    out = subprocess.run(fleet("keys", "--connect", sim.ep, "--seconds", "2", "--json", "--wait", "30"),
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     table = json.loads(out.stdout)
@@ -253,29 +258,31 @@ def test_inspection_commands_against_a_running_sim(five, tmp_path):
     assert keys.SIM_CLOCK in found and keys.SIM_STATUS in found
     assert keys.SIM_READY in table["liveliness"]
     # the human form too
-    out = subprocess.run(fleet("keys", "--connect", sim.ep, "--seconds", "1"), capture_output=True, text=True, timeout=60)
+    out = subprocess.run(fleet("keys", "--connect", sim.ep, "--seconds", "1", "--wait", "30"), capture_output=True,
+                         text=True, timeout=60)
     assert out.returncode == 0 and "robot/turtlebot1/odom" in out.stdout
 
-    out = subprocess.run(fleet("echo", keys.odom("turtlebot2"), "--count", "2", "--connect", sim.ep),
+    out = subprocess.run(fleet("echo", keys.odom("turtlebot2"), "--count", "2", "--connect", sim.ep, "--wait", "30"),
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     lines = [ln for ln in out.stdout.splitlines() if ln.startswith("robot/turtlebot2/odom: ")]
     assert len(lines) == 2
     msg = json.loads(lines[0].split(": ", 1)[1])
     assert msg["schema"] == "Odom/1" and len(msg["pose"]) == 3 and len(msg["twist"]) == 2
-    out = subprocess.run(fleet("echo", keys.camera("turtlebot2"), "--count", "1", "--connect", sim.ep),
+    out = subprocess.run(fleet("echo", keys.camera("turtlebot2"), "--count", "1", "--connect", sim.ep, "--wait", "30"),
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "<57600 bytes>" in out.stdout and "<76800 bytes>" in out.stdout
 
     # without --connect: the endpoint comes from ./fleet.toml's network.listen
     write_fleet(tmp_path / "fleet.toml", [("x", [0.0, 0.0, 0.0])], tables={"network": {"listen": [sim.ep]}})
-    out = subprocess.run(fleet("echo", keys.SIM_CLOCK, "--count", "1"), capture_output=True, text=True, timeout=60,
+    out = subprocess.run(fleet("echo", keys.SIM_CLOCK, "--count", "1", "--wait", "30"), capture_output=True, text=True,
+                         timeout=60,
                          cwd=tmp_path)
     assert out.returncode == 0 and '"schema": "Clock/1"' in out.stdout, out.stderr
 
     name = "turtlebot4"
     before = list(bus.get(keys.truth(name)).pose)
-    out = subprocess.run(fleet("drive", name, "0.3", "0", "--seconds", "1.5", "--connect", sim.ep),
+    out = subprocess.run(fleet("drive", name, "0.3", "0", "--seconds", "1.5", "--connect", sim.ep, "--wait", "30"),
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     wait_stopped(bus, name)
@@ -295,7 +302,7 @@ def two_file(tmp_path):
 
 
 def test_lockstep_waits_for_the_live_agents_frame_acks(two_file, tmp_path):
-    sim = SimProc(two_file, tmp_path, "--lockstep", "--rtf", "0", "--duration", "0", "--stall-timeout", "120")
+    sim = SimProc(two_file, tmp_path, "--lockstep", "--rtf", "0", "--duration", "0", "--stall-timeout", "120").wait_up()
     bus = Listener(sim.ep)
     try:
         bus.follow(keys.SIM_CLOCK, msgs.Clock)
@@ -339,7 +346,7 @@ def test_lockstep_waits_for_the_live_agents_frame_acks(two_file, tmp_path):
 
 
 def test_lockstep_stall_timeout_proceeds_and_counts(two_file, tmp_path):
-    sim = SimProc(two_file, tmp_path, "--lockstep", "--rtf", "0", "--duration", "0", "--stall-timeout", "0.3")
+    sim = SimProc(two_file, tmp_path, "--lockstep", "--rtf", "0", "--duration", "0", "--stall-timeout", "0.3").wait_up()
     bus = Listener(sim.ep)
     try:
         bus.follow(keys.SIM_STATUS, msgs.SimStatus)
