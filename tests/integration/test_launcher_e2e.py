@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
-from testkit import ROOT, fleet_cmd, fleet_toml, free_port, wait_for
+from testkit import ROOT, fleet_cmd, fleet_toml, free_port, wait_accepting, wait_for
 
 from fleetlib import keys, msgs
 from fleetlib.bus import NetConfig, open_session
@@ -76,6 +76,7 @@ def test_fleet_up_three_robots_survives_a_killed_agent(tmp_path):
     follower = None
     try:
         wait_for(lambda: run_json(rd).get("status") == "running", 90, "the run to start", proc)
+        wait_accepting(ep, 90, "the simulator", proc=proc)
         follower = StatsFollower(ep)
         # a landmark count known to the agent, then a checkpoint written after it
         st = wait_for(lambda: (s := follower.latest(VICTIM)) is not None and s.landmarks >= 2 and s,
