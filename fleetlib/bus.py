@@ -190,16 +190,16 @@ def open_session(net: NetConfig, *, wait_s: float | None = OPEN_WAIT_S, stop: th
 def _zerror_text(e: Exception) -> str:
     """A ZError's message without the Rust source location, on one line."""
     text = " ".join(str(e).split())
-    return re.sub(r"\s+at /\S+:\d+\.?$", "", text)
+    return re.sub(r"\s+at /\S+?\.rs:\d+\.?", "", text)
 
 
 # ----------------------------------------------------------------------------- who answers
 
 def endpoint_address(ep: str) -> tuple[str, int] | None:
-    """("127.0.0.1", 7447) of ``tcp/127.0.0.1:7447`` (and of tls/, quic/, ws/ endpoints;
+    """("127.0.0.1", 7447) of ``tcp/127.0.0.1:7447`` (and of tls/ and ws/ endpoints, TCP all;
     ``[::1]`` as ``::1``), else None."""
     proto, sep, rest = ep.partition("/")
-    if not sep or proto not in ("tcp", "tls", "quic", "ws"):
+    if not sep or proto not in ("tcp", "tls", "ws"):
         return None
     rest = rest.split("#", 1)[0].split("?", 1)[0]
     host, _, port = rest.rpartition(":")
