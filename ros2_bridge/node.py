@@ -286,9 +286,9 @@ def _open_ros(net: NetConfig, stop: _Stop):
     """Open the ROS session; a client waits (retrying) for its router. None if stopped."""
     said = False
     while not stop.event.is_set():
-        try:
-            return open_session(net)
-        except Exception as e:  # noqa: BLE001 - zenoh raises ZError when no router answers
+        try:   # one bounded attempt (fleetlib.bus would otherwise wait its 30 s for a client's router)
+            return open_session(net, wait_s=ROUTER_RETRY_S, stop=stop.event)
+        except Exception as e:  # noqa: BLE001 - bus.NotAnswering when no router answers
             if net.mode != "client":
                 raise
             if not said:

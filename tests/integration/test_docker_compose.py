@@ -27,6 +27,7 @@ import pytest
 from testkit import ROOT, free_port, wait_for
 
 from fleetlib import bus, keys, msgs
+from fleetlib.errors import NotAnswering
 
 sys.path.insert(0, str(ROOT / "docker"))
 
@@ -211,11 +212,9 @@ class Watch:
 
     @staticmethod
     def _open(ep: str):
-        import zenoh
-
-        try:
-            return bus.open_session(bus.NetConfig(mode="client", connect=(ep,)))
-        except zenoh.ZError:
+        try:   # a client's open waits (bounded) for its router; NotAnswering after that
+            return bus.open_session(bus.NetConfig(mode="client", connect=(ep,)), wait_s=5.0)
+        except NotAnswering:
             return None
 
     def _on(self, sample) -> None:
