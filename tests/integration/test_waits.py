@@ -10,7 +10,8 @@ Real processes on loopback, free ports:
   at its endpoint, then maps once the simulator comes up; the simulator says that its
   ``--connect`` endpoint does not answer yet, then that it does;
 - a router started after its clients (``network.mode = "client"``): the simulator and the
-  agent wait for it by themselves, say so, and work once it is up.
+  agent wait for it by themselves, say so, and work once it is up;
+- `fleet router --connect` another router not up yet: it says so, then that it answers.
 
 The bounds on wall time are loose on purpose (the time to start Python and import Zenoh on a
 loaded machine is several seconds); the tight figure is the wait each command reports itself.
@@ -225,3 +226,25 @@ def test_a_router_started_after_its_clients(tmp_path):
         if session is not None:
             session.close()
     assert sim.returncode == 130 and agent.returncode == 130
+
+
+def test_a_router_says_its_connect_endpoint_does_not_answer_then_links(tmp_path):
+    """`fleet router --connect` another router that is not up yet: it says so, keeps trying, and
+    says when the other router answers."""
+    a_ep, b_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+    alog = tmp_path / "a.log"
+    a = subprocess.Popen(fleet_cmd("router", "--listen", a_ep, "--connect", b_ep), cwd=tmp_path,
+                         stdout=subprocess.DEVNULL, stderr=open(alog, "w"))
+    procs = [a]
+    try:
+        wait_for(lambda: re.search(rf"fleet router: nothing is answering at {re.escape(b_ep)} yet \(after \d+ s\); "
+                                   r"still trying", _log(alog)), 60, "router A to say that B does not answer", proc=a,
+                 detail=lambda: _log(alog))
+        b = subprocess.Popen(fleet_cmd("router", "--listen", b_ep), cwd=tmp_path, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL)
+        procs.append(b)
+        wait_for(lambda: f"fleet router: {b_ep} answers now" in _log(alog), 60, "router A to say that B answers",
+                 proc=procs, detail=lambda: _log(alog))
+    finally:
+        _stop(procs)
+    assert a.returncode == 130 and "Traceback" not in _log(alog)
