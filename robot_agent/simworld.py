@@ -68,9 +68,11 @@ class LandmarkWorld:
         for k in order:
             i = idx[k]
             z_hat, _, _ = models.observe(pose, self.landmarks[i])
-            out.append((int(self.ids[i]),
-                        float(z_hat[0] + self.range_sigma_m * rng.standard_normal()),
-                        float(wrap_angle(z_hat[1] + self.bearing_sigma_rad * rng.standard_normal()))))
+            r_meas = float(z_hat[0] + self.range_sigma_m * rng.standard_normal())
+            b_meas = float(wrap_angle(z_hat[1] + self.bearing_sigma_rad * rng.standard_normal()))
+            if r_meas <= 0.0:
+                continue  # a sensor reports no return at a non-positive range (noise larger than r)
+            out.append((int(self.ids[i]), r_meas, b_meas))
         return out
 
 
