@@ -47,11 +47,15 @@ from typing import Iterable, Sequence
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from scipy.linalg.lapack import dgesv as _dgesv
 
 from fleetlib.constants import MOTION_NOISE_MODELS, RECOVERY_STRATEGIES
 from fleetlib.se2 import wrap_angle
 
 from . import models
+
+_EYE3 = np.eye(3)
+
 
 @dataclass(frozen=True)
 class SEIFConfig:
@@ -104,6 +108,7 @@ class SEIF:
         P0 = np.diag([1e-6, 1e-6, 1e-6]) if pose_cov0 is None else models.check_noise(pose_cov0, 3, "pose_cov0")
         self.Q = models.check_noise(np.diag([0.05**2, 0.02**2]) if Q is None else Q, 2, "Q")
         self._Qinv = np.linalg.inv(self.Q)
+        self._QinvT = np.ascontiguousarray(self._Qinv.T)
         self.R_fixed = None if R is None else models.check_noise(R, 3, "R")
         mu_x = pose0.copy()
         mu_x[2] = wrap_angle(mu_x[2])
@@ -121,8 +126,9 @@ class SEIF:
         self._xi_m = np.zeros((cap, 2))
         self._mu_m = np.zeros((cap, 2))
         self._seen = np.zeros(cap, dtype=np.int32)  # step of the last observation
-        # robot-landmark links: slot -> 3x2 block Omega[x, m_slot] (the active set)
-        self._Oxm: dict[int, np.ndarray] = {}
+        # robot-landmark links Omega[x, m_slot] (3x2 per slot, zero unless active) and the active set
+        self._lnk = np.zeros((cap, 3, 2))
+        self._act: set[int] = set()
         # landmark-landmark links: 2x2 blocks Omega[i, j] with i < j in a pool; adjacency table
         self._pool = np.zeros((2 * cap, 2, 2))
         self._npool = 0
@@ -131,9 +137,9 @@ class SEIF:
         self._adj = np.full((cap, self._D), -1, dtype=np.int32)   # neighbour slot
         self._adjb = np.full((cap, self._D), -1, dtype=np.int32)  # pool index of the block
         self._deg = np.zeros(cap, dtype=np.int32)
+        self._posmap = np.full(cap + 1, -1, dtype=np.int64)       # slot -> position in a local block
         self.step_count = 0
         self.last_step_touched = (3, 0)
-        self._last_outside_links = 0
         self._rr = 0  # round-robin cursor over passive landmarks
         self.last_motion = (0.0, 0.0, 0.0)
 
@@ -145,12 +151,12 @@ class SEIF:
         n, npool = self._n, self._npool
         d = {name: getattr(self, name) for name in self._ARRAYS}
         out = {k: (v[:npool] if k == "_pool" else v[:n]).copy() for k, v in d.items()}
-        links = sorted(self._Oxm)
+        links = sorted(self._act)
         out.update(
             Oxx=self._Oxx.copy(), xi_x=self._xi_x.copy(), mu_x=self._mu_x.copy(), Q=self.Q.copy(),
             R_fixed=np.zeros((0, 0)) if self.R_fixed is None else self.R_fixed.copy(),
             link_slots=np.asarray(links, dtype=np.int64),
-            link_blocks=np.array([self._Oxm[t] for t in links]).reshape(-1, 3, 2),
+            link_blocks=self._lnk[np.asarray(links, dtype=np.int64)].reshape(-1, 3, 2).copy(),
             free=np.asarray(self._free, dtype=np.int64),
             scalars=np.array([self._n, self._npool, self._D, self.step_count, self._rr], dtype=np.int64),
             config=np.frombuffer(repr(dataclasses.asdict(self.config)).encode(), dtype=np.uint8),
@@ -184,12 +190,15 @@ class SEIF:
             setattr(f, name, full)
         f._n, f._npool, f._D, f.step_count, f._rr = n, npool, D, steps, rr
         f._slot = {int(i): k for k, i in enumerate(f._ids[:n])}
-        f._Oxm = {int(t): np.asarray(b, dtype=float).copy() for t, b in zip(d["link_slots"], d["link_blocks"])}
+        slots = np.asarray(d["link_slots"], dtype=np.int64)
+        f._lnk = np.zeros((cap, 3, 2))
+        f._lnk[slots] = np.asarray(d["link_blocks"], dtype=float).reshape(-1, 3, 2)
+        f._act = {int(t) for t in slots}
+        f._posmap = np.full(cap + 1, -1, dtype=np.int64)
         f._free = [int(v) for v in d["free"]]
         f._Oxx = np.asarray(d["Oxx"], dtype=float).copy()
         f._xi_x = np.asarray(d["xi_x"], dtype=float).copy()
         f._mu_x = np.asarray(d["mu_x"], dtype=float).copy()
-        f._posmap = None
         return f
 
     # ------------------------------------------------------------------ queries
@@ -199,11 +208,16 @@ class SEIF:
 
     @property
     def ids(self) -> list[int]:
-        return [int(i) for i in self._ids[: self._n]]
+        return self._ids[: self._n].tolist()
 
     @property
     def active_ids(self) -> list[int]:
-        return sorted(int(self._ids[s]) for s in self._Oxm)
+        return sorted(int(self._ids[s]) for s in self._act)
+
+    @property
+    def _Oxm(self) -> dict[int, np.ndarray]:
+        """The robot-landmark links of the active set: {slot: Omega[x, m_slot] (3x2 view)}."""
+        return {t: self._lnk[t] for t in sorted(self._act)}
 
     @property
     def pose(self) -> np.ndarray:
@@ -259,12 +273,13 @@ class SEIF:
 
     def nnz_blocks(self) -> int:
         """Number of stored nonzero blocks (robot, robot links, diagonals, landmark links)."""
-        return 1 + len(self._Oxm) + self._n + (self._npool - len(self._free))
+        return 1 + len(self._act) + self._n + (self._npool - len(self._free))
 
     def state_bytes(self) -> int:
         """Bytes held by the filter's arrays (what grows with the map)."""
-        arrays = [self._ids, self._diag, self._xi_m, self._mu_m, self._seen, self._pool, self._adj, self._adjb, self._deg]
-        return int(sum(a.nbytes for a in arrays) + len(self._Oxm) * (24 + 48) + len(self._slot) * 100)
+        arrays = [self._ids, self._diag, self._xi_m, self._mu_m, self._seen, self._pool, self._adj, self._adjb,
+                  self._deg, self._lnk, self._posmap]
+        return int(sum(a.nbytes for a in arrays) + len(self._slot) * 100)
 
     # ----------------------------------------------------------- public updates
     def step(self, u: Sequence[float], dt: float, z: Sequence[tuple[int, float, float]] = ()) -> None:
@@ -273,7 +288,11 @@ class SEIF:
         With the default "block" recovery the whole cycle runs on one dense local block
         over {x} + active + observed landmarks, gathered once and written back once: the
         motion update leaves rows without a robot link unchanged, so running it on that
-        superset of {x} + active is exactly Table 12.2. On any error the state is unchanged.
+        superset of {x} + active is exactly Table 12.2. The block is laid out as
+        [x, m0, the other landmarks], m0 being the landmarks that sparsification will
+        deactivate (known before the step: the least recently observed, never one observed
+        now unless more than ``max_active`` are), so every sub-block is a slice.
+        On any error the state is unchanged.
         """
         z = models.check_measurements(z)
         v, w, dt = models.check_control(u, dt)
@@ -287,46 +306,52 @@ class SEIF:
             self.step_count += 1
             return
         n_before = self._n
+        slot = self._slot
         try:
             for j, _, _ in z:
-                if j not in self._slot:
-                    self._add_landmark(j, np.zeros(2))  # mean set after the motion update
-            active = self._active_slots()
-            obs = [self._slot[j] for j, _, _ in z]
-            A = sorted(set(active) | set(obs))
-            L = self._local_slots(A)
-            Om, xi, mu = self._gather(L)
-            pos = {t: 3 + 2 * q for q, t in enumerate(A)}
+                if j not in slot:
+                    self._add_landmark(j)  # mean set after the motion update
+            obs = [slot[j] for j, _, _ in z]
+            A = self._act.union(obs)
+            m0 = self._choose_m0(A, obs)
+            order = m0 + sorted(A.difference(m0)) if m0 else sorted(A)
+            Om, xi, mu, nbh = self._gather(order)
             if dt > 0.0:
-                Om, xi, mu = _motion_local(Om, xi, mu, self._R((v, w), dt), (v, w), dt)
-            for (j, r, phi), t in zip(z, obs):
-                if t >= n_before:  # new: inverse model at the motion-updated pose
-                    mu[pos[t] : pos[t] + 2] = models.inverse_observe(mu[:3], (r, phi))
-            Om, xi = _measure_local(Om, xi, mu, z, [pos[t] for t in obs], self._Qinv)
-            outside = self._outside_times_mu(A)
+                delta, _, V = models.motion(self._mu_x, (v, w), dt)
+                Om, xi, mu = _motion_local(Om, xi, mu, delta, self._R(V, (v, w), dt))
+            if z:
+                where = {t: q for q, t in enumerate(order)}
+                q = np.array([where[t] for t in obs], dtype=np.int64)
+                r = np.array([zz[1] for zz in z])
+                phi = np.array([zz[2] for zz in z])
+                new = [k for k, t in enumerate(obs) if t >= n_before]
+                if new:  # new: inverse model at the motion-updated pose (zero information so far)
+                    a = phi[new] + mu[2]
+                    M = mu[3:].reshape(-1, 2)
+                    M[q[new], 0] = mu[0] + r[new] * np.cos(a)
+                    M[q[new], 1] = mu[1] + r[new] * np.sin(a)
+                Om, xi = _measure_local(Om, xi, mu, r, phi, q, self._Qinv, self._QinvT)
             # operation count of this step: the local block's variables and the links leaving it
-            self.last_step_touched = (len(Om), self._last_outside_links)
+            self.last_step_touched = (len(Om), nbh[6])
             # Table 12.5 (block form): mu_B = Omega_BB^-1 (xi_B - Omega_B,out mu_out)
             rhs = xi.copy()
-            rhs[3:] -= outside
-            mu = np.linalg.solve(Om, rhs)
-            m0 = self._choose_m0(A, set(obs))
+            rhs[3:] -= nbh[5]
+            mu = _solve(Om, rhs)
             if m0:
-                i0 = np.concatenate([np.arange(pos[t], pos[t] + 2) for t in m0])
-                Om, xi = _sparsify_local(Om, xi, mu, i0)
+                Om, xi = _sparsify_local(Om, xi, mu, len(m0))
         except Exception:
             self._rollback(n_before)
             raise
-        for t in obs:
-            self._seen[t] = self.step_count + 1
-            self._Oxm.setdefault(t, np.zeros((3, 2)))
-        self._scatter(L, Om, xi)
-        for t in m0:
-            self._Oxm.pop(t, None)
+        if obs:
+            self._seen[obs] = self.step_count + 1
+        self._act.update(obs)
+        self._act.difference_update(m0)
+        self._scatter(Om, xi, nbh, len(m0))
         self._mu_x = mu[:3].copy()
-        self._mu_m[np.asarray(A, dtype=np.int64)] = mu[3:].reshape(-1, 2) if A else self._mu_m[:0]
+        if order:
+            self._mu_m[nbh[0]] = mu[3:].reshape(-1, 2)
         self.last_motion = (v, w, dt)
-        self._recover_passive(self._active_slots(), cfg.passive_per_step)
+        self._recover_passive(cfg.passive_per_step)
         self.step_count += 1
 
     def motion_update(self, u: Sequence[float], dt: float) -> None:
@@ -334,10 +359,10 @@ class SEIF:
         v, w, dt = models.check_control(u, dt)
         if dt == 0.0:
             return
-        L = self._local_slots(self._active_slots())
-        Om, xi, mu = self._gather(L)
-        Om, xi, mu = _motion_local(Om, xi, mu, self._R((v, w), dt), (v, w), dt)
-        self._scatter(L, Om, xi)
+        Om, xi, mu, nbh = self._gather(sorted(self._act))
+        delta, _, V = models.motion(self._mu_x, (v, w), dt)
+        Om, xi, mu = _motion_local(Om, xi, mu, delta, self._R(V, (v, w), dt))
+        self._scatter(Om, xi, nbh)
         self._mu_x = mu[:3].copy()
         self.last_motion = (v, w, dt)
 
@@ -352,34 +377,31 @@ class SEIF:
                 # a new landmark: inverse model, zero information (seif.md section 3)
                 self._add_landmark(j, models.inverse_observe(self._mu_x, (r, phi)))
         obs = [self._slot[j] for j, _, _ in z]
-        A = sorted(set(self._active_slots()) | set(obs))
-        L = self._local_slots(A)
+        A = sorted(self._act.union(obs))
         try:
-            Om, xi, mu = self._gather(L)
-            pos = {t: 3 + 2 * q for q, t in enumerate(A)}
-            Om, xi = _measure_local(Om, xi, mu, z, [pos[t] for t in obs], self._Qinv)
+            Om, xi, mu, nbh = self._gather(A)
+            where = {t: q for q, t in enumerate(A)}
+            q = np.array([where[t] for t in obs], dtype=np.int64)
+            r = np.array([zz[1] for zz in z])
+            phi = np.array([zz[2] for zz in z])
+            Om, xi = _measure_local(Om, xi, mu, r, phi, q, self._Qinv, self._QinvT)
         except Exception:
             self._rollback(n_before)
             raise
-        for t in obs:
-            self._seen[t] = self.step_count + 1  # observed now: the most recent
-            self._Oxm.setdefault(t, np.zeros((3, 2)))  # observed landmarks become active
-        self._scatter(L, Om, xi)
+        self._seen[obs] = self.step_count + 1  # observed now: the most recent
+        self._act.update(obs)  # observed landmarks become active
+        self._scatter(Om, xi, nbh)
 
     def sparsify(self) -> None:
         """Table 12.4 (corrected): keep at most ``max_active`` landmarks linked to the robot."""
-        active = self._active_slots()
-        m0 = self._choose_m0(active, set())
+        m0 = self._choose_m0(self._act, ())
         if not m0:
             return
-        L = self._local_slots(active)
-        Om, xi, mu = self._gather(L)
-        pos = {t: 3 + 2 * q for q, t in enumerate(active)}
-        i0 = np.concatenate([np.arange(pos[t], pos[t] + 2) for t in m0])
-        Om, xi = _sparsify_local(Om, xi, mu, i0)
-        self._scatter(L, Om, xi)
-        for t in m0:
-            self._Oxm.pop(t, None)
+        order = m0 + sorted(self._act.difference(m0))
+        Om, xi, mu, nbh = self._gather(order)
+        Om, xi = _sparsify_local(Om, xi, mu, len(m0))
+        self._act.difference_update(m0)
+        self._scatter(Om, xi, nbh, len(m0))
 
     def recover(self) -> None:
         """Table 12.5, amortized state recovery, with the configured strategy."""
@@ -390,15 +412,15 @@ class SEIF:
         if self._n == 0:
             self._recover_robot()
             return
-        active = self._active_slots()
+        active = sorted(self._act)
         if cfg.recovery == "block":
             self._recover_block(active)
-            self._recover_passive(active, cfg.passive_per_step)
+            self._recover_passive(cfg.passive_per_step)
         elif cfg.recovery == "gauss_seidel":
             for _ in range(cfg.sweeps):
                 for t in active:
                     self._recover_landmark(t)
-                self._recover_passive(active, cfg.passive_per_step)
+                self._recover_passive(cfg.passive_per_step)
                 self._recover_robot()
         elif cfg.recovery == "cg":
             Omega, xi = self.information()
@@ -406,131 +428,100 @@ class SEIF:
             self._set_mean(x)
 
     # ------------------------------------------------------------- internals
-    def _R(self, u, dt) -> np.ndarray:
+    def _R(self, V: np.ndarray, u, dt) -> np.ndarray:
+        """Motion noise R = V M V^T (or the fixed R); ``V`` from models.motion at the current pose."""
         if self.R_fixed is not None:
             return self.R_fixed
-        _, _, V = models.motion(self._mu_x, u, dt)
         c = self.config
         return models.motion_noise(V, u, c.motion_alphas, c.motion_floor, c.motion_noise, dt, c.odom_rate_hz)
 
-    def _choose_m0(self, active: Sequence[int], keep: set[int]) -> list[int]:
+    def _choose_m0(self, active, keep) -> list[int]:
         """The landmarks to deactivate: the least recently observed beyond max_active."""
         k = self.config.max_active
         if k is None or len(active) <= k:
             return []
-        order = sorted(active, key=lambda t: (t in keep, self._seen[t], t))
+        keep = set(keep)
+        seen = self._seen
+        order = sorted(active, key=lambda t: (t in keep, seen[t], t))
         return order[: len(active) - k]
 
     def _rollback(self, n_before: int) -> None:
         for t in range(n_before, self._n):
             self._slot.pop(int(self._ids[t]), None)
-            self._Oxm.pop(t, None)
+            self._act.discard(t)
         self._n = n_before
-        self._gathered = ((), None)
 
     def _set_mean(self, mu: np.ndarray) -> None:
         self._mu_x = np.array(mu[:3], dtype=float)
         self._mu_m[: self._n] = np.asarray(mu[3:], dtype=float).reshape(-1, 2)
 
-    def _row_times_mu(self, s: int, exclude: set[int] | None = None) -> np.ndarray:
-        """sum_{j != s, j not in exclude} Omega[s, j] mu_j over landmark neighbours j."""
+    def _row_times_mu(self, s: int) -> np.ndarray:
+        """sum_{j != s} Omega[s, j] mu_j over landmark neighbours j."""
         d = self._deg[s]
         if d == 0:
             return np.zeros(2)
         nb = self._adj[s, :d]
         blk = self._pool[self._adjb[s, :d]]
         # blocks are stored as Omega[min, max]; transpose where s is the larger slot
-        flip = nb < s
-        if flip.any():
-            blk = blk.copy()
-            blk[flip] = np.transpose(blk[flip], (0, 2, 1))
-        if exclude:
-            keep = np.array([int(j) not in exclude for j in nb])
-            if not keep.any():
-                return np.zeros(2)
-            nb, blk = nb[keep], blk[keep]
+        blk = np.where((nb < s)[:, None, None], blk.transpose(0, 2, 1), blk)
         return np.einsum("kab,kb->a", blk, self._mu_m[nb])
 
     def _recover_landmark(self, s: int) -> None:
         # mu_i = Omega_ii^-1 (xi_i - sum_{j != i} Omega_ij mu_j)   (Table 12.5 line 4, E6)
         r = self._row_times_mu(s)
-        link = self._Oxm.get(s)
-        if link is not None:
-            r = r + link.T @ self._mu_x
+        if s in self._act:
+            r = r + self._lnk[s].T @ self._mu_x
         self._mu_m[s] = np.linalg.solve(self._diag[s], self._xi_m[s] - r)
 
     def _recover_robot(self) -> None:
-        r = np.zeros(3)
-        for s, link in self._Oxm.items():
-            r += link @ self._mu_m[s]
+        act = np.array(sorted(self._act), dtype=np.int64)
+        r = np.einsum("kab,kb->a", self._lnk[act], self._mu_m[act]) if len(act) else np.zeros(3)
         self._mu_x = np.linalg.solve(self._Oxx, self._xi_x - r)
 
-    def _recover_passive(self, active: list[int], count: int) -> None:
+    def _recover_passive(self, count: int) -> None:
         """Refresh ``count`` passive landmarks, consecutive in round-robin slot order, by one
         exact block solve given all other variables (block Gauss-Seidel). Slots are in order
         of first sight, so a chunk is a stretch of map: chains converge far faster than with
-        single-landmark updates."""
-        if count <= 0 or self._n == 0:
+        single-landmark updates. Passive landmarks have no robot link: the block is theirs alone."""
+        n = self._n
+        if count <= 0 or n == 0:
             return
-        act = set(active)
+        act = self._act
         chunk: list[int] = []
-        for _ in range(self._n):
+        rr = self._rr
+        for _ in range(n):
             if len(chunk) >= count:
                 break
-            t = self._rr % self._n
-            self._rr += 1
+            t = rr % n
+            rr += 1
             if t not in act:
                 chunk.append(t)
+        self._rr = rr
         if not chunk:
             return
         chunk.sort()
-        Om, xi, _ = self._gather(self._local_slots(chunk))
-        self._gathered = ((), None)
-        rhs = xi[3:] - self._outside_times_mu(chunk)  # passive landmarks have no robot link
-        self._mu_m[np.asarray(chunk, dtype=np.int64)] = np.linalg.solve(Om[3:, 3:], rhs).reshape(-1, 2)
+        c = len(chunk)
+        sl, k, kk, blocks, _, outside, _ = self._neighbourhood(np.array(chunk, dtype=np.int64))
+        M = np.zeros((2 * c, 2 * c))
+        B = M.reshape(c, 2, c, 2).swapaxes(1, 2)   # view: B[p, q] = Omega[chunk p, chunk q]
+        ar = np.arange(c)
+        B[ar, ar] = self._diag[sl]
+        B[k, kk] = blocks
+        rhs = self._xi_m[sl].ravel() - outside
+        self._mu_m[sl] = _solve(M, rhs).reshape(c, 2)
 
     def _recover_block(self, active: list[int]) -> None:
         """Exact solve of {x} + active given the other landmarks at their current estimates."""
-        L = self._local_slots(active)
-        Om, xi, _ = self._gather(L)
-        self._gathered = ((), None)
+        Om, xi, _, nbh = self._gather(active)
         rhs = xi.copy()
-        rhs[3:] -= self._outside_times_mu(active)
-        mu_B = np.linalg.solve(Om, rhs)
+        rhs[3:] -= nbh[5]
+        mu_B = _solve(Om, rhs)
         self._mu_x = mu_B[:3].copy()
         if active:
-            self._mu_m[np.asarray(active, dtype=np.int64)] = mu_B[3:].reshape(-1, 2)
-
-    def _outside_times_mu(self, slots: Sequence[int]) -> np.ndarray:
-        """Omega[B, outside] mu_outside for the landmarks B = ``slots`` (flattened, 2 per slot)."""
-        acc = np.zeros((len(slots), 2))
-        self._last_outside_links = 0
-        if not len(slots):
-            return acc.ravel()
-        sl = np.asarray(slots, dtype=np.int64)
-        pm = self._posmap_for(sl)
-        nb = self._adj[sl]
-        out = (nb >= 0) & (pm[nb] < 0)
-        self._posmap_clear(sl)
-        rows = np.nonzero(out)[0]
-        self._last_outside_links = len(rows)
-        if len(rows):
-            nbo = nb[out]
-            blk = self._pool[self._adjb[sl][out]]
-            flip = sl[rows] > nbo
-            blk = np.where(flip[:, None, None], np.transpose(blk, (0, 2, 1)), blk)  # Omega[s, nb]
-            np.add.at(acc, rows, np.einsum("kab,kb->ka", blk, self._mu_m[nbo]))
-        return acc.ravel()
+            self._mu_m[nbh[0]] = mu_B[3:].reshape(-1, 2)
 
     # ------------------------------------------------------------ sparse storage
-    def _active_slots(self) -> list[int]:
-        return sorted(self._Oxm)
-
-    @staticmethod
-    def _local_slots(slots: Iterable[int]) -> list[int]:
-        return [-1] + [int(s) for s in slots]
-
-    def _add_landmark(self, landmark_id: int, m: np.ndarray) -> None:
+    def _add_landmark(self, landmark_id: int, m=(0.0, 0.0)) -> None:
         if self._n == len(self._ids):
             self._grow_landmarks()
         s = self._n
@@ -542,6 +533,7 @@ class SEIF:
         self._mu_m[s] = m
         self._seen[s] = 0
         self._deg[s] = 0
+        self._lnk[s] = 0.0
 
     def _grow_landmarks(self) -> None:
         cap = len(self._ids) + len(self._ids) // 2  # 1.5x: bounded slack per landmark
@@ -554,64 +546,72 @@ class SEIF:
         self._ids, self._diag, self._xi_m = grow(self._ids), grow(self._diag), grow(self._xi_m)
         self._mu_m, self._seen, self._deg = grow(self._mu_m), grow(self._seen), grow(self._deg)
         self._adj, self._adjb = grow(self._adj, -1), grow(self._adjb, -1)
+        self._lnk = grow(self._lnk)
+        self._posmap = np.full(cap + 1, -1, dtype=np.int64)
 
-    def _find_block(self, i: int, j: int) -> int:
-        d = self._deg[i]
-        if d == 0:
-            return -1
-        hit = np.nonzero(self._adj[i, :d] == j)[0]
-        return int(self._adjb[i, hit[0]]) if len(hit) else -1
+    def _add_links(self, i: np.ndarray, j: np.ndarray, blocks: np.ndarray) -> None:
+        """Store new landmark links Omega[i, j] (i < j elementwise, pairs distinct), vectorised."""
+        m = len(i)
+        take = min(m, len(self._free))
+        b = np.empty(m, dtype=np.int64)
+        for k in range(take):
+            b[k] = self._free.pop()
+        fresh = m - take
+        if self._npool + fresh > len(self._pool):
+            pool = np.zeros((max(len(self._pool) + len(self._pool) // 2, self._npool + fresh), 2, 2))
+            pool[: self._npool] = self._pool[: self._npool]
+            self._pool = pool
+        b[take:] = np.arange(self._npool, self._npool + fresh)
+        self._npool += fresh
+        self._pool[b] = blocks
+        # both ends get an adjacency entry; entries of one slot go to consecutive free columns
+        ends = np.concatenate([i, j])
+        other = np.concatenate([j, i])
+        bb = np.concatenate([b, b])
+        order = np.argsort(ends, kind="stable")
+        ends, other, bb = ends[order], other[order], bb[order]
+        first = np.flatnonzero(np.r_[True, ends[1:] != ends[:-1]])
+        counts = np.diff(np.r_[first, len(ends)])
+        rank = np.arange(len(ends)) - np.repeat(first, counts)
+        col = self._deg[ends] + rank
+        need = int(col.max()) + 1
+        if need > self._D:
+            D = 8 * ((need + 7) // 8)  # the table is as wide as the largest degree: grow it gently
+            for name in ("_adj", "_adjb"):
+                old = getattr(self, name)
+                new = np.full((old.shape[0], D), -1, dtype=np.int32)
+                new[:, : old.shape[1]] = old
+                setattr(self, name, new)
+            self._D = D
+        self._adj[ends, col] = other
+        self._adjb[ends, col] = bb
+        self._deg[ends[first]] += counts.astype(np.int32)
 
-    def _new_block(self, i: int, j: int) -> int:
-        if self._free:
-            b = self._free.pop()
-        else:
-            if self._npool == len(self._pool):
-                pool = np.zeros((len(self._pool) + len(self._pool) // 2, 2, 2))
-                pool[: self._npool] = self._pool
-                self._pool = pool
-            b = self._npool
-            self._npool += 1
-        for a, c in ((i, j), (j, i)):
-            if self._deg[a] == self._D:
-                self._D += 8  # the table is as wide as the largest degree: grow it gently
-                for name in ("_adj", "_adjb"):
-                    old = getattr(self, name)
-                    new = np.full((old.shape[0], self._D), -1, dtype=np.int32)
-                    new[:, : old.shape[1]] = old
-                    setattr(self, name, new)
-            self._adj[a, self._deg[a]] = c
-            self._adjb[a, self._deg[a]] = b
-            self._deg[a] += 1
-        return b
+    def _neighbourhood(self, sl: np.ndarray):
+        """The landmark links of the slots ``sl`` (distinct), split at the block's boundary.
 
-    def _local_links(self, sl: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Landmark links among the slots ``sl``: (k, kk, pool index, flip) with k < kk positions."""
-        D = self._adj.shape[1]
-        posmap = self._posmap_for(sl)
-        nb = self._adj[sl]                     # (s, D) neighbour slots, -1 padded
-        kk = posmap[nb]                        # their positions in sl, -1 if outside
-        k = np.broadcast_to(np.arange(len(sl))[:, None], (len(sl), D))
-        sel = kk > k
-        self._posmap_clear(sl)
-        b = self._adjb[sl][sel]
-        k, kk = k[sel], kk[sel]
-        flip = sl[k] > sl[kk]                  # stored as Omega[min, max]
-        return k, kk, b, flip
-
-    def _posmap_for(self, sl: np.ndarray) -> np.ndarray:
-        pm = getattr(self, "_posmap", None)
-        if pm is None or len(pm) < len(self._ids) + 1:
-            pm = self._posmap = np.full(len(self._ids) + 1, -1, dtype=np.int64)
+        Returns (sl, k, kk, blocks, b, outside, n_out): every stored link between two slots
+        of ``sl`` once per direction, as positions k, kk in ``sl`` with blocks[i] =
+        Omega[sl[k[i]], sl[kk[i]]] and b[i] its pool index; outside = Omega[sl, out] mu_out
+        (flattened, 2 per slot) over the links leaving the block, n_out their number.
+        """
+        pm = self._posmap
         pm[sl] = np.arange(len(sl))
-        return pm  # index -1 (padding) reads the last element, which stays -1
+        nb = self._adj[sl]                         # (s, D) neighbour slots, -1 padded
+        kk = pm[nb]                                # their positions in sl; -1 outside or padding
+        pm[sl] = -1                                # (index -1 reads the last entry, always -1)
+        bidx = self._adjb[sl]
+        P = self._pool[bidx]                       # (s, D, 2, 2) stored as Omega[min, max]
+        P = np.where((nb < sl[:, None])[:, :, None, None], P.swapaxes(2, 3), P)  # Omega[sl, nb]
+        inside = kk >= 0
+        out = (nb >= 0) & ~inside
+        mu_nb = np.where(out[:, :, None], self._mu_m[nb], 0.0)
+        outside = np.einsum("sdab,sdb->sa", P, mu_nb).ravel()
+        k, c = np.nonzero(inside)
+        return sl, k, kk[k, c], P[k, c], bidx[k, c], outside, int(np.count_nonzero(out))
 
-    def _posmap_clear(self, sl: np.ndarray) -> None:
-        self._posmap[sl] = -1
-
-    def _gather(self, L: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Dense (Omega, xi, mu) restricted to the variables L ([-1] is the robot, then slots)."""
-        slots = L[1:]
+    def _gather(self, slots: list[int]):
+        """Dense (Omega, xi, mu) over {x} + ``slots`` (in that order), and the slots' neighbourhood."""
         s = len(slots)
         n = 3 + 2 * s
         Om = np.zeros((n, n))
@@ -620,69 +620,54 @@ class SEIF:
         Om[:3, :3] = self._Oxx
         xi[:3] = self._xi_x
         mu[:3] = self._mu_x
-        self._gathered = (tuple(L), None)
-        if not slots:
-            return Om, xi, mu
-        sl = np.asarray(slots, dtype=np.int64)
+        if not s:
+            e = np.zeros(0, dtype=np.int64)
+            return Om, xi, mu, (e, e, e, np.zeros((0, 2, 2)), e, np.zeros(0), 0)
+        nbh = self._neighbourhood(np.array(slots, dtype=np.int64))
+        sl, k, kk, blocks = nbh[:4]
         xi[3:] = self._xi_m[sl].ravel()
         mu[3:] = self._mu_m[sl].ravel()
-        B = np.zeros((s, s, 2, 2))             # block view of the landmark part
+        B = Om[3:, 3:].reshape(s, 2, s, 2).swapaxes(1, 2)  # view: B[p, q] = Omega[slot p, slot q]
         ar = np.arange(s)
         B[ar, ar] = self._diag[sl]
-        k, kk, b, flip = self._local_links(sl)
-        blk = self._pool[b]
-        blk_t = np.where(flip[:, None, None], np.transpose(blk, (0, 2, 1)), blk)  # Omega[sl[k], sl[kk]]
-        B[k, kk] = blk_t
-        B[kk, k] = np.transpose(blk_t, (0, 2, 1))
-        Om[3:, 3:] = B.transpose(0, 2, 1, 3).reshape(2 * s, 2 * s)
-        for q, t in enumerate(slots):
-            link = self._Oxm.get(t)
-            if link is not None:
-                a = 3 + 2 * q
-                Om[:3, a : a + 2] = link
-                Om[a : a + 2, :3] = link.T
-        known = np.full((s, s), -1, dtype=np.int64)
-        known[k, kk] = b
-        self._gathered = (tuple(L), known)
-        return Om, xi, mu
+        B[k, kk] = blocks
+        Om[:3, 3:] = self._lnk[sl].transpose(1, 0, 2).reshape(3, 2 * s)
+        Om[3:, :3] = Om[:3, 3:].T
+        return Om, xi, mu, nbh
 
-    def _scatter(self, L: list[int], Om: np.ndarray, xi: np.ndarray) -> None:
-        """Write a local dense (Omega, xi) back over the variables L (gathered just before)."""
-        slots = L[1:]
-        s = len(slots)
-        gL, known = self._gathered
-        if gL != tuple(L):
-            raise RuntimeError("_scatter without a matching _gather")
-        self._gathered = ((), None)
+    def _scatter(self, Om: np.ndarray, xi: np.ndarray, nbh, unlink: int = 0) -> None:
+        """Write a local dense (Omega, xi) back over the block ``_gather`` returned with ``nbh``.
+
+        The robot links of the first ``unlink`` landmarks are dropped (exactly zero after
+        sparsification); new nonzero landmark links are stored."""
         self._Oxx = Om[:3, :3].copy()
         self._xi_x = xi[:3].copy()
-        if not slots:
+        sl, k, kk, _, b, _, _ = nbh
+        s = len(sl)
+        if not s:
             return
-        sl = np.asarray(slots, dtype=np.int64)
-        B = Om[3:, 3:].reshape(s, 2, s, 2).transpose(0, 2, 1, 3)
+        B = Om[3:, 3:].reshape(s, 2, s, 2).swapaxes(1, 2)
         ar = np.arange(s)
         self._diag[sl] = B[ar, ar]
         self._xi_m[sl] = xi[3:].reshape(s, 2)
-        for q, t in enumerate(slots):
-            if t in self._Oxm:
-                a = 3 + 2 * q
-                self._Oxm[t] = Om[:3, a : a + 2].copy()
-        k, kk = np.triu_indices(s, 1)
-        blk = B[k, kk]                                     # Omega[sl[k], sl[kk]]
-        flip = sl[k] > sl[kk]
-        blk = np.where(flip[:, None, None], np.transpose(blk, (0, 2, 1)), blk)  # as Omega[min, max]
-        b = known[k, kk]
-        old = b >= 0
-        self._pool[b[old]] = blk[old]
-        new = (~old) & blk.reshape(len(blk), 4).any(axis=1)
-        for q in np.nonzero(new)[0]:
-            i, j = int(sl[k[q]]), int(sl[kk[q]])
-            i, j = (i, j) if i < j else (j, i)
-            nbk = self._new_block(i, j)  # may grow the pool: index it afterwards
-            self._pool[nbk] = blk[q]
+        lnk = Om[:3, 3:].reshape(3, s, 2).transpose(1, 0, 2)
+        self._lnk[sl] = lnk
+        if unlink:
+            self._lnk[sl[:unlink]] = 0.0
+        # stored links: Omega[min, max], written from the entry whose row is the smaller slot
+        own = sl[k] < sl[kk]
+        self._pool[b[own]] = B[k[own], kk[own]]
+        # new links: nonzero blocks between slots not linked yet, one per pair (row = smaller slot)
+        cand = (B != 0.0).any(axis=(2, 3))
+        cand[k, kk] = False
+        cand &= sl[:, None] < sl[None, :]
+        p, q = np.nonzero(cand)
+        if len(p):
+            self._add_links(sl[p], sl[q], B[p, q])
 
     def _assemble(self) -> sp.csr_matrix:
         n = 3 + 2 * self._n
+        N = self._n
         rows: list[np.ndarray] = []
         cols: list[np.ndarray] = []
         vals: list[np.ndarray] = []
@@ -692,35 +677,34 @@ class SEIF:
         vals.append(self._Oxx.ravel())
         r2, c2 = np.meshgrid(np.arange(2), np.arange(2), indexing="ij")
         r2, c2 = r2.ravel(), c2.ravel()
-        if self._n:
-            base = 3 + 2 * np.arange(self._n)
+        if N:
+            base = 3 + 2 * np.arange(N)
             rows.append((base[:, None] + r2[None, :]).ravel())
             cols.append((base[:, None] + c2[None, :]).ravel())
-            vals.append(self._diag[: self._n].reshape(-1, 4).ravel())
-        rx, cx = np.meshgrid(np.arange(3), np.arange(2), indexing="ij")
-        for s, link in self._Oxm.items():
-            a = 3 + 2 * s
-            rows += [rx.ravel(), (a + cx).ravel()]
-            cols += [(a + cx).ravel(), rx.ravel()]
-            vals += [link.ravel(), link.ravel()]
+            vals.append(self._diag[:N].reshape(-1, 4).ravel())
+        act = np.array(sorted(self._act), dtype=np.int64)
+        if len(act):
+            rx, cx = np.meshgrid(np.arange(3), np.arange(2), indexing="ij")
+            a = 3 + 2 * act
+            lr = np.broadcast_to(rx.ravel(), (len(act), 6)).ravel()
+            lc = (a[:, None] + cx.ravel()[None, :]).ravel()
+            lv = self._lnk[act].reshape(-1)
+            rows += [lr, lc]
+            cols += [lc, lr]
+            vals += [lv, lv]
         # each landmark link once, from the smaller slot's adjacency row
-        if self._n:
-            for s in range(self._n):
-                d = self._deg[s]
-                if not d:
-                    continue
-                nb = self._adj[s, :d]
-                bb = self._adjb[s, :d]
-                keep = nb > s
-                if not keep.any():
-                    continue
-                nb, bb = nb[keep], bb[keep]
-                blk = self._pool[bb]  # (k, 2, 2) = Omega[s, nb]
-                a = 3 + 2 * s
-                c = 3 + 2 * nb.astype(np.int64)
-                rows += [(a + r2)[None, :].repeat(len(nb), 0).ravel(), (c[:, None] + c2[None, :]).ravel()]
-                cols += [(c[:, None] + c2[None, :]).ravel(), (a + r2)[None, :].repeat(len(nb), 0).ravel()]
-                vals += [blk.reshape(-1, 4).ravel(), blk.reshape(-1, 4).ravel()]
+        if N:
+            nb = self._adj[:N]
+            s_of, c_of = np.nonzero(nb > np.arange(N)[:, None])
+            if len(s_of):
+                blk = self._pool[self._adjb[:N][s_of, c_of]].reshape(-1, 4)  # Omega[s, nb]
+                a = 3 + 2 * s_of
+                c = 3 + 2 * nb[s_of, c_of].astype(np.int64)
+                ra = (a[:, None] + r2[None, :]).ravel()
+                cc = (c[:, None] + c2[None, :]).ravel()
+                rows += [ra, cc]
+                cols += [cc, ra]
+                vals += [blk.ravel(), blk.ravel()]
         M = sp.coo_matrix(
             (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)
         ).tocsr()
@@ -731,71 +715,107 @@ class SEIF:
 # The tables on a dense local block (robot first, then 2 entries per landmark). Pure.
 
 
-def _motion_local(Om: np.ndarray, xi: np.ndarray, mu: np.ndarray, R: np.ndarray, u, dt: float):
-    """Table 12.2 on the local block {x} + (landmarks); returns (Omega_bar, xi_bar, mu_bar)."""
-    delta, G_x, _ = models.motion(mu[:3], u, dt)
-    # lines 5-6: Psi = F_x^T [(I + Delta)^-1 - I] F_x = F_x^T (G_x^-1 - I) F_x   (E1)
-    Psi_x = np.linalg.inv(G_x) - np.eye(3)
-    # line 7: lambda = Psi^T Omega + Omega Psi + Psi^T Omega Psi (Psi nonzero in the x block only)
-    OmPsi = Om[:, :3] @ Psi_x                      # the x columns of Omega Psi
-    lam = np.zeros_like(Om)
-    lam[:, :3] += OmPsi
-    lam[:3, :] += OmPsi.T
-    lam[:3, :3] += Psi_x.T @ OmPsi[:3]
-    # line 8: Phi = Omega + lambda
-    Phi = Om + lam
-    # line 9: kappa = Phi F_x^T (R^-1 + F_x Phi F_x^T)^-1 F_x Phi, Woodbury form for singular R
+def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """A^-1 b for a small dense A by LAPACK gesv (the LU that np.linalg.solve uses, called directly)."""
+    lu, piv, x, info = _dgesv(A, b)
+    if info != 0:
+        raise np.linalg.LinAlgError("singular matrix in a local SEIF block")
+    return x
+
+
+def _motion_local(Om: np.ndarray, xi: np.ndarray, mu: np.ndarray, delta: np.ndarray, R: np.ndarray):
+    """Table 12.2 on the local block {x} + (landmarks); returns (Omega_bar, xi_bar, mu_bar).
+
+    ``delta`` is the pose increment of the velocity model, R the motion noise."""
+    dx, dy = float(delta[0]), float(delta[1])
+    # lines 5-6 (E1): Psi_x = G_x^-1 - I. G_x = I + [[0,0,-dy],[0,0,dx],[0,0,0]] is unit upper
+    # triangular, so G_x^-1 - I = [[0,0,dy],[0,0,-dx],[0,0,0]] = p e_theta^T exactly, p = (dy, -dx, 0).
+    # Omega Psi has one nonzero column (theta): g = Omega p.
+    g = Om[:, 0] * dy - Om[:, 1] * dx
+    # line 7: lambda = Psi^T Omega + Omega Psi + Psi^T Omega Psi
+    #                = e_th g^T + g e_th^T + (p^T Omega p) e_th e_th^T,  p^T Omega p = p . g
+    c = dy * float(g[0]) - dx * float(g[1])
+    # line 8: Phi = Omega + lambda (only row and column theta change)
+    Phi = Om.copy()
+    Phi[:, 2] += g
+    Phi[2, :] += g
+    Phi[2, 2] += c
+    # line 9: kappa = Phi F_x^T (R^-1 + F_x Phi F_x^T)^-1 F_x Phi, Woodbury form for singular R:
+    #         kappa = Phi_x R (I + Phi_xx R)^-1 Phi_x^T
     Phi_x = Phi[:, :3]
-    kappa = Phi_x @ (R @ np.linalg.solve(np.eye(3) + Phi[:3, :3] @ R, Phi_x.T))
+    K = Phi_x @ (R @ _solve(_EYE3 + Phi_x[:3] @ R, _EYE3))   # (n, 3): Phi_x R (I + Phi_xx R)^-1
+    kappa = K @ Phi_x.T
     # line 10: Omega_bar = Phi - kappa, symmetrised (seif.md section 2)
     Om_bar = Phi - kappa
-    Om_bar = 0.5 * (Om_bar + Om_bar.T)
+    Om_bar += Om_bar.T
+    Om_bar *= 0.5
     # line 11: xi_bar = xi + (lambda - kappa) mu + Omega_bar F_x^T delta
-    xi_bar = xi + (lam - kappa) @ mu + Om_bar[:, :3] @ delta
+    lam_mu = g * mu[2]
+    lam_mu[2] += g @ mu + c * mu[2]
+    xi_bar = xi + lam_mu - K @ (Phi_x.T @ mu) + Om_bar[:, :3] @ delta
     # line 12: mu_bar = mu + F_x^T delta; a heading wrap moves xi along Omega_bar[:, theta]
     mu_bar = mu.copy()
     mu_bar[:3] += delta
     th = wrap_angle(mu_bar[2])
-    xi_bar += Om_bar[:, 2] * (th - mu_bar[2])
-    mu_bar[2] = th
+    if th != mu_bar[2]:
+        xi_bar += Om_bar[:, 2] * (th - mu_bar[2])
+        mu_bar[2] = th
     return Om_bar, xi_bar, mu_bar
 
 
-def _measure_local(Om: np.ndarray, xi: np.ndarray, mu: np.ndarray, z, positions, Qinv: np.ndarray):
-    """Table 12.3 on the local block: every measurement linearised at the same mu."""
-    Om = Om.copy()
-    xi = xi.copy()
-    for (j, r, phi), a in zip(z, positions):
-        z_hat, H_x, H_m = models.observe(mu[:3], mu[a : a + 2])
-        # innovation, bearing wrapped to [-pi, pi)
-        nu = np.array([r - z_hat[0], wrap_angle(phi - z_hat[1])])
-        # line 15: xi += H^T Q^-1 (z - z_hat + H mu)   (E3: "+ H mu")
-        e = Qinv @ (nu + H_x @ mu[:3] + H_m @ mu[a : a + 2])
-        xi[:3] += H_x.T @ e
-        xi[a : a + 2] += H_m.T @ e
-        # line 16: Omega += H^T Q^-1 H, on the (x, m_j) blocks
-        QHx, QHm = Qinv @ H_x, Qinv @ H_m
-        Om[:3, :3] += H_x.T @ QHx
-        Om[:3, a : a + 2] += H_x.T @ QHm
-        Om[a : a + 2, :3] += H_m.T @ QHx
-        Om[a : a + 2, a : a + 2] += H_m.T @ QHm
-    return 0.5 * (Om + Om.T), xi
+def _measure_local(Om: np.ndarray, xi: np.ndarray, mu: np.ndarray, r: np.ndarray, phi: np.ndarray,
+                   q: np.ndarray, Qinv: np.ndarray, QinvT: np.ndarray):
+    """Table 12.3 on the local block: the measurements (r, phi) of the landmarks at block
+    positions ``q`` (distinct), all linearised at the same mu, stacked into one update."""
+    m = len(q)
+    n = len(mu)
+    s = (n - 3) // 2
+    M = mu[3:].reshape(s, 2)[q]
+    dx = M[:, 0] - mu[0]
+    dy = M[:, 1] - mu[1]
+    qq = dx * dx + dy * dy
+    if (qq < 1e-12).any():
+        raise ValueError("landmark coincides with the robot position: bearing undefined")
+    sq = np.sqrt(qq)
+    # Table 10.1 lines 14-16 (E2): z_hat = (sqrt(q), atan2(dy, dx) - theta),
+    # H_x = [[-dx/sq, -dy/sq, 0], [dy/q, -dx/q, -1]], H_m = [[dx/sq, dy/sq], [-dy/q, dx/q]] = -H_x[:, :2]
+    H = np.zeros((m, 2, n))
+    H[:, 0, 0] = -dx / sq
+    H[:, 0, 1] = -dy / sq
+    H[:, 1, 0] = dy / qq
+    H[:, 1, 1] = -dx / qq
+    H[:, 1, 2] = -1.0
+    H[:, :, 3:].reshape(m, 2, s, 2)[np.arange(m), :, q, :] = -H[:, :, :2]
+    # innovation, bearing wrapped to [-pi, pi)
+    nu = np.empty((m, 2))
+    nu[:, 0] = r - sq
+    nu[:, 1] = wrap_angle(phi - wrap_angle(np.arctan2(dy, dx) - mu[2]))
+    Hf = H.reshape(2 * m, n)
+    # line 15: xi += H^T Q^-1 (z - z_hat + H mu)   (E3: "+ H mu")
+    e = (nu + (Hf @ mu).reshape(m, 2)) @ QinvT
+    xi = xi + Hf.T @ e.ravel()
+    # line 16: Omega += H^T Q^-1 H (on the (x, m_j) blocks, through the zeros of H)
+    Om = Om + Hf.T @ (Qinv @ H).reshape(2 * m, n)
+    Om += Om.T
+    Om *= 0.5
+    return Om, xi
 
 
-def _schur(A: np.ndarray, S: np.ndarray) -> np.ndarray:
-    """M_S(A) = A[:, S] A[S, S]^-1 A[S, :] (seif.md section 0)."""
-    return A[:, S] @ np.linalg.solve(A[np.ix_(S, S)], A[S, :])
+def _schur(A: np.ndarray, a: int, b: int) -> np.ndarray:
+    """M_S(A) = A[:, S] A[S, S]^-1 A[S, :] for the contiguous S = a:b (seif.md section 0)."""
+    return A[:, a:b] @ _solve(A[a:b, a:b], A[a:b, :])
 
 
-def _sparsify_local(Om: np.ndarray, xi: np.ndarray, mu: np.ndarray, i0: np.ndarray):
-    """Table 12.4 on the local block {x, m+, m0}; ``i0`` indexes m0. Returns (Omega~, xi~)."""
-    ix = np.arange(3)
-    ix0 = np.r_[ix, i0]
+def _sparsify_local(Om: np.ndarray, xi: np.ndarray, mu: np.ndarray, k0: int):
+    """Table 12.4 on the local block {x, m0, m+}, laid out with m0 (``k0`` landmarks) right
+    after x. Returns (Omega~, xi~)."""
+    e = 3 + 2 * k0
     # Omega^0 = Omega restricted to {x, m+, m0} (E5): the local block itself, so
     # Omega~ = Omega - M_{m0}(Omega^0) + M_{x,m0}(Omega^0) - M_x(Omega)
-    Om_t = Om - _schur(Om, i0) + _schur(Om, ix0) - _schur(Om, ix)
-    Om_t[np.ix_(ix, i0)] = 0.0  # exactly zero in exact arithmetic (seif.md section 4)
-    Om_t[np.ix_(i0, ix)] = 0.0
-    Om_t = 0.5 * (Om_t + Om_t.T)
+    Om_t = Om - _schur(Om, 3, e) + _schur(Om, 0, e) - _schur(Om, 0, 3)
+    Om_t[:3, 3:e] = 0.0  # exactly zero in exact arithmetic (seif.md section 4)
+    Om_t[3:e, :3] = 0.0
+    Om_t += Om_t.T
+    Om_t *= 0.5
     # xi~ = xi + (Omega~ - Omega) mu   (E4)
     return Om_t, xi + (Om_t - Om) @ mu
