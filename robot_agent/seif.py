@@ -324,12 +324,13 @@ class SEIF:
                 q = np.array([where[t] for t in obs], dtype=np.int64)
                 r = np.array([zz[1] for zz in z])
                 phi = np.array([zz[2] for zz in z])
-                new = [k for k, t in enumerate(obs) if t >= n_before]
-                if new:  # new: inverse model at the motion-updated pose (zero information so far)
-                    a = phi[new] + mu[2]
-                    M = mu[3:].reshape(-1, 2)
-                    M[q[new], 0] = mu[0] + r[new] * np.cos(a)
-                    M[q[new], 1] = mu[1] + r[new] * np.sin(a)
+                if len(slot) > n_before:  # new: inverse model at the motion-updated pose (zero information so far)
+                    x, y, th = mu[:3].tolist()
+                    for (_, rk, pk), t in zip(z, obs):
+                        if t >= n_before:
+                            a = 3 + 2 * where[t]
+                            mu[a] = x + rk * math.cos(pk + th)
+                            mu[a + 1] = y + rk * math.sin(pk + th)
                 Om, xi = _measure_local(Om, xi, mu, r, phi, q, self._Qinv, self._QinvT)
             # operation count of this step: the local block's variables and the links leaving it
             self.last_step_touched = (len(Om), nbh[6])
@@ -441,8 +442,8 @@ class SEIF:
         if k is None or len(active) <= k:
             return []
         keep = set(keep)
-        seen = self._seen
-        order = sorted(active, key=lambda t: (t in keep, seen[t], t))
+        seen = self._seen.item
+        order = sorted(active, key=lambda t: (t in keep, seen(t), t))
         return order[: len(active) - k]
 
     def _rollback(self, n_before: int) -> None:
@@ -522,7 +523,7 @@ class SEIF:
 
     # ------------------------------------------------------------ sparse storage
     def _add_landmark(self, landmark_id: int, m=(0.0, 0.0)) -> None:
-        if self._n == len(self._ids):
+        if self._n + 1 >= len(self._ids):  # the last row stays free: zero sentinel for padding reads
             self._grow_landmarks()
         s = self._n
         self._n += 1
@@ -549,12 +550,12 @@ class SEIF:
         self._lnk = grow(self._lnk)
         self._posmap = np.full(cap + 1, -1, dtype=np.int64)
 
-    def _add_links(self, i: np.ndarray, j: np.ndarray, blocks: np.ndarray) -> None:
-        """Store new landmark links Omega[i, j] (i < j elementwise, pairs distinct), vectorised."""
-        m = len(i)
+    def _new_blocks(self, blocks: np.ndarray) -> np.ndarray:
+        """Pool indices for new link blocks (free ones first), the blocks stored there."""
+        m = len(blocks)
         take = min(m, len(self._free))
         b = np.empty(m, dtype=np.int64)
-        for k in range(take):
+        for k in range(take):  # (the free list is only ever filled by a checkpoint's "free")
             b[k] = self._free.pop()
         fresh = m - take
         if self._npool + fresh > len(self._pool):
@@ -564,17 +565,24 @@ class SEIF:
         b[take:] = np.arange(self._npool, self._npool + fresh)
         self._npool += fresh
         self._pool[b] = blocks
-        # both ends get an adjacency entry; entries of one slot go to consecutive free columns
-        ends = np.concatenate([i, j])
-        other = np.concatenate([j, i])
-        bb = np.concatenate([b, b])
-        order = np.argsort(ends, kind="stable")
-        ends, other, bb = ends[order], other[order], bb[order]
-        first = np.flatnonzero(np.r_[True, ends[1:] != ends[:-1]])
-        counts = np.diff(np.r_[first, len(ends)])
-        rank = np.arange(len(ends)) - np.repeat(first, counts)
-        col = self._deg[ends] + rank
-        need = int(col.max()) + 1
+        return b
+
+    def _link_pattern(self, sl: np.ndarray, p: np.ndarray, q: np.ndarray, b: np.ndarray) -> None:
+        """Adjacency entries for new links between block positions p and q (pool indices b):
+        each slot's new neighbours go to its next free columns, in position order."""
+        s = len(sl)
+        C = np.zeros((s, s), dtype=bool)
+        C[p, q] = True
+        C[q, p] = True
+        Bm = np.zeros((s, s), dtype=np.int32)
+        Bm[p, q] = b
+        Bm[q, p] = b
+        add = C.sum(axis=1)
+        rank = np.cumsum(C, axis=1) - 1
+        rr, cc = np.nonzero(C)                  # row-major: each row's entries in column order
+        ends = sl[rr]
+        col = self._deg[ends] + rank[rr, cc]
+        need = int((self._deg[sl] + add).max())
         if need > self._D:
             D = 8 * ((need + 7) // 8)  # the table is as wide as the largest degree: grow it gently
             for name in ("_adj", "_adjb"):
@@ -583,9 +591,9 @@ class SEIF:
                 new[:, : old.shape[1]] = old
                 setattr(self, name, new)
             self._D = D
-        self._adj[ends, col] = other
-        self._adjb[ends, col] = bb
-        self._deg[ends[first]] += counts.astype(np.int32)
+        self._adj[ends, col] = sl[cc]
+        self._adjb[ends, col] = Bm[rr, cc]
+        self._deg[sl] += add.astype(np.int32)
 
     def _neighbourhood(self, sl: np.ndarray):
         """The landmark links of the slots ``sl`` (distinct), split at the block's boundary.
@@ -602,13 +610,21 @@ class SEIF:
         pm[sl] = -1                                # (index -1 reads the last entry, always -1)
         bidx = self._adjb[sl]
         P = self._pool[bidx]                       # (s, D, 2, 2) stored as Omega[min, max]
-        P = np.where((nb < sl[:, None])[:, :, None, None], P.swapaxes(2, 3), P)  # Omega[sl, nb]
+        flip = nb < sl[:, None]                    # Omega[sl, nb] is the stored block transposed
         inside = kk >= 0
-        out = (nb >= 0) & ~inside
-        mu_nb = np.where(out[:, :, None], self._mu_m[nb], 0.0)
-        outside = np.einsum("sdab,sdb->sa", P, mu_nb).ravel()
-        k, c = np.nonzero(inside)
-        return sl, k, kk[k, c], P[k, c], bidx[k, c], outside, int(np.count_nonzero(out))
+        mu_nb = self._mu_m[nb]                     # padding reads the last row: a zero sentinel
+        mu_nb[inside] = 0.0
+        # outside = sum over links leaving the block of Omega[sl, nb] mu_nb, elementwise on (s, D)
+        m0, m1 = mu_nb[:, :, 0], mu_nb[:, :, 1]
+        p01, p10 = P[:, :, 0, 1], P[:, :, 1, 0]
+        outside = np.empty((len(sl), 2))
+        outside[:, 0] = (P[:, :, 0, 0] * m0 + np.where(flip, p10, p01) * m1).sum(axis=1)
+        outside[:, 1] = (np.where(flip, p01, p10) * m0 + P[:, :, 1, 1] * m1).sum(axis=1)
+        k = np.nonzero(inside)[0]
+        blocks = P[inside]
+        f = flip[inside]
+        blocks[f] = blocks[f].swapaxes(1, 2)
+        return sl, k, kk[inside], blocks, bidx[inside], outside.ravel(), int(self._deg[sl].sum()) - len(k)
 
     def _gather(self, slots: list[int]):
         """Dense (Omega, xi, mu) over {x} + ``slots`` (in that order), and the slots' neighbourhood."""
@@ -663,7 +679,7 @@ class SEIF:
         cand &= sl[:, None] < sl[None, :]
         p, q = np.nonzero(cand)
         if len(p):
-            self._add_links(sl[p], sl[q], B[p, q])
+            self._link_pattern(sl, p, q, self._new_blocks(B[p, q]))
 
     def _assemble(self) -> sp.csr_matrix:
         n = 3 + 2 * self._n
