@@ -40,7 +40,9 @@ observed and, for recovery, their neighbours: its cost does not grow with N.
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import math
+import os
 from dataclasses import dataclass
 from typing import Iterable, Sequence
 
@@ -54,6 +56,22 @@ from fleetlib.se2 import wrap_angle
 
 from . import models
 
+_K = None  # robot_agent.seif_kernels once loaded (compiled kernels), see kernels_available()
+
+
+def kernels_available() -> bool:
+    """True if the compiled kernels (numba, the ``fast`` extra) are usable; loads them once.
+
+    ``MRSLAM_NUMBA=0`` in the environment disables them (the numpy code runs instead)."""
+    global _K
+    if _K is None:
+        if os.environ.get("MRSLAM_NUMBA", "1") == "0" or importlib.util.find_spec("numba") is None:
+            _K = False
+        else:
+            from . import seif_kernels
+
+            _K = seif_kernels if seif_kernels.AVAILABLE else False
+    return _K is not False
 _EYE3 = np.eye(3)
 
 
@@ -138,6 +156,7 @@ class SEIF:
         self._adjb = np.full((cap, self._D), -1, dtype=np.int32)  # pool index of the block
         self._deg = np.zeros(cap, dtype=np.int32)
         self._posmap = np.full(cap + 1, -1, dtype=np.int64)       # slot -> position in a local block
+        self._compiled = kernels_available()  # default step on the compiled kernels (same results)
         self.step_count = 0
         self.last_step_touched = (3, 0)
         self._rr = 0  # round-robin cursor over passive landmarks
@@ -315,6 +334,8 @@ class SEIF:
             A = self._act.union(obs)
             m0 = self._choose_m0(A, obs)
             order = m0 + sorted(A.difference(m0)) if m0 else sorted(A)
+            if self._compiled and not self._free:
+                return self._step_compiled(z, obs, order, m0, v, w, dt, n_before)
             Om, xi, mu, nbh = self._gather(order)
             if dt > 0.0:
                 delta, _, V = models.motion(self._mu_x, (v, w), dt)
@@ -353,6 +374,54 @@ class SEIF:
             self._mu_m[nbh[0]] = mu[3:].reshape(-1, 2)
         self.last_motion = (v, w, dt)
         self._recover_passive(cfg.passive_per_step)
+        self.step_count += 1
+
+    def _step_compiled(self, z, obs, order, m0, v, w, dt, n_before) -> None:
+        """The rest of ``step`` with the compiled kernels (robot_agent.seif_kernels): the same
+        computations, in the same order, as the numpy code above (tests compare the two)."""
+        try:
+            sl = np.array(order, dtype=np.int64)
+            Om, xi, mu, outside, known, n_out = _K.gather(
+                sl, self._adj, self._adjb, self._deg, self._pool, self._diag, self._lnk, self._xi_m, self._mu_m,
+                self._Oxx, self._xi_x, self._mu_x, self._posmap)
+            if dt > 0.0:
+                delta, _, V = models.motion(self._mu_x, (v, w), dt)
+                Om, xi, mu = _K.motion(Om, xi, mu, delta, self._R(V, (v, w), dt))
+            if z:
+                where = {t: q for q, t in enumerate(order)}
+                if len(self._slot) > n_before:  # new: inverse model at the motion-updated pose
+                    x, y, th = mu[:3].tolist()
+                    for (_, rk, pk), t in zip(z, obs):
+                        if t >= n_before:
+                            a = 3 + 2 * where[t]
+                            mu[a] = x + rk * math.cos(pk + th)
+                            mu[a + 1] = y + rk * math.sin(pk + th)
+                q = np.array([where[t] for t in obs], dtype=np.int64)
+                r = np.array([zz[1] for zz in z])
+                phi = np.array([zz[2] for zz in z])
+                Om, xi, ok = _K.measure(Om, xi, mu, r, phi, q, self._Qinv)
+                if not ok:
+                    raise ValueError("landmark coincides with the robot position: bearing undefined")
+            self.last_step_touched = (len(Om), n_out)
+            mu = _K.recover(Om, xi, outside)
+            if m0:
+                Om, xi = _K.sparsify(Om, xi, mu, len(m0))
+        except Exception:
+            self._rollback(n_before)
+            raise
+        if obs:
+            self._seen[obs] = self.step_count + 1
+        self._act.update(obs)
+        self._act.difference_update(m0)
+        n_new, deg_max = _K.count_new_links(sl, Om, known, self._deg)
+        self._reserve_links(n_new, deg_max)
+        self._npool = _K.scatter(sl, Om, xi, known, len(m0), self._Oxx, self._xi_x, self._diag, self._xi_m,
+                                 self._lnk, self._pool, self._npool, self._adj, self._adjb, self._deg)
+        self._mu_x = mu[:3].copy()
+        if order:
+            self._mu_m[sl] = mu[3:].reshape(-1, 2)
+        self.last_motion = (v, w, dt)
+        self._recover_passive(self.config.passive_per_step)
         self.step_count += 1
 
     def motion_update(self, u: Sequence[float], dt: float) -> None:
@@ -501,6 +570,10 @@ class SEIF:
         if not chunk:
             return
         chunk.sort()
+        if self._compiled:
+            _K.recover_passive(np.array(chunk, dtype=np.int64), self._adj, self._adjb, self._deg, self._pool,
+                               self._diag, self._xi_m, self._mu_m, self._posmap)
+            return
         c = len(chunk)
         sl, k, kk, blocks, _, outside, _ = self._neighbourhood(np.array(chunk, dtype=np.int64))
         M = np.zeros((2 * c, 2 * c))
@@ -550,6 +623,21 @@ class SEIF:
         self._lnk = grow(self._lnk)
         self._posmap = np.full(cap + 1, -1, dtype=np.int64)
 
+    def _reserve_links(self, fresh: int, degree: int) -> None:
+        """Room for ``fresh`` more pool blocks and a degree of ``degree`` in the adjacency table."""
+        if self._npool + fresh > len(self._pool):
+            pool = np.zeros((max(len(self._pool) + len(self._pool) // 2, self._npool + fresh), 2, 2))
+            pool[: self._npool] = self._pool[: self._npool]
+            self._pool = pool
+        if degree > self._D:
+            D = 8 * ((degree + 7) // 8)  # the table is as wide as the largest degree: grow it gently
+            for name in ("_adj", "_adjb"):
+                old = getattr(self, name)
+                new = np.full((old.shape[0], D), -1, dtype=np.int32)
+                new[:, : old.shape[1]] = old
+                setattr(self, name, new)
+            self._D = D
+
     def _new_blocks(self, blocks: np.ndarray) -> np.ndarray:
         """Pool indices for new link blocks (free ones first), the blocks stored there."""
         m = len(blocks)
@@ -558,10 +646,7 @@ class SEIF:
         for k in range(take):  # (the free list is only ever filled by a checkpoint's "free")
             b[k] = self._free.pop()
         fresh = m - take
-        if self._npool + fresh > len(self._pool):
-            pool = np.zeros((max(len(self._pool) + len(self._pool) // 2, self._npool + fresh), 2, 2))
-            pool[: self._npool] = self._pool[: self._npool]
-            self._pool = pool
+        self._reserve_links(fresh, 0)
         b[take:] = np.arange(self._npool, self._npool + fresh)
         self._npool += fresh
         self._pool[b] = blocks
@@ -582,15 +667,7 @@ class SEIF:
         rr, cc = np.nonzero(C)                  # row-major: each row's entries in column order
         ends = sl[rr]
         col = self._deg[ends] + rank[rr, cc]
-        need = int((self._deg[sl] + add).max())
-        if need > self._D:
-            D = 8 * ((need + 7) // 8)  # the table is as wide as the largest degree: grow it gently
-            for name in ("_adj", "_adjb"):
-                old = getattr(self, name)
-                new = np.full((old.shape[0], D), -1, dtype=np.int32)
-                new[:, : old.shape[1]] = old
-                setattr(self, name, new)
-            self._D = D
+        self._reserve_links(0, int((self._deg[sl] + add).max()))
         self._adj[ends, col] = sl[cc]
         self._adjb[ends, col] = Bm[rr, cc]
         self._deg[sl] += add.astype(np.int32)
