@@ -2,6 +2,8 @@
 
 - ``seif``: per-step time of SEIF and EKF against map size (robot_agent.bench).
 - ``consistency``: Monte-Carlo NEES, error and time of the filter variants (robot_agent.study).
+- ``merge``: one pairwise merge of two SEIF posteriors against map size, half the landmarks
+  in common: wire size, encode, decode, align and fuse times (merger.bench).
 - ``sim``: simulator real-time factor and CPU per robot (sim_server.bench).
 - ``ros2``: the ROS 2 bridge's conversion cost per sample (ros2_bridge.bench).
 """
@@ -41,9 +43,12 @@ def _print(result: dict, as_json: bool) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="fleet bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", choices=["seif", "consistency", "sim", "ros2"])
+    ap.add_argument("what", choices=["seif", "consistency", "merge", "sim", "ros2"])
     ap.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    ap.add_argument("--counts", default="10,100,1000,2000,10000", help="seif: landmark counts (the EKF runs up to --ekf-max)")
+    ap.add_argument("--counts", default=None,
+                    help="seif: landmark counts, default 10,100,1000,2000,10000 (the EKF runs up to --ekf-max); "
+                         "merge: landmarks per robot, default 100,1000,10000")
+    ap.add_argument("--repeats", type=int, default=3, help="merge: timed repeats per figure (median)")
     ap.add_argument("--ekf-max", type=int, default=2000, help="seif: largest map for the EKF")
     ap.add_argument("--max-active", type=int, default=None, help="SEIF active landmarks (default: the filter's)")
     ap.add_argument("--runs", type=int, default=20, help="consistency: Monte-Carlo runs")
@@ -54,8 +59,22 @@ def main(argv: list[str] | None = None) -> int:
         from robot_agent.seif import SEIFConfig
 
         k = args.max_active or SEIFConfig().max_active
-        counts = tuple(int(c) for c in args.counts.split(","))
+        counts = tuple(int(c) for c in (args.counts or "10,100,1000,2000,10000").split(","))
         result = seif_bench.run(counts=counts, ekf_max=args.ekf_max, max_active=k, progress=_progress)
+    elif args.what == "merge":
+        from merger import bench as merge_bench
+        from robot_agent import bench as seif_bench
+        from robot_agent.seif import SEIFConfig
+
+        k = args.max_active or SEIFConfig().max_active
+        cases = []
+        for n in (int(c) for c in (args.counts or "100,1000,10000").split(",")):
+            _progress(f"merge N={n}: building two SEIF posteriors")
+            a, b, T = seif_bench.two_robot_posteriors(n, max_active=k)
+            _progress(f"merge N={n}: timing")
+            cases.append(merge_bench.time_case(a, b, T, repeats=args.repeats))
+        result = {"cases": cases, "setup": {"max_active": k, "repeats": args.repeats,
+                                            "world": "two robots on one corridor, half of each map in common"}}
     elif args.what == "consistency":
         from robot_agent import study
         from robot_agent.seif import SEIFConfig

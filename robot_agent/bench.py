@@ -19,7 +19,7 @@ import tracemalloc
 import numpy as np
 
 from .ekf import EKF
-from .seif import SEIF, SEIFConfig
+from .seif import SEIF, SEIFConfig, kernels_available
 
 SPACING_M = 0.5
 STEP_M = 1.0
@@ -119,6 +119,10 @@ def _deep_copy_filter(f):
 def run(counts=(10, 100, 1000, 2000, 10000), ekf_max: int = 2000, obs_per_step: int = 4, timed_steps: int = 200,
         max_active: int = 8, seed: int = 0, progress=None) -> dict:
     """The benchmark JSON: {"seif": {N: {...}}, "ekf": {N: {...}}, "ratios": {...}, "setup": {...}}."""
+    if kernels_available():
+        from .seif_kernels import warm
+
+        warm()  # compile (or load) the kernels before anything is timed
     result: dict = {"seif": {}, "ekf": {}}
     for n in counts:
         for kind in ("seif", "ekf"):
@@ -135,10 +139,63 @@ def run(counts=(10, 100, 1000, 2000, 10000), ekf_max: int = 2000, obs_per_step: 
     for n in e:
         if n in s:
             ratios[f"ekf_over_seif_at_{n}"] = e[n]["step_ms"] / s[n]["step_ms"]
+    if "10" in e and str(max(counts)) in s:
+        # the constant-time claim at its sharpest: the largest SEIF map against the smallest EKF map
+        ratios[f"ekf10_over_seif{max(counts)}"] = e["10"]["step_ms"] / s[str(max(counts))]["step_ms"]
     result["ratios"] = ratios
     result["setup"] = {
         "obs_per_step": obs_per_step, "new_per_step": int(STEP_M / SPACING_M), "max_active": max_active,
         "recovery": SEIFConfig().recovery, "timed_steps_seif": timed_steps, "timed_steps_ekf": min(timed_steps, 30),
+        "seif_kernels": "compiled (numba)" if kernels_available() else "numpy",
         "world": "circular corridor, landmarks every 0.5 m, robot 1 m per step",
     }
     return result
+
+
+# ---------------------------------------------------------------------------------------
+# Two robots' posteriors for `fleet bench merge` (built by running the SEIF, as agents do)
+
+
+def two_robot_posteriors(n: int, max_active: int = 8, obs_per_step: int = 4, seed: int = 0):
+    """(posterior of "a", posterior of "b", true T_a_b): two SEIF maps of ``n`` landmarks each,
+    half of them common, each in its robot's start frame.
+
+    World: the corridor of ``1.5 n`` landmarks. Robot a drives past landmarks 0 .. n-1, robot
+    b starts where a's stretch is half done and drives past n/2 .. 3n/2 - 1; each measures the
+    ``obs_per_step`` landmarks of its own stretch from beside it on, 1 m per step, noisy range
+    and bearing, exact motion. Each SEIF starts at (0, 0, 0) of its own start frame, and the
+    posterior is what an agent publishes: (Omega, xi) with the exact mean mu = Omega^-1 xi.
+    """
+    from fleetlib.se2 import between
+    from merger.posterior import LocalPosterior, default_frame
+
+    total = n + n // 2
+    landmarks, R = corridor(total)
+    rng = np.random.default_rng([seed, n, 7])
+    Q = np.diag([0.05**2, 0.02**2])
+    out = []
+    starts = []
+    for name, lo in (("a", 0), ("b", n // 2)):
+        hi = lo + n
+        s0 = lo * SPACING_M
+        a0 = s0 / R
+        start = np.array([R * math.cos(a0), R * math.sin(a0), a0 + math.pi / 2])
+        starts.append(start)
+        f = SEIF(pose0=(0.0, 0.0, 0.0), Q=Q, config=SEIFConfig(max_active=max_active))
+        u = (STEP_M / DT_S, (STEP_M / DT_S) / R)
+        steps = int(math.ceil(n * SPACING_M / STEP_M))
+        for k in range(steps):
+            s = s0 + (k + 1) * STEP_M
+            a = s / R
+            pos = np.array([R * math.cos(a), R * math.sin(a), a + math.pi / 2])
+            first = int(round((s - STEP_M) / SPACING_M))  # from the landmarks beside the robot on
+            z = []
+            for i in range(first, min(first + obs_per_step, hi)):
+                d = landmarks[i] - pos[:2]
+                b = (math.atan2(d[1], d[0]) - pos[2] + math.pi) % (2 * math.pi) - math.pi
+                z.append((i, math.hypot(d[0], d[1]) + 0.05 * rng.standard_normal(), b + 0.02 * rng.standard_normal()))
+            f.step(u, DT_S, z)
+        Omega, xi = f.information()
+        out.append(LocalPosterior(robot=name, frame=default_frame(name), ids=np.asarray(f.ids, dtype=np.int64),
+                                  Omega=Omega, xi=xi, mu=f.exact_mean(), version=steps, stamp=float(steps)))
+    return out[0], out[1], between(starts[0], starts[1])

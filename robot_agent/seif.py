@@ -30,11 +30,20 @@ mu_bar = mu + F_x^T delta, the motion-updated mean, as in the book.
 Notation: **R is motion noise, Q is measurement noise**. The state is
 y = (x, y, theta, m_1x, m_1y, ..., m_Nx, m_Ny); Omega = Sigma^-1, xi = Omega mu.
 
-Storage is genuinely sparse and O(N): the robot block, the robot-landmark links of the
-(at most max_active + observed) active landmarks, the landmark diagonal blocks in one
-(N, 2, 2) array, and every landmark-landmark link as one 2x2 block in a pool with an
-adjacency table. One step touches only the robot, the active landmarks, the landmarks
-observed and, for recovery, their neighbours: its cost does not grow with N.
+Storage is genuinely sparse and O(N): the robot block, the robot-landmark links in one
+(N, 3, 2) array (nonzero for the at most max_active active landmarks), the landmark diagonal
+blocks in one (N, 2, 2) array, and every landmark-landmark link as one 2x2 block in a pool
+with an adjacency table. One step touches only the robot, the active landmarks, the
+landmarks observed and, for recovery, their neighbours: its cost does not grow with N.
+
+Speed: a default step gathers its local block with one pass over the block's adjacency
+rows (the links inside the block and the product Omega[B, outside] mu_outside together),
+runs Tables 12.2 to 12.5 on it with few, whole-block numpy operations (Psi_x and lambda in
+closed form, the measurements stacked into one update, the block laid out [x, m0, m+] so
+that sparsification's sub-blocks are slices, LAPACK called directly), and writes it back
+with the new links created in one vectorised pass. With numba installed (the ``fast``
+extra) the same computations run as compiled loops (``robot_agent.seif_kernels``), and a
+step costs tens of microseconds, less than an EKF step on ten landmarks.
 """
 
 from __future__ import annotations

@@ -1,0 +1,70 @@
+"""Timing of one pairwise merge against map size, for `fleet bench merge` (pure; no I/O).
+
+Calls only merger's public functions, so a change of their signatures is easy to follow:
+``posterior.to_msg``, ``posterior.from_msg``, ``fleetlib.msgs.encode`` / ``decode``
+(the wire form), ``align.align_posteriors`` (T_self_peer from the common landmarks) and
+``fusion.fuse`` (the fused map).
+
+Every figure is the median over ``repeats`` calls, each after a ``gc.collect()`` and with the
+collector disabled during the call (as ``fleet bench seif`` times a step).
+"""
+
+from __future__ import annotations
+
+import gc
+import time
+
+import numpy as np
+
+from fleetlib import msgs
+
+from . import align, fusion, posterior
+
+
+def median_ms(fn, repeats: int) -> tuple[float, object]:
+    """(median wall time in ms of ``fn()`` over ``repeats`` calls, the last result)."""
+    times = []
+    out = None
+    for _ in range(max(1, repeats)):
+        gc.collect()
+        gc.disable()
+        try:
+            t0 = time.perf_counter()
+            out = fn()
+            times.append(time.perf_counter() - t0)
+        finally:
+            gc.enable()
+    return float(np.median(times) * 1e3), out
+
+
+def time_case(self_post: posterior.LocalPosterior, peer_post: posterior.LocalPosterior, T_true=None,
+              repeats: int = 5, marginals_max: int = 100) -> dict:
+    """Figures of one case: wire form of ``peer_post`` (encode, size, decode with validation),
+    alignment of the two posteriors, fusion (information form and exact mean; with the
+    marginal covariances too up to ``marginals_max`` landmarks per robot). ``T_true`` (the
+    true T_self_peer, optional) only reports how far the estimated transform is from it."""
+    n = len(peer_post.ids)
+    encode_ms, wire = median_ms(lambda: msgs.encode(posterior.to_msg(peer_post)), repeats)
+    decode_ms, got = median_ms(lambda: posterior.from_msg(msgs.decode(wire, msgs.Posterior)), repeats)
+    align_ms, al = median_ms(lambda: align.align_posteriors(self_post, got), repeats)
+    if al is None:
+        raise RuntimeError(f"alignment failed at {n} landmarks")
+    T = al.T_self_peer
+    fuse_ms, fused = median_ms(lambda: fusion.fuse(self_post, [(got, T)], marginals=False), repeats)
+    out = {
+        "landmarks": n,
+        "common": int(len(np.intersect1d(self_post.ids, peer_post.ids))),
+        "fused_landmarks": len(fused.landmarks),
+        "align_ms": align_ms,
+        "fuse_ms": fuse_ms,
+        "wire_bytes_per_landmark": len(wire) / n,
+        "wire_bytes": len(wire),
+        "encode_ms": encode_ms,
+        "decode_ms": decode_ms,
+        "omega_nonzeros_per_landmark": float(posterior.sp.triu(peer_post.Omega).nnz / n),
+    }
+    if T_true is not None:
+        out["align_translation_error_m"] = float(np.hypot(T[0] - T_true[0], T[1] - T_true[1]))
+    if n <= marginals_max:
+        out["fuse_with_marginals_ms"], _ = median_ms(lambda: fusion.fuse(self_post, [(got, T)]), max(1, repeats // 2))
+    return out
