@@ -1,5 +1,6 @@
 """The fast SEIF step: the default block step against the exact references, and the compiled
-kernels (numba, optional) against the numpy code they replace."""
+kernels (robot_agent.seif_kernels) against the numpy code they replace. Without numba the
+kernels run as plain Python (slowly, same code), so their logic is tested either way."""
 
 import math
 
@@ -10,17 +11,26 @@ from fleetlib.se2 import wrap_angle
 from robot_agent.bench import _measurements, corridor
 from robot_agent.eif import EIF
 from robot_agent.ekf import EKF
+import robot_agent.seif as seif_mod
+from robot_agent import seif_kernels
 from robot_agent.seif import SEIF, SEIFConfig, kernels_available
 from robot_agent.simworld import LandmarkWorld, circle_controls, ring_world
 
 ALPHAS = (0.01, 0.002, 0.005, 0.01)
 FLOOR = (0.005, 0.005)
-PATHS = ["numpy"] + (["compiled"] if kernels_available() else [])
+PATHS = ["numpy", "kernels"]
+
+
+@pytest.fixture(autouse=True)
+def kernels(monkeypatch):
+    """The kernels module for the "kernels" path: compiled with numba, else interpreted."""
+    if not kernels_available():
+        monkeypatch.setattr(seif_mod, "_K", seif_kernels)
 
 
 def _seif(path, **kw):
     f = SEIF(**kw)
-    f._compiled = path == "compiled"
+    f._compiled = path == "kernels"
     return f
 
 
@@ -64,7 +74,7 @@ def _corridor_pair(n, steps):
     # a moderate prior keeps the first steps well conditioned (a 1e-6 pose variance amplifies
     # rounding differences by ~1e6 there, in either code)
     fs = [_seif(p, pose0=(R, 0.0, math.pi / 2), pose_cov0=np.diag([1e-2, 1e-2, 1e-3]), config=SEIFConfig(max_active=8))
-          for p in ("numpy", "compiled")]
+          for p in ("numpy", "kernels")]
     u = (1.0, 1.0 / R)
     for k in range(steps):
         a = (k + 1) / R
@@ -75,8 +85,7 @@ def _corridor_pair(n, steps):
     return fs
 
 
-@pytest.mark.skipif(not kernels_available(), reason="numba (the 'fast' extra) is not installed")
-def test_compiled_kernels_equal_the_numpy_step():
+def test_kernels_equal_the_numpy_step():
     """Same storage layout exactly (slots, links, pool indices, degrees, active set), same
     numbers to rounding, over a sparsified run that grows the pool and the adjacency table."""
     a, b = _corridor_pair(300, 150)
@@ -94,13 +103,11 @@ def test_compiled_kernels_equal_the_numpy_step():
     assert a.last_step_touched == b.last_step_touched
 
 
-@pytest.mark.skipif(not kernels_available(), reason="numba (the 'fast' extra) is not installed")
-def test_compiled_step_refuses_a_landmark_on_the_robot_and_leaves_the_state_unchanged():
-    f = _seif("compiled", pose0=(0.0, 0.0, 0.0), config=SEIFConfig(max_active=3))
+def test_kernel_step_refuses_a_landmark_on_the_robot_and_leaves_the_state_unchanged():
     rng = np.random.default_rng(2)
     world = ring_world(20, rng, radius_m=5.0, spread_m=1.0, range_max_m=4.0, motion_alphas=ALPHAS, motion_floor=FLOOR)
     x = np.array([5.0, 0.0, math.pi / 2])
-    f = _seif("compiled", pose0=x, Q=world.Q, config=SEIFConfig(max_active=3, motion_alphas=ALPHAS,
+    f = _seif("kernels", pose0=x, Q=world.Q, config=SEIFConfig(max_active=3, motion_alphas=ALPHAS,
                                                                  motion_floor=FLOOR))
     for _ in range(20):
         x = world.move(x, circle_controls(5.0, 0.4), 0.5, rng)
