@@ -42,17 +42,20 @@ def time_case(self_post: posterior.LocalPosterior, peer_post: posterior.LocalPos
     """Figures of one case: wire form of ``peer_post`` (encode, size, decode with validation),
     alignment of the two posteriors, fusion (information form and exact mean; with the
     marginal covariances too up to ``marginals_max`` landmarks per robot). ``T_true`` (the
-    true T_self_peer, optional) only reports how far the estimated transform is from it."""
+    true T_self_peer, optional) reports how far the estimated transform is from it, and is
+    the transform fused at when the alignment finds none ("aligned": false)."""
     n = len(peer_post.ids)
     encode_ms, wire = median_ms(lambda: msgs.encode(posterior.to_msg(peer_post)), repeats)
     decode_ms, got = median_ms(lambda: posterior.from_msg(msgs.decode(wire, msgs.Posterior)), repeats)
     align_ms, al = median_ms(lambda: align.align_posteriors(self_post, got), repeats)
-    if al is None:
-        raise RuntimeError(f"alignment failed at {n} landmarks")
-    T = al.T_self_peer
+    if al is None and T_true is None:
+        raise RuntimeError(f"alignment found no transform at {n} landmarks and no true one was given")
+    # fusion costs the same for any transform: without an alignment, fuse at the true one
+    T = al.T_self_peer if al is not None else np.asarray(T_true, dtype=float)
     fuse_ms, fused = median_ms(lambda: fusion.fuse(self_post, [(got, T)], marginals=False), repeats)
     out = {
         "landmarks": n,
+        "aligned": al is not None,
         "common": int(len(np.intersect1d(self_post.ids, peer_post.ids))),
         "fused_landmarks": len(fused.landmarks),
         "align_ms": align_ms,
@@ -63,7 +66,7 @@ def time_case(self_post: posterior.LocalPosterior, peer_post: posterior.LocalPos
         "decode_ms": decode_ms,
         "omega_nonzeros_per_landmark": float(posterior.sp.triu(peer_post.Omega).nnz / n),
     }
-    if T_true is not None:
+    if T_true is not None and al is not None:
         out["align_translation_error_m"] = float(np.hypot(T[0] - T_true[0], T[1] - T_true[1]))
     if n <= marginals_max:
         out["fuse_with_marginals_ms"], _ = median_ms(lambda: fusion.fuse(self_post, [(got, T)]), max(1, repeats // 2))
