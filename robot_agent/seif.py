@@ -81,6 +81,8 @@ def kernels_available() -> bool:
 
             _K = seif_kernels if seif_kernels.AVAILABLE else False
     return _K is not False
+
+
 _EYE3 = np.eye(3)
 
 

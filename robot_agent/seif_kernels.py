@@ -357,12 +357,32 @@ def recover_passive(chunk, adj, adjb, deg, pool, diag, xi_m, mu_m, posmap):
 
 
 def warm() -> None:
-    """Compile (or load from the cache) every kernel once, on a tiny filter run."""
-    from .seif import SEIF, SEIFConfig
-
-    f = SEIF(config=SEIFConfig(max_active=2, passive_per_step=1))
-    for k in range(6):
-        f.step((0.5, 0.1), 0.5, [(k, 2.0, 0.1), (k + 1, 2.5, -0.2), (k + 2, 3.0, 0.3)])
+    """Compile (or load from the cache) every kernel once, on a tiny block of the storage's types."""
+    cap, D = 6, 8
+    adj = np.full((cap, D), -1, np.int32)
+    adjb = np.full((cap, D), -1, np.int32)
+    deg = np.zeros(cap, np.int32)
+    adj[0, 0], adjb[0, 0], adj[2, 0], adjb[2, 0] = 2, 0, 0, 0  # one stored link: slots 0 and 2
+    deg[0] = deg[2] = 1
+    pool = np.zeros((8, 2, 2))
+    pool[0] = [[-1.0, 0.2], [0.1, -1.0]]
+    diag = np.tile(np.eye(2) * 10.0, (cap, 1, 1))
+    lnk = np.zeros((cap, 3, 2))
+    lnk[1] = [[-1.0, 0.0], [0.0, -1.0], [0.5, 0.5]]
+    xi_m = np.ones((cap, 2))
+    mu_m = np.array([[2.0, 1.0], [3.0, -1.0], [4.0, 0.5], [5.0, 2.0], [0.0, 0.0], [0.0, 0.0]])
+    Oxx, xi_x, mu_x = np.eye(3) * 100.0, np.zeros(3), np.zeros(3)
+    posmap = np.full(cap + 1, -1, np.int64)
+    sl = np.array([1, 0], np.int64)
+    Om, xi, mu, outside, known, _ = gather(sl, adj, adjb, deg, pool, diag, lnk, xi_m, mu_m, Oxx, xi_x, mu_x, posmap)
+    Om, xi, mu = motion(Om, xi, mu, np.array([0.5, 0.1, 0.05]), np.diag([1e-2, 1e-2, 1e-3]))
+    Om, xi, _ = measure(Om, xi, mu, np.array([2.0, 3.0]), np.array([0.4, -0.3]), np.array([0, 1], np.int64),
+                        np.diag([400.0, 2500.0]))
+    mu = recover(Om, xi, outside)
+    Om, xi = sparsify(Om, xi, mu, 1)
+    count_new_links(sl, Om, known, deg)
+    scatter(sl, Om, xi, known, 1, Oxx, xi_x, diag, xi_m, lnk, pool, 1, adj, adjb, deg)
+    recover_passive(np.array([2, 3], np.int64), adj, adjb, deg, pool, diag, xi_m, mu_m, posmap)
 
 
 def main(argv=None) -> int:

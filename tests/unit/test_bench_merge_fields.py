@@ -36,7 +36,7 @@ def test_time_case_reports_every_figure_of_one_merge():
 
 
 def test_cli_bench_merge_and_seif_print_one_json_object():
-    out = subprocess.run([sys.executable, "-m", "fleetlib.cli", "bench", "merge", "--json", "--counts", "30",
+    out = subprocess.run([sys.executable, "-m", "fleet", "bench", "merge", "--json", "--counts", "30",
                           "--repeats", "1"], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     d = json.loads(out.stdout)
