@@ -123,7 +123,7 @@ class SEIF:
         Q: np.ndarray | None = None,
         config: SEIFConfig | None = None,
         R: np.ndarray | None = None,
-        capacity: int = 4,
+        capacity: int = 16,
     ) -> None:
         """Start at ``pose0`` with covariance ``pose_cov0`` (default: tiny, i.e. the frame's origin).
 
