@@ -15,6 +15,7 @@ import gc
 import time
 
 import numpy as np
+import scipy.sparse as sp
 
 from fleetlib import msgs
 
@@ -64,7 +65,7 @@ def time_case(self_post: posterior.LocalPosterior, peer_post: posterior.LocalPos
         "wire_bytes": len(wire),
         "encode_ms": encode_ms,
         "decode_ms": decode_ms,
-        "omega_nonzeros_per_landmark": float(posterior.sp.triu(peer_post.Omega).nnz / n),
+        "omega_nonzeros_per_landmark": float(sp.triu(peer_post.Omega).nnz / n),  # upper triangle
     }
     if T_true is not None and al is not None:
         out["align_translation_error_m"] = float(np.hypot(T[0] - T_true[0], T[1] - T_true[1]))
