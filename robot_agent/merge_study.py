@@ -1,4 +1,4 @@
-"""Monte-Carlo consistency of merged maps (pure; used by tests and `fleet bench merge`).
+"""Monte-Carlo consistency of merged maps (pure; used by tests and `fleet bench merge-study`).
 
 Several robots drive circles over one landmark field (robot_agent.simworld), each runs its
 own filter (the agent's SEIF, or the EKF) with its start pose known, and the maps are merged
@@ -169,7 +169,7 @@ def summarize(rows: list[dict], runs: int) -> dict:
 
 
 def bench_merge(robots: int = 10, cycles: int = 10, seed: int = 0, steps: int = 120, progress=None) -> dict:
-    """CPU of one agent's merge cycle, before and after (``fleet bench merge``).
+    """CPU of one agent's merge cycle, before and after (``fleet bench merge-study``).
 
     ``before``: what the agent did on every merge until issue 11: align every pair of held
     posteriors from scratch (merger.graph.pairwise_alignments: marginals and RANSAC per pair),
