@@ -76,6 +76,7 @@ class Landmarks(Msg, kw_only=True):
     ids: list[int]
     version: int
     frame: str = ""
+    revision: int = -1   # extension: version of the posterior the agent serves now (-1: not announced)
 
 
 class LandmarkEstimate(msgspec.Struct, kw_only=True):
@@ -137,6 +138,9 @@ class Merged(Msg, kw_only=True):
     T_self_peer: dict[str, list[float]]
     peer_poses: dict[str, list[float]] = {}
     bytes_exchanged: int = 0
+    # extensions (defaults keep old decoders and old senders working):
+    excluded: dict[str, str] = {}      # robots whose posterior is held but not fused -> reason
+    versions: dict[str, int] = {}      # posterior version of every fused origin (self included)
 
 
 class SparseMatrix(msgspec.Struct, kw_only=True):

@@ -13,7 +13,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
-from testkit import ROOT, fleet_cmd, fleet_toml, free_port, wait_for
+from testkit import ROOT, fleet_cmd, fleet_toml, free_port, wait_accepting, wait_for
 
 from fleetlib import bus, keys, msgs
 
@@ -105,10 +105,12 @@ def test_malformed_and_hostile_input_is_dropped_and_the_map_survives(bench):
         s.put(keys.pose("r2"), g)
     s.put(keys.detections("r1"), msgpack.packb({"schema": "Detections/1", "stamp": 3.0,
                                                 "detections": [{"id": 1, "range": -1.0, "bearing": 0.0}]}))
-    expected = {keys.odom("r1"): 5, keys.detections("r1"): 6, keys.landmarks("r2"): 5, keys.pose("r2"): 5}
+    # peers' poses and detections are not subscribed to (robot-to-robot sightings are not used):
+    # the garbage on pose("r2") never reaches the agent and is not counted
+    expected = {keys.odom("r1"): 5, keys.detections("r1"): 6, keys.landmarks("r2"): 5}
     bench.drive_step(10)
-    st = bench.wait(lambda: (s := bench.last_stats()) and sum(s["dropped"].values()) >= 21 and s["steps"] > steps_before + 5 and s,
-                    30, "21 drops counted and steps continuing")
+    st = bench.wait(lambda: (s := bench.last_stats()) and sum(s["dropped"].values()) >= 16 and s["steps"] > steps_before + 5 and s,
+                    30, "16 drops counted and steps continuing")
     assert st["dropped"] == expected          # every one dropped, each counted once, nothing else
     assert st["landmarks"] == 2
     m = bench.wait(lambda: bench.maps and bench.maps[-1]["stamp"] >= bench.t - 0.5 and bench.maps[-1], 20, "a fresh map")
@@ -236,7 +238,7 @@ def test_agent_survives_a_simulator_restart(tmp_path):
         n_before, steps_before = st["landmarks"], st["steps"]
         sims[0].kill()
         sims[0].wait(10)
-        time.sleep(1.0)
+        wait_for(lambda: not bus.tcp_accepting(ep), 30, f"the killed simulator's endpoint {ep} to close")
         start_sim()
         st = wait(lambda: stats and stats[-1]["odom_resets"] >= 1 and stats[-1]["steps"] > steps_before + 20 and stats[-1],
                   60, "steps after the restart")
