@@ -1,9 +1,12 @@
 """``fleet new``: write a fleet file.
 
 ``fleet new -n N`` writes a fleet file for N robots (the seed's MATLAB dialogue, section
-4.1): names, a layout (grid, circle or line) and a spacing, in the seed's walled world or
-an empty one. It refuses layouts whose robots would overlap or leave the world: the file is
-checked with the same checks before it is written.
+4.1): names, a layout (grid, circle or line) and a spacing, in the seed's walled world, an
+empty one, or a generated field for large fleets (``--world field --landmarks M``,
+fleet.worldgen). A layout that would put a robot on a wall, an obstacle or a landmark is
+moved (and turned) the least that clears it, and said so (``--exact`` refuses instead). It
+refuses layouts whose robots would overlap or leave the world: the file is checked with the
+same checks before it is written.
 """
 
 from __future__ import annotations
@@ -11,14 +14,20 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import re
 import shlex
 import sys
+import tomllib
+
+import msgspec
 
 from fleetlib import config
 from fleetlib.cliargs import parse_args
 from fleetlib.constants import DEFAULT_ENDPOINT
 from fleetlib.errors import ConfigError
 from fleetlib.keys import is_valid_chunk
+
+from . import worldgen
 
 # The world of the default fleet.toml (the seed's section 3.6.1, Table 3.1), for `fleet new
 # --world default`. tests/unit/test_default_world.py checks that it matches fleet.toml.
@@ -80,7 +89,7 @@ position = [1.8, -2.6]
 """
 
 LAYOUTS = ("grid", "circle", "line")
-WORLDS = ("default", "empty")
+WORLDS = ("default", "empty", "field")
 
 
 # ---------------------------------------------------------------------------
@@ -123,9 +132,31 @@ def _fmt(v: float) -> str:
     return repr(0.0 if r == 0 else r)
 
 
+def _vec_toml(v) -> str:
+    return "[" + ", ".join(_fmt(x) for x in v) + "]"
+
+
+def world_toml(world: dict, comment: str) -> str:
+    """A generated ``[world]`` table (walls, obstacles, landmarks as dicts) as TOML text."""
+    lines = [comment]
+    for w in world.get("walls", []):
+        lines += ["[[world.walls]]", f"from = {_vec_toml(w['from'])}", f"to = {_vec_toml(w['to'])}", ""]
+    for o in world.get("obstacles", []):
+        lines += ["[[world.obstacles]]", f"center = {_vec_toml(o['center'])}", f"size = {_vec_toml(o['size'])}"]
+        if "color" in o:
+            lines.append(f"color = {_vec_toml(o['color'])}")
+        lines.append("")
+    for lm in world.get("landmarks", []):
+        lines += ["[[world.landmarks]]", f"id = {int(lm['id'])}", f"color = {_vec_toml(lm['color'])}",
+                  f"position = {_vec_toml(lm['position'])}", ""]
+    return "\n".join(lines)
+
+
 def render(names: list[str], poses: list[tuple[float, float, float]], *, world: str, behavior: str,
-           seed: int, duration_s: float, half_extent_m: float, forward_m: float, command: str) -> str:
-    """The text of a fleet file (comments included)."""
+           seed: int, duration_s: float, half_extent_m: float, forward_m: float, command: str,
+           world_text: str | None = None, marker_colors: list | None = None) -> str:
+    """The text of a fleet file (comments included). ``world_text``: a generated world's
+    TOML (``world_toml``); ``marker_colors``: explicit marker colours, one per robot."""
     lines = [
         f"# Written by `{command}`.",
         "# Check it with `fleet check`; run it with `fleet up`.",
@@ -138,15 +169,19 @@ def render(names: list[str], poses: list[tuple[float, float, float]], *, world: 
         'initial_pose = "unknown"        # each robot maps in its own start frame',
         "",
     ]
-    if world == "default":
+    if world_text is not None:
+        lines.append(world_text)
+    elif world == "default":
         lines.append(SEED_WORLD_TOML)
     else:
         h = _fmt(half_extent_m)
         lines += ["# An empty world: no walls, obstacles or landmarks.",
                   "[world]", f"bounds = [[-{h}, -{h}], [{h}, {h}]]", ""]
-    for name, (x, y, th) in zip(names, poses):
+    for i, (name, (x, y, th)) in enumerate(zip(names, poses)):
         lines += ["[[robots]]", f'name = "{name}"', f"pose = [{_fmt(x)}, {_fmt(y)}, {_fmt(th)}]",
                   f'behavior = "{behavior}"']
+        if marker_colors is not None:
+            lines.append(f"marker_color = {_vec_toml(marker_colors[i])}")
         if behavior == "waypoints":
             fx, fy = x + forward_m * math.cos(th), y + forward_m * math.sin(th)
             lines.append(f"waypoints = [[{_fmt(fx)}, {_fmt(fy)}], [{_fmt(x)}, {_fmt(y)}]]   # out and back")
@@ -165,21 +200,56 @@ def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
     return vals
 
 
+_NUMBERS = re.compile(r"^-[0-9.]+(,-?[0-9.]*)*$|^-?[0-9.]+(,-[0-9.]*)+$")
+_VALUE_OPTIONS = ("--center",)
+
+
+def _join_negative_values(argv: list[str]) -> list[str]:
+    """``--center -2,0`` as ``--center=-2,0``: argparse takes ``-2,0`` for an option otherwise."""
+    out, i = [], 0
+    while i < len(argv):
+        a = argv[i]
+        if a in _VALUE_OPTIONS and i + 1 < len(argv) and _NUMBERS.match(argv[i + 1]):
+            out.append(f"{a}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(a)
+        i += 1
+    return out
+
+
+def _seed_world() -> config.WorldCfg:
+    return msgspec.convert(tomllib.loads(SEED_WORLD_TOML)["world"], config.WorldCfg)
+
+
 def new_main(argv: list[str]) -> int:
-    """``fleet new -n N [--names a,b] [--layout grid|circle|line] [--spacing M] [-o FILE]``."""
+    """``fleet new -n N [--names a,b] [--layout grid|circle|line] [--spacing M] [--world
+    default|empty|field [--landmarks M]] [-o FILE]``."""
     p = argparse.ArgumentParser(prog="fleet new", description="Write a fleet file for N robots. It is checked like "
-                "`fleet check` before it is written; layouts that overlap or leave the world are refused.")
+                "`fleet check` before it is written; layouts that overlap or leave the world are refused, "
+                "layouts that would put a robot on a wall, an obstacle or a landmark are moved clear "
+                "(unless --exact).",
+                epilog="Negative numbers: --center=-2,0 (or --center -2,0). "
+                "Large fleets: fleet new -n 20 --world field --landmarks 40 --behavior wander.")
     p.add_argument("-n", "--count", type=int, help="number of robots (default: the number of --names)")
     p.add_argument("--names", help="comma-separated robot names (default: turtlebot1..turtlebotN)")
     p.add_argument("--layout", choices=LAYOUTS, default="grid", help="start positions (default: grid)")
     p.add_argument("--spacing", type=float, default=1.0, metavar="M",
                    help="distance between neighbouring robots in metres (default: 1.0)")
     p.add_argument("--center", type=lambda s: _floats(s, 2, "--center"), default=(0.0, 0.0), metavar="X,Y",
-                   help="centre of the layout (default: 0,0)")
+                   help="centre of the layout (default: 0,0); negative values: --center=-2,0")
+    p.add_argument("--exact", action="store_true",
+                   help="keep the layout exactly where --center puts it: refuse rather than move it clear")
     p.add_argument("--world", choices=WORLDS, default="default",
-                   help="default: the seed's walled world with six landmarks; empty: nothing but bounds")
-    p.add_argument("--half-extent", type=float, default=5.0, metavar="M",
-                   help="half the side of the empty world's square bounds (default: 5)")
+                   help="default: the seed's walled world with six landmarks; empty: nothing but bounds; "
+                        "field: a walled square sized for the fleet with --landmarks landmarks")
+    p.add_argument("--landmarks", type=int, default=None, metavar="M",
+                   help=f"field: number of landmarks (default: 2 per robot, at least 6; at most "
+                        f"{len(worldgen.landmark_palette())} distinct signatures)")
+    p.add_argument("--obstacles", type=int, default=0, metavar="K", help="field: grey boxes (default: 0)")
+    p.add_argument("--half-extent", type=float, default=None, metavar="M",
+                   help="half the side of the empty world's square bounds (default: 5) or of the field's "
+                        "walls (default: sized for the fleet)")
     p.add_argument("--behavior", choices=config.BEHAVIORS, default="spin",
                    help="every robot's behaviour (default: spin); waypoints: 0.5 m forward and back")
     p.add_argument("--forward", type=float, default=0.5, metavar="M", help="waypoints: how far forward (default: 0.5)")
@@ -187,7 +257,7 @@ def new_main(argv: list[str]) -> int:
     p.add_argument("--duration", type=float, default=120.0, metavar="S", help="simulated seconds (default: 120)")
     p.add_argument("-o", "--output", default="fleet.toml", help="output file, '-' for stdout (default: ./fleet.toml)")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
-    ns = parse_args(p, argv)
+    ns = parse_args(p, _join_negative_values(list(argv)))
     if isinstance(ns, int):
         return ns
 
@@ -213,17 +283,58 @@ def new_main(argv: list[str]) -> int:
         return fail(f"duplicate robot names: {', '.join(map(repr, dup))}")
     if not (math.isfinite(ns.spacing) and ns.spacing > 0):
         return fail(f"--spacing must be a positive number of metres, got {ns.spacing}")
+    if ns.half_extent is not None and not (math.isfinite(ns.half_extent) and ns.half_extent > 0):
+        return fail(f"--half-extent must be a positive number of metres, got {ns.half_extent}")
     diameter = 2 * config.ROBOT_RADIUS_M
     if n > 1 and ns.spacing < diameter:
         return fail(f"--spacing {ns.spacing:g} m is less than a robot's diameter ({diameter:.3f} m): "
                     "the robots would overlap")
+    if ns.world != "field" and (ns.landmarks is not None or ns.obstacles):
+        return fail("--landmarks and --obstacles are for --world field")
     if ns.output != "-" and os.path.exists(ns.output) and not ns.force:
         return fail(f"{ns.output} exists; not overwriting it (use --force, or -o another file)")
 
     poses = layout_poses(n, ns.layout, ns.spacing, ns.center)
+
+    def ahead(ps):       # the waypoints behaviour's forward points, moved with the layout
+        if ns.behavior != "waypoints":
+            return []
+        return [(x + ns.forward * math.cos(th), y + ns.forward * math.sin(th)) for x, y, th in ps]
+
+    world_text, markers = None, None
+    if ns.world == "field":
+        mk = worldgen.marker_palette()
+        if n > len(mk):
+            return fail(f"a field world has {len(mk)} distinct robot markers (colours the detector tells apart "
+                        f"from each other and from the landmarks), asked for {n} robots")
+        m = ns.landmarks if ns.landmarks is not None else min(max(6, 2 * n), len(worldgen.landmark_palette()))
+        if m < 0 or ns.obstacles < 0:
+            return fail("--landmarks and --obstacles must be >= 0")
+        half = ns.half_extent or worldgen.field_half_extent(n, m, poses)
+        try:
+            world = worldgen.field_world(m, [p[:2] for p in poses] + ahead(poses), half, seed=ns.seed,
+                                         n_obstacles=ns.obstacles)
+        except ValueError as e:
+            return fail(str(e))
+        world_text = world_toml(world, f"# A field for {n} robots: {2 * half:g} m x {2 * half:g} m inside four "
+                                       f"walls, {m} landmarks, {ns.obstacles} obstacles (fleet.worldgen).")
+        markers = list(mk[:n])
+    elif ns.world == "default" and not ns.exact:
+        seed_world = _seed_world()
+        bounds = config.world_bounds(config.FleetCfg(world=seed_world))
+        if not worldgen.layout_is_clear(poses, seed_world, bounds, ahead(poses)):
+            moved = worldgen.clear_layout(poses, seed_world, bounds, center=ns.center, extra_points=ahead(poses))
+            if moved is not None:
+                poses, (dx, dy), rot = moved
+                print(f"fleet new: moved the {ns.layout} layout by ({dx:+.2f}, {dy:+.2f}) m and turned it by "
+                      f"{math.degrees(rot):+.0f} deg to keep every robot clear of the walls, obstacles and "
+                      "landmarks (--exact: refuse instead)", file=sys.stderr)
+
     command = "fleet new " + " ".join(shlex.quote(a) for a in argv)
+    he = ns.half_extent if ns.half_extent is not None else config.DEFAULT_HALF_EXTENT_M
     text = render(names, poses, world=ns.world, behavior=ns.behavior, seed=ns.seed, duration_s=ns.duration,
-                  half_extent_m=ns.half_extent, forward_m=ns.forward, command=command)
+                  half_extent_m=he, forward_m=ns.forward, command=command, world_text=world_text,
+                  marker_colors=markers)
     try:
         config.loads(text, filename=ns.output if ns.output != "-" else "<stdout>")
     except ConfigError as e:

@@ -75,6 +75,7 @@ image rendered without the correction gives bearings biased by -0.5 / fx = -0.00
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Iterable, Sequence
@@ -435,24 +436,47 @@ def check_targets(targets: Iterable[Target]) -> None:
                                   f"saturation; brightness is not used)")
 
 
+@functools.lru_cache(maxsize=64)
+def _target_table(targets: tuple[Target, ...], cfg: DetectorConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Per target set (cached: an agent looks for the same targets in every frame): each
+    target's point in the hue-saturation disk and its tolerance."""
+    t_pts = np.asarray([chroma(h, s) for h, s, _ in (color_hsv(t.color) for t in targets)]).reshape(-1, 2)
+    return t_pts, _chroma_tolerances(t_pts, cfg)
+
+
+@functools.lru_cache(maxsize=64)
+def _checked(targets: tuple[Target, ...]) -> bool:
+    check_targets(targets)          # raises for a bad set (not cached then)
+    return True
+
+
 def segment(rgb: np.ndarray, targets: Sequence[Target], cfg: DetectorConfig) -> np.ndarray:
-    """Per-pixel label: index into ``targets`` of the colour it matches, or -1."""
-    hsv = rgb_to_hsv(rgb)
-    H, S, V = hsv[..., 0], hsv[..., 1], hsv[..., 2]
-    labels = np.full(H.shape, -1, dtype=np.int32)
+    """Per-pixel label: index into ``targets`` of the colour it matches, or -1.
+
+    Every distinct colour of the frame is classified once (a rendered frame has a few
+    hundred), then the labels are spread back to the pixels: the same result as classifying
+    each pixel, at a fraction of the cost with many targets.
+    """
+    a = np.ascontiguousarray(np.asarray(rgb, dtype=np.uint8))
+    labels = np.full(a.shape[:2], -1, dtype=np.int32)
     if not targets:
         return labels
-    t_pts = np.asarray([chroma(h, s) for h, s, _ in (color_hsv(t.color) for t in targets)])
-    tols = _chroma_tolerances(t_pts, cfg)
+    t_pts, tols = _target_table(tuple(targets), cfg)
+    packed = (a[..., 0].astype(np.uint32) << 16) | (a[..., 1].astype(np.uint32) << 8) | a[..., 2]
+    uniq, inverse = np.unique(packed.ravel(), return_inverse=True)
+    u_rgb = np.stack([(uniq >> 16) & 255, (uniq >> 8) & 255, uniq & 255], axis=-1).astype(np.uint8)
+    hsv = rgb_to_hsv(u_rgb.reshape(-1, 1, 3)).reshape(-1, 3)
+    H, S, V = hsv[:, 0], hsv[:, 1], hsv[:, 2]
+    u_labels = np.full(len(uniq), -1, dtype=np.int32)
     chromatic = (S >= cfg.min_saturation) & (V >= cfg.min_value)
     if not chromatic.any():
         return labels
-    p_pts = chroma(H[chromatic], S[chromatic])                                   # (n_pixels, 2)
-    dist = np.linalg.norm(p_pts[None, :, :] - t_pts[:, None, :], axis=2)       # (n_targets, n_pixels)
+    p_pts = chroma(H[chromatic], S[chromatic])                                   # (n_colours, 2)
+    dist = np.linalg.norm(p_pts[None, :, :] - t_pts[:, None, :], axis=2)       # (n_targets, n_colours)
     best = np.argmin(dist, axis=0)
     ok = dist[best, np.arange(best.size)] <= tols[best]
-    labels[chromatic] = np.where(ok, best, -1).astype(np.int32)
-    return labels
+    u_labels[chromatic] = np.where(ok, best, -1).astype(np.int32)
+    return u_labels[inverse].reshape(labels.shape)
 
 
 # --------------------------------------------------------------------------------------
@@ -476,24 +500,30 @@ def detect_all(rgb: np.ndarray, depth: np.ndarray, fx: float, fy: float, cx: flo
     if not all(math.isfinite(q) for q in (fx, fy, cx, cy)) or fx <= 0 or fy <= 0:
         raise DetectError(f"bad intrinsics fx={fx} fy={fy} cx={cx} cy={cy}")
     targets = list(targets)
-    check_targets(targets)
+    _checked(tuple(targets))
     out = DetectResult()
     labels = segment(rgb, targets, cfg)
     h, w = labels.shape
     z_all = np.nan_to_num(depth.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
     kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * cfg.erode_px + 1, 2 * cfg.erode_px + 1))
+    present = np.bincount(labels.ravel() + 1, minlength=len(targets) + 1)[1:]
     for k, t in enumerate(targets):
-        mask = (labels == k).astype(np.uint8)
-        if not mask.any():
+        if not present[k]:
             continue
+        mask = (labels == k).astype(np.uint8)
         n, comp, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
         if n <= 1:
             continue
         j = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
         x0, y0, bw, bh, area = (int(q) for q in stats[j])
         area = int(area)
-        det = _measure(t, comp == j, area, (x0, y0, bw, bh), cents[j], z_all, (h, w),
-                       fx, fy, cx, cy, kernel, cfg)
+        # every later step looks at most a few pixels beyond the blob: work on a crop of the
+        # bounding box (the same numbers as on the whole image, at a fraction of the cost)
+        pad = max(cfg.occlusion_ring_px, 2) + cfg.erode_px + 2
+        ya, xa = max(y0 - pad, 0), max(x0 - pad, 0)
+        yb, xb = min(y0 + bh + pad, h), min(x0 + bw + pad, w)
+        det = _measure(t, comp[ya:yb, xa:xb] == j, area, (x0, y0, bw, bh), cents[j], z_all[ya:yb, xa:xb], (h, w),
+                       fx, fy, cx, cy, kernel, cfg, origin=(xa, ya))
         if isinstance(det, str):
             out.rejections.append(Rejection(t.key, det, area))
         else:
@@ -504,8 +534,10 @@ def detect_all(rgb: np.ndarray, depth: np.ndarray, fx: float, fy: float, cx: flo
 def _measure(t: Target, blob: np.ndarray, area: int, bbox: tuple[int, int, int, int],
              centroid: np.ndarray, z_all: np.ndarray, shape: tuple[int, int],
              fx: float, fy: float, cx: float, cy: float, kernel: np.ndarray,
-             cfg: DetectorConfig) -> Detection | str:
-    """One blob -> a Detection, or the reason it was rejected."""
+             cfg: DetectorConfig, origin: tuple[int, int] = (0, 0)) -> Detection | str:
+    """One blob -> a Detection, or the reason it was rejected. ``blob`` and ``z_all`` may be a
+    crop of the image whose top-left pixel is ``origin`` (u, v); ``bbox`` and ``shape`` are the
+    whole image's."""
     h, w = shape
     x0, y0, bw, bh = bbox
     if area < cfg.min_pixels:
@@ -513,6 +545,8 @@ def _measure(t: Target, blob: np.ndarray, area: int, bbox: tuple[int, int, int, 
     m = cfg.border_margin_px
     if x0 < m or y0 < m or x0 + bw > w - m or y0 + bh > h - m:
         return "clipped"
+    # the crop's pixel coordinates: the principal point moves with the origin
+    x0, cx, cy = x0 - origin[0], cx - origin[0], cy - origin[1]
     interior = cv2.erode(blob.astype(np.uint8), kernel).astype(bool) if cfg.erode_px > 0 else blob
     if int(interior.sum()) < cfg.min_depth_pixels:
         interior = blob                       # too thin to erode (a far ball): use every pixel

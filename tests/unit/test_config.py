@@ -301,7 +301,7 @@ def test_new_names_behavior_and_stdout(capsys):
     (["-n", "4", "--spacing", "0.3"], "diameter"),                             # overlap
     (["-n", "3", "--layout", "line", "--spacing", "5"], "walls"),               # leaves the walled world
     (["-n", "36", "--spacing", "2", "--world", "empty"], "outside the world"),  # leaves the empty world
-    (["-n", "2", "--center", "0.5,1.2"], "obstacles[0]"),                       # inside an obstacle
+    (["-n", "2", "--center", "0.5,1.2", "--exact"], "obstacles[0]"),            # inside an obstacle, kept there
     (["-n", "2", "--names", "a,b,c"], "3 names"),
     (["-n", "2", "--names", "a,a"], "duplicate"),
     (["-n", "2", "--names", "a b,c"], "key chunk"),
