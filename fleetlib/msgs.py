@@ -186,6 +186,10 @@ class SimStatus(Msg, kw_only=True):
     stalls: int = 0                    # lockstep waits that hit the stall timeout
     alive: list[str] = []              # robots with a live agent (liveliness token)
     step: int = 0
+    # contact events the physics saw (debounced): {"robot_robot": n, "robot_world": m}, and
+    # per robot; a robot pushed along a wall is one event
+    collisions: dict[str, int] = {}
+    collisions_per_robot: dict[str, int] = {}
 
 
 class Truth(Msg, kw_only=True):

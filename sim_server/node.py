@@ -3,7 +3,7 @@
 Publishes per robot ``robot/<name>/odom`` (FIFO, congestion control BLOCK),
 ``robot/<name>/camera`` (newest-only: congestion control DROP), ``sim/truth/<name>``,
 and ``sim/clock``, ``sim/world`` (also a queryable), ``sim/status`` (drop counters,
-lockstep stalls); subscribes ``robot/<name>/cmd_vel`` and, for lockstep,
+lockstep stalls, contact events: robot-robot and robot-world collisions); subscribes ``robot/<name>/cmd_vel`` and, for lockstep,
 ``robot/<name>/frame_ack`` and the agents' liveliness tokens ``robot/*/alive``.
 Declares the liveliness token ``sim/ready`` once it is serving.
 
@@ -212,6 +212,7 @@ class SimNode:
         return msgs.SimStatus(
             stamp=self.sim.t, real_time_factor=self.measured_rtf, dropped=dropped,
             robots=list(self.sim.robots), lockstep=self.lockstep, stalls=self.stalls, alive=alive, step=self.sim.steps,
+            collisions=dict(self.sim.contacts.counts), collisions_per_robot=dict(self.sim.contacts.per_robot),
         )
 
     def publish_status(self) -> None:
@@ -392,6 +393,7 @@ def main(argv: list[str] | None = None) -> int:
         node.close()
         if node.drops.total:
             log.info("dropped messages: %s", dict(node.drops.counts))
+        log.info("contacts: %s (per robot %s)", sim.contacts.counts, sim.contacts.per_robot)
     finally:
         if session is not None:
             session.close()

@@ -24,6 +24,8 @@ from .camera import RgbdCamera, finish_depth
 from .robot import KOBUKI, ROBOT_HEIGHT_M, DriveLimits, WheelOdometry, integrate, limit_twist, twist_between
 
 _EPS_S = 1e-9
+CONTACT_DEBOUNCE_S = 0.25      # a pair apart for less than this is still the same contact event
+CONTACT_DISTANCE_M = 1e-3      # pybullet contact points closer than this count as touching
 
 
 @dataclass
@@ -77,6 +79,45 @@ class RobotState:
     pose: tuple[float, float, float] = (0.0, 0.0, 0.0)   # true pose after the last step (cached)
 
 
+class ContactCounter:
+    """Contact events from pybullet's contact points, debounced (pure bookkeeping).
+
+    A pair of bodies (two robots, or a robot and a piece of the world: a wall, an obstacle,
+    a landmark's bar) that starts touching is one event; it stays the same event while the
+    pair is apart for less than ``debounce_s`` (contacts chatter while a robot pushes along a
+    wall). Counts are kept per kind (``robot_robot``, ``robot_world``) and per robot.
+    """
+
+    def __init__(self, robot_names: list[str], debounce_s: float = CONTACT_DEBOUNCE_S) -> None:
+        self.debounce_s = float(debounce_s)
+        self.counts = {"robot_robot": 0, "robot_world": 0}
+        self.per_robot = {n: 0 for n in robot_names}
+        self.events: list[tuple[float, str, str, str]] = []     # (stamp, kind, a, b), first 1000
+        self._last_seen: dict[tuple[str, str], float] = {}
+
+    def update(self, t: float, pairs: set[tuple[str, str]], robots: set[str]) -> None:
+        """``pairs``: the (a, b) name pairs touching at time ``t`` (a world body is named by its id)."""
+        for a, b in pairs:
+            key = (a, b) if a <= b else (b, a)
+            if key not in self._last_seen:
+                kind = "robot_robot" if (a in robots and b in robots) else "robot_world"
+                self.counts[kind] += 1
+                for n in key:
+                    if n in self.per_robot:
+                        self.per_robot[n] += 1
+                if len(self.events) < 1000:
+                    self.events.append((round(t, 4), kind, key[0], key[1]))
+            self._last_seen[key] = t
+        for key, seen in list(self._last_seen.items()):
+            if t - seen > self.debounce_s + _EPS_S:
+                del self._last_seen[key]
+
+    @property
+    def touching(self) -> int:
+        """Pairs in contact (or apart for less than the debounce time) right now."""
+        return len(self._last_seen)
+
+
 def _yaw_of(q) -> float:
     x, y, z, w = q
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
@@ -128,6 +169,8 @@ class Simulator:
                 depth_rng=np.random.default_rng(seeds[2 * i + 1]),
             )
         self._settle()                          # reads every pose into the cache
+        self.contacts = ContactCounter(list(self.robots))
+        self._body_robot = {st.body: st.name for st in self.robots.values()}
         for st in self.robots.values():
             st.last_odom_truth = self.truth(st.name)
         cam = cfg.sensors.camera
@@ -191,6 +234,19 @@ class Simulator:
                 )
             st.pose = (pos[0], pos[1], yaw)
 
+    def _count_contacts(self) -> None:
+        """Robot-robot and robot-world contacts of the last physics step (ContactCounter)."""
+        pairs = set()
+        for cp in self.p.getContactPoints(physicsClientId=self.client):
+            if cp[8] > CONTACT_DISTANCE_M:              # contactDistance: not touching yet
+                continue
+            a, b = self._body_robot.get(cp[1]), self._body_robot.get(cp[2])
+            if a is None and b is None:
+                continue
+            pairs.add((a if a is not None else f"body{cp[1]}", b if b is not None else f"body{cp[2]}"))
+        if pairs or self.contacts.touching:
+            self.contacts.update(self.t, pairs, set(self.robots))
+
     def _odom_pose_now(self, st: RobotState, truth: np.ndarray) -> np.ndarray:
         """Odometry pose at this instant: last sample plus the (noise-free) motion since."""
         if self.t - st.last_odom_t < _EPS_S:
@@ -208,6 +264,7 @@ class Simulator:
         self._settle()
         self.steps += 1
         self.t = self.steps * self.dt_s
+        self._count_contacts()
         if self.t >= self.next_odom_t - _EPS_S:
             self.next_odom_t += self.odom_period_s
             for st in self.robots.values():
