@@ -36,7 +36,7 @@ from fleetlib.bus import DropCounter, NetConfig, net_from_args, open_session, pa
 from fleetlib.errors import ConfigError, MergeError, MessageError
 from fleetlib.security import secure_net
 
-from . import behaviour, checkpoint, detect
+from . import behaviour, checkpoint, detect, safety
 from .core import IDLE_STEP_S, AgentCore, seif_config, uses_motion_only_steps
 
 log = logging.getLogger("robot_agent")
@@ -101,6 +101,8 @@ class Agent:
         self.camera_event = threading.Event()
         self.clearance = (math.inf, math.inf, math.inf)
         self.robot_ahead_m = math.inf
+        self.safety: safety.Safety | None = None      # the safety stop (made at the first frame)
+        self.tracker = safety.PeerTracker(name)
         self.last_odom: msgs.Odom | None = None
         self.last_step_stamp = -math.inf
         self.stamp = 0.0
@@ -206,6 +208,10 @@ class Agent:
             for d in m.detections:
                 if d.robot == n:
                     self.peers.on_sighting(m.stamp, peer, n, d.range, d.bearing)
+                    if self.safety is not None:
+                        self.safety.on_peer_sighting(m.stamp, peer, d.range)
+            self.tracker.on_peer(m.stamp, peer, m.odom_pose,
+                                 [(d.robot, d.range, d.bearing) for d in m.detections if d.robot is not None])
 
         on_peer_landmarks = from_peer(dec_lm, lambda peer, m: self.peers.on_landmarks(peer, m.ids, m.version, m.frame))
         on_peer_pose = from_peer(dec_pose, lambda peer, m: self.peers.on_pose(peer, m.stamp, m.pose, m.pose_cov))
@@ -255,6 +261,10 @@ class Agent:
         with self.lock:
             pose = self.core.seif.pose
         cmd = self.behaviour.command(pose, self.clearance, self.robot_ahead_m)
+        if cmd is not None and self.safety is not None:
+            with self.lock:
+                if self.safety.veto(*cmd):          # the arc ahead is not free: turn only
+                    cmd = (0.0, cmd[1])
         if cmd is not None:
             self.pub["cmd"].put(msgs.encode(msgs.CmdVel(stamp=self.stamp, linear=cmd[0], angular=cmd[1])))
         return cmd
@@ -278,10 +288,18 @@ class Agent:
         rgb = np.frombuffer(cam.rgb, dtype=np.uint8).reshape(cam.height, cam.width, 3)
         depth = np.frombuffer(cam.depth, dtype=np.float32).reshape(cam.height, cam.width)
         dets = detect.detect(rgb, depth, cam.fx, cam.fy, cam.cx, cam.cy, self.targets, self.det_cfg)
-        self.clearance = behaviour.depth_clearance(depth)
-        ahead = [d.range_m for d in dets if d.robot is not None and abs(d.bearing_rad) < 0.6]
-        self.robot_ahead_m = min(ahead) if ahead else math.inf
         odom_pose = cam.odom_pose or (self.last_odom.pose if self.last_odom else [0.0, 0.0, 0.0])
+        sights = [(d.robot, d.range_m, d.bearing_rad) for d in dets if d.robot is not None]
+        with self.lock:
+            if self.safety is None:
+                c = self.cfg.sensors.camera
+                self.safety = safety.Safety(safety.SafetyConfig(
+                    fx=cam.fx, cx=cam.cx, cy=cam.cy, mount_height_m=c.mount_height_m, depth_min_m=c.depth_min_m,
+                    depth_max_m=c.depth_max_m, depth_noise_m=c.depth_noise_m, hfov_rad=math.radians(c.hfov_deg)),
+                    tracker=self.tracker)
+            self.safety.on_frame(cam.stamp, odom_pose, depth, sights)
+            self.tracker.on_own(cam.stamp, odom_pose, sights)
+            self.clearance, self.robot_ahead_m = self.safety.clearance()
         det_msg = msgs.Detections(stamp=cam.stamp, detections=[d.to_msg() for d in dets], odom_pose=list(odom_pose))
         self.pub["det"].put(msgs.encode(det_msg))
         cmd = self._process_detections(det_msg)
