@@ -4,6 +4,7 @@
 - ``consistency``: Monte-Carlo NEES, error and time of the filter variants (robot_agent.study).
 - ``sim``: simulator real-time factor and CPU per robot (sim_server.bench).
 - ``ros2``: the ROS 2 bridge's conversion cost per sample (ros2_bridge.bench).
+- ``fleet``: whole fleets as `fleet up` runs them, 5/10/20 robots (fleet.bench_fleet).
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ def _print(result: dict, as_json: bool) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="fleet bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", choices=["seif", "consistency", "sim", "ros2"])
+    ap.add_argument("what", choices=["seif", "consistency", "sim", "ros2", "fleet"])
     ap.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     ap.add_argument("--counts", default="10,100,1000,2000,10000", help="seif: landmark counts (the EKF runs up to --ekf-max)")
     ap.add_argument("--ekf-max", type=int, default=2000, help="seif: largest map for the EKF")
@@ -69,6 +70,11 @@ def main(argv: list[str] | None = None) -> int:
         from ros2_bridge import bench as ros2_bench
 
         result = ros2_bench.run(rest)
+        rest = []
+    elif args.what == "fleet":
+        from . import bench_fleet
+
+        result = bench_fleet.run([*rest, *(["--json"] if args.json else [])])
         rest = []
     else:
         from sim_server import bench as sim_bench

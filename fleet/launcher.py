@@ -224,18 +224,9 @@ class Run:
 
     def _add_children(self, sim_ep: str, hub_ep: str) -> None:
         args, rd = self.args, self.run_dir
-        extra = [a for e in self.extra for a in ("--connect", e)]
-        for n in self.names:
-            argv = fleet_argv("agent", args.fleet, "--robot", n, "--identity", n, "--connect", sim_ep, "--connect", hub_ep,
-                              "--state-dir", str(rd / "state" / n), *extra, *args.agent_arg)
-            self.sup.add(ChildSpec(f"agent-{n}", argv, rd / "logs" / f"agent-{n}.log", restart=True))
-        sim_argv = fleet_argv("sim", args.fleet, "--identity", SIM, "--listen", sim_ep, "--connect", hub_ep, *extra,
-                              "--duration", str(self.duration))
-        if args.lockstep:
-            sim_argv.append("--lockstep")
-        if args.rtf is not None:
-            sim_argv += ["--rtf", str(args.rtf)]
-        self.sup.add(ChildSpec("sim", sim_argv, rd / "logs" / "sim.log", restart=False))
+        for spec in fleet_children(args.fleet, self.names, rd, sim_ep, hub_ep, self.extra, duration_s=self.duration,
+                                   lockstep=bool(args.lockstep), rtf=args.rtf, agent_args=args.agent_arg):
+            self.sup.add(spec)
         if getattr(args, "ros2", False):
             self.sup.add(_ros2_bridge(args, sim_ep, hub_ep, self.extra, rd))
 
@@ -319,6 +310,28 @@ class Run:
 
 
 ROS2_CHILD = "ros2"
+
+
+def fleet_children(fleet: str, names, run_dir: Path, sim_ep: str, hub_ep: str, extra=(), *, duration_s: float,
+                   lockstep: bool = False, rtf: float | None = None, agent_args=()) -> list[ChildSpec]:
+    """The processes of a fleet as `fleet up` starts them: one ``agent-<name>`` per robot
+    (restarted on exit, its identity its name, state in ``run_dir/state/<name>``), then ``sim``;
+    logs in ``run_dir/logs``. Agents connect to the simulator and the hub (and ``extra``)."""
+    rd = Path(run_dir)
+    conn = [a for e in extra for a in ("--connect", e)]
+    out = []
+    for n in names:
+        argv = fleet_argv("agent", fleet, "--robot", n, "--identity", n, "--connect", sim_ep, "--connect", hub_ep,
+                          "--state-dir", str(rd / "state" / n), *conn, *agent_args)
+        out.append(ChildSpec(f"agent-{n}", argv, rd / "logs" / f"agent-{n}.log", restart=True))
+    sim_argv = fleet_argv("sim", fleet, "--identity", SIM, "--listen", sim_ep, "--connect", hub_ep, *conn,
+                          "--duration", str(duration_s))
+    if lockstep:
+        sim_argv.append("--lockstep")
+    if rtf is not None:
+        sim_argv += ["--rtf", str(rtf)]
+    out.append(ChildSpec("sim", sim_argv, rd / "logs" / "sim.log", restart=False))
+    return out
 
 
 def _ros2_preflight(cfg: FleetCfg, fleet_path: str) -> int:

@@ -1,0 +1,350 @@
+"""`fleet bench fleet --robots 5,10,20 --duration S --json`: whole fleets, as `fleet up` runs them.
+
+Per case (N robots): ``fleet new -n N --world field --behavior wander`` writes a field sized
+for N (fleet.worldgen: 2 landmarks per robot); then the launcher's own process set
+(``launcher.fleet_children``: one ``fleet agent`` per robot, cameras on, and ``fleet sim``)
+is started under its ``Supervisor``, agents first and the simulator once every agent's
+liveliness token is up, exactly as `fleet up` does, and watched from an observer session
+(the launcher's hub). No recorder: the observer subscribes to the agents' keys only, not
+to the cameras.
+
+By default the simulator runs in lockstep as fast as the fleet allows (``fleet up
+--lockstep --rtf 0``): it waits for every agent's acknowledgement of each camera frame, so
+``real_time_factor`` is the whole fleet's throughput (>= 1: it keeps up with real time
+without dropping a frame). ``--paced`` runs as plain `fleet up` (real time, frames dropped
+by an agent that falls behind); the real-time factor then only says whether the simulator
+kept up.
+
+Measured over the simulated window [``--warmup``, ``--duration``] (CPU from /proc: user +
+system time of each process and, for the simulator, of its render workers):
+
+- ``real_time_factor``: simulated seconds per wall second;
+- ``cpu_s_per_agent_per_sim_s`` (mean over agents; ``..._max`` the busiest),
+  ``cpu_s_sim_per_sim_s``;
+- ``bus_bytes_per_agent_per_s``: bytes the agents put on the bus per agent and simulated
+  second: everything published on their keys (detections, pose, map, merged, landmarks,
+  stats, cmd_vel, frame_ack) plus the posteriors they pulled from each other (AgentStats
+  bytes_exchanged counts each transfer at both ends: halved);
+- ``merges_per_agent``: AgentStats.merges at the end, mean over agents;
+- ``consensus_time_s``: the first simulated time at which every robot's merged map holds
+  every landmark mapped by anyone (``consensus_landmarks``: the landmarks in any robot's
+  own map by the end of the window); None when some robot's merged map never does;
+- ``merged_rmse_m_max``: the largest landmark RMSE of the robots' final merged maps against
+  the truth, each map put in the world by its robot's true start pose (no fitting);
+- ``collisions``: the simulator's contact events (robot_robot, robot_world) over the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from fleetlib import config, keys, msgs
+from fleetlib.bus import NetConfig, open_session
+from fleetlib.errors import MessageError
+
+from . import new as fleet_new
+from .endpoints import free_port
+from .launcher import fleet_children
+from .supervisor import Supervisor
+
+AGENT_TOPICS = ("detections", "pose", "map", "merged", "landmarks", "stats", "cmd_vel", "frame_ack")
+CLOCK_TICK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def _progress(msg: str) -> None:
+    print(f"[bench fleet] {msg}", file=sys.stderr, flush=True)
+
+
+def proc_cpu_s(pid: int, children: bool = False) -> float:
+    """User + system CPU seconds of a live process (and of its live children), from /proc."""
+    def one(p: int) -> float:
+        try:
+            with open(f"/proc/{p}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / CLOCK_TICK
+        except (OSError, IndexError, ValueError):
+            return 0.0
+
+    total = one(pid)
+    if children:
+        for d in os.listdir("/proc"):
+            if d.isdigit():
+                try:
+                    with open(f"/proc/{d}/stat") as f:
+                        ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+                except (OSError, IndexError, ValueError):
+                    continue
+                if ppid == pid:
+                    total += one(int(d))
+    return total
+
+
+class Observer:
+    """What the bench needs from the bus: clock, status, per-agent bytes, stats, maps."""
+
+    def __init__(self, session, names: list[str]) -> None:
+        import zenoh
+
+        self.names = list(names)
+        self.lock = threading.Lock()
+        self.clock = -math.inf
+        self.clock_at = time.monotonic()
+        self.status: msgs.SimStatus | None = None
+        self.alive: set[str] = set()
+        self.bytes = {n: 0 for n in names}
+        self.stats: dict[str, msgs.AgentStats] = {}
+        self.own_ids: dict[str, set[int]] = {n: set() for n in names}
+        self.first_merged: dict[str, dict[int, float]] = {n: {} for n in names}   # robot -> id -> first stamp
+        self.merged: dict[str, msgs.Merged] = {}
+        self.decode_errors = 0
+        self._subs = [session.declare_subscriber(keys.SIM_CLOCK, self._on_clock),
+                      session.declare_subscriber(keys.SIM_STATUS, self._on_status),
+                      session.liveliness().declare_subscriber(keys.ALL_ROBOTS_ALIVE, self._on_alive, history=True)]
+        self._subs += [session.declare_subscriber(keys.all_robots(t), self._on_agent) for t in AGENT_TOPICS]
+        self._zenoh = zenoh
+
+    def _decode(self, data: bytes, cls):
+        try:
+            return msgs.decode(data, cls)
+        except MessageError:
+            self.decode_errors += 1
+            return None
+
+    def _on_clock(self, sample) -> None:
+        m = self._decode(sample.payload.to_bytes(), msgs.Clock)
+        if m is not None:
+            with self.lock:
+                self.clock, self.clock_at = m.stamp, time.monotonic()
+
+    def _on_status(self, sample) -> None:
+        m = self._decode(sample.payload.to_bytes(), msgs.SimStatus)
+        if m is not None:
+            with self.lock:
+                self.status = m
+
+    def _on_alive(self, sample) -> None:
+        n = keys.robot_of(str(sample.key_expr))
+        with self.lock:
+            if sample.kind == self._zenoh.SampleKind.PUT:
+                self.alive.add(n)
+            else:
+                self.alive.discard(n)
+
+    def _on_agent(self, sample) -> None:
+        key = str(sample.key_expr)
+        n = keys.robot_of(key)
+        if n not in self.bytes:
+            return
+        data = sample.payload.to_bytes()
+        topic = key.rsplit("/", 1)[1]
+        with self.lock:
+            self.bytes[n] += len(data)
+        if topic == "stats":
+            m = self._decode(data, msgs.AgentStats)
+            if m is not None:
+                with self.lock:
+                    self.stats[n] = m
+        elif topic == "map":
+            m = self._decode(data, msgs.Map)
+            if m is not None:
+                with self.lock:
+                    self.own_ids[n] |= {lm.id for lm in m.landmarks}
+        elif topic == "merged":
+            m = self._decode(data, msgs.Merged)
+            if m is not None:
+                with self.lock:
+                    self.merged[n] = m
+                    first = self.first_merged[n]
+                    for lm in m.landmarks:
+                        first.setdefault(lm.id, float(m.stamp))
+
+    def consensus(self) -> tuple[float | None, int]:
+        """(simulated time at which every robot's merged map first held every landmark in
+        anyone's own map, or None; how many landmarks that is)."""
+        with self.lock:
+            union = set().union(*self.own_ids.values())
+            if not union:
+                return None, 0
+            times = [max(self.first_merged[n].get(i, math.inf) for i in union) for n in self.names]
+        t = max(times)
+        return (None if math.isinf(t) else t), len(union)
+
+    def snapshot(self) -> dict:
+        with self.lock:
+            return {"clock": self.clock, "bytes": dict(self.bytes), "alive": set(self.alive),
+                    "exchanged": {n: s.bytes_exchanged for n, s in self.stats.items()},
+                    "merges": {n: s.merges for n, s in self.stats.items()}}
+
+    def close(self) -> None:
+        for s in self._subs:
+            try:
+                s.undeclare()
+            except Exception:  # noqa: BLE001 - the session may be closing
+                pass
+
+
+def _wait(pred, timeout_s: float, what: str, sup: Supervisor | None = None) -> None:
+    end = time.monotonic() + timeout_s
+    while not pred():
+        if sup is not None:
+            for ex in sup.poll():
+                if ex.name == "sim":
+                    raise RuntimeError(f"the simulator exited with status {ex.returncode} while waiting for {what}")
+        if time.monotonic() > end:
+            raise RuntimeError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+        time.sleep(0.05)
+
+
+def _rmse_max(cfg: config.FleetCfg, merged: dict[str, msgs.Merged]) -> float | None:
+    import msgspec
+    import numpy as np
+
+    from .evaluate import landmark_errors, map_landmarks
+
+    truth = {lm.id: np.asarray(lm.position[:2], dtype=float) for lm in cfg.world.landmarks}
+    out = []
+    for r in cfg.robots:
+        m = merged.get(r.name)
+        if m is None:
+            continue
+        T = None if m.frame == "world" else np.asarray(r.pose, dtype=float)
+        e = landmark_errors(map_landmarks(msgspec.to_builtins(m)), truth, T)
+        if e["landmark_rmse_m"] is not None:
+            out.append(e["landmark_rmse_m"])
+    return round(max(out), 4) if out else None
+
+
+def run_case(n: int, *, duration_s: float, warmup_s: float, workdir: Path, lockstep: bool = True,
+             landmarks: int | None = None, seed: int = 7, agent_timeout_s: float = 120.0) -> dict:
+    fleet = workdir / f"field{n}.toml"
+    new_args = ["-n", str(n), "--world", "field", "--behavior", "wander", "--seed", str(seed),
+                "--duration", str(duration_s), "-o", str(fleet), "--force"]
+    if landmarks is not None:
+        new_args += ["--landmarks", str(landmarks)]
+    if fleet_new.new_main(new_args) != 0:
+        raise RuntimeError(f"fleet new {' '.join(new_args)} failed")
+    cfg = config.load(fleet)
+    names = [r.name for r in cfg.robots]
+    rd = workdir / f"run{n}"
+    sim_ep, hub_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+    session = open_session(NetConfig(listen=(hub_ep,), connect=(sim_ep,)))
+    obs = Observer(session, names)
+    sup = Supervisor()
+    # the simulator runs past the window (it is stopped once the window is measured)
+    for spec in fleet_children(str(fleet), names, rd, sim_ep, hub_ep, duration_s=duration_s + 30.0,
+                               lockstep=lockstep, rtf=0.0 if lockstep else None):
+        sup.add(spec)
+    try:
+        t_start = time.monotonic()
+        for nm in names:
+            sup.start(f"agent-{nm}")
+        _wait(lambda: set(names) <= obs.snapshot()["alive"], agent_timeout_s, "every agent's liveliness token")
+        _progress(f"{n} robots: {len(names)} agents alive after {time.monotonic() - t_start:.1f} s; starting the simulator")
+        sup.start("sim")
+        pids = {nm: sup.children[f"agent-{nm}"].pid for nm in names}
+        sim_pid = sup.children["sim"].pid
+        _wait(lambda: obs.snapshot()["clock"] >= warmup_s, 120.0, f"simulated time {warmup_s} s", sup)
+
+        def sample():
+            snap = obs.snapshot()
+            return (time.monotonic(), snap, {nm: proc_cpu_s(p) for nm, p in pids.items()},
+                    proc_cpu_s(sim_pid, children=True))
+
+        w0, s0, a0, c0 = sample()
+        next_note = w0 + 10.0
+        while True:
+            snap = obs.snapshot()
+            if snap["clock"] >= duration_s:
+                break
+            for ex in sup.poll():
+                if ex.name == "sim":
+                    raise RuntimeError(f"the simulator exited with status {ex.returncode}")
+            now = time.monotonic()
+            if now >= next_note:
+                next_note = now + 10.0
+                _progress(f"{n} robots: sim time {snap['clock']:.1f} / {duration_s:g} s, "
+                          f"rtf {(snap['clock'] - s0['clock']) / (now - w0):.2f}")
+            if now - obs.clock_at > 60.0:
+                raise RuntimeError("no sim/clock for 60 s")
+            time.sleep(0.05)
+        w1, s1, a1, c1 = sample()
+        sup.stopping = True
+        sup.stop([f"agent-{nm}" for nm in names], grace_s=10.0)
+        sup.stop(["sim"], grace_s=10.0)
+        restarts = sum(sup.children[f"agent-{nm}"].restarts for nm in names)
+    finally:
+        sup.kill_all()
+        sup.close_logs()
+        obs.close()
+        session.close()
+    sim_s = s1["clock"] - s0["clock"]
+    cpu_agents = {nm: (a1[nm] - a0[nm]) / sim_s for nm in names}
+    pub = sum(s1["bytes"][nm] - s0["bytes"][nm] for nm in names)
+    pulled = sum(s1["exchanged"].get(nm, 0) - s0["exchanged"].get(nm, 0) for nm in names) / 2.0
+    st = obs.status
+    coll = dict(st.collisions) if st is not None else {}
+    consensus_s, consensus_n = obs.consensus()
+    return {
+        "robots": n,
+        "landmarks": len(cfg.world.landmarks),
+        "field_m": round(config.world_bounds(cfg)[1][0] - config.world_bounds(cfg)[0][0], 2),
+        "mode": "lockstep" if lockstep else "paced",
+        "sim_window_s": [round(s0["clock"], 3), round(s1["clock"], 3)],
+        "wall_s": round(w1 - w0, 3),
+        "real_time_factor": round(sim_s / (w1 - w0), 3),
+        "cpu_s_per_agent_per_sim_s": round(sum(cpu_agents.values()) / n, 4),
+        "cpu_s_per_agent_per_sim_s_max": round(max(cpu_agents.values()), 4),
+        "cpu_s_sim_per_sim_s": round((c1 - c0) / sim_s, 4),
+        "bus_bytes_per_agent_per_s": round((pub + pulled) / n / sim_s, 1),
+        "posterior_bytes_per_agent_per_s": round(pulled / n / sim_s, 1),
+        "merges_per_agent": round(sum(s1["merges"].get(nm, 0) for nm in names) / n, 2),
+        "consensus_time_s": None if consensus_s is None else round(consensus_s, 2),
+        "consensus_landmarks": consensus_n,
+        "merged_rmse_m_max": _rmse_max(cfg, obs.merged),
+        "merged_maps": len(obs.merged),
+        "collisions": {"robot_robot": int(coll.get("robot_robot", 0)), "robot_world": int(coll.get("robot_world", 0))},
+        "lockstep_stalls": st.stalls if st is not None else None,
+        "agent_restarts": restarts,
+    }
+
+
+def run(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(prog="fleet bench fleet", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--robots", default="5,10,20", help="comma-separated fleet sizes (default 5,10,20)")
+    ap.add_argument("--duration", type=float, default=60.0, metavar="S", help="simulated seconds per case (default 60)")
+    ap.add_argument("--warmup", type=float, default=2.0, metavar="S",
+                    help="simulated seconds before the measured window starts (default 2)")
+    ap.add_argument("--landmarks", type=int, default=None, metavar="M", help="landmarks (default: 2 per robot)")
+    ap.add_argument("--paced", action="store_true", help="plain `fleet up`: real time, no lockstep")
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--keep", default=None, metavar="DIR", help="keep the fleet files and logs in DIR")
+    ap.add_argument("--json", action="store_true", help="accepted for `fleet bench fleet --json`")
+    args = ap.parse_args(argv)
+    counts = [int(c) for c in args.robots.split(",") if c.strip()]
+    if not counts or min(counts) < 1 or not args.duration > args.warmup >= 0:
+        ap.error("--robots must list positive counts and --duration must exceed --warmup")
+    cases = []
+    with tempfile.TemporaryDirectory(prefix="mrslam-bench-fleet-") as tmp:
+        work = Path(args.keep) if args.keep else Path(tmp)
+        work.mkdir(parents=True, exist_ok=True)
+        for n in counts:
+            _progress(f"{n} robots, {args.duration:g} s simulated ({'paced' if args.paced else 'lockstep'})")
+            c = run_case(n, duration_s=args.duration, warmup_s=args.warmup, workdir=work, lockstep=not args.paced,
+                         landmarks=args.landmarks, seed=args.seed)
+            _progress(f"{n} robots: rtf {c['real_time_factor']}, cpu/agent/sim-s {c['cpu_s_per_agent_per_sim_s']}, "
+                      f"collisions {c['collisions']}, consensus {c['consensus_time_s']} s")
+            cases.append(c)
+    try:
+        load = round(os.getloadavg()[0], 2)
+    except OSError:
+        load = None
+    return {"bench": "fleet", "cases": cases, "load_average_1min": load, "cpu_count": os.cpu_count(),
+            "target": {"robots": 20, "real_time_factor_min": 1.0, "cpu_s_per_agent_per_sim_s_max": 0.04}}

@@ -1,0 +1,42 @@
+"""`fleet bench fleet` end to end, small: three robots in a generated field, real processes
+(simulator and agents as `fleet up` starts them), one JSON object with sane figures."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+
+KEYS = {"robots", "real_time_factor", "cpu_s_per_agent_per_sim_s", "cpu_s_sim_per_sim_s", "bus_bytes_per_agent_per_s",
+        "merges_per_agent", "consensus_time_s", "merged_rmse_m_max", "collisions"}
+
+
+@pytest.mark.slow
+def test_bench_fleet_three_robots(tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    p = subprocess.run([sys.executable, "-m", "fleet", "bench", "fleet", "--robots", "3", "--duration", "30",
+                        "--json", "--keep", str(tmp_path)], cwd=ROOT, env=env, capture_output=True, text=True,
+                       timeout=400)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "[bench fleet] 3 robots" in p.stderr                 # progress goes to stderr ...
+    out = json.loads(p.stdout)                                   # ... one JSON object to stdout
+    (case,) = out["cases"]
+    assert KEYS <= set(case)
+    assert case["robots"] == 3 and case["landmarks"] == 6 and case["mode"] == "lockstep"
+    assert case["sim_window_s"][0] == pytest.approx(2.0, abs=0.05) and case["sim_window_s"][1] >= 30.0
+    assert 0.2 < case["real_time_factor"] < 50
+    assert 0.005 < case["cpu_s_per_agent_per_sim_s"] < 1.0 and 0.01 < case["cpu_s_sim_per_sim_s"] < 1.0
+    # each agent publishes at least its pose and detections at the 10 Hz camera rate
+    assert 1000 < case["bus_bytes_per_agent_per_s"] < 200_000
+    assert case["merges_per_agent"] >= 3 and case["merged_maps"] == 3
+    assert case["consensus_landmarks"] >= 4 and case["consensus_time_s"] is not None
+    assert 2.0 < case["consensus_time_s"] <= 30.5
+    assert case["merged_rmse_m_max"] < 0.2
+    assert case["collisions"]["robot_robot"] == 0 and case["agent_restarts"] == 0
+    assert (tmp_path / "field3.toml").exists() and (tmp_path / "run3" / "logs" / "sim.log").exists()
