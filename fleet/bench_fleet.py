@@ -8,12 +8,13 @@ liveliness token is up, exactly as `fleet up` does, and watched from an observer
 (the launcher's hub). No recorder: the observer subscribes to the agents' keys only, not
 to the cameras.
 
-By default the simulator runs in lockstep as fast as the fleet allows (``fleet up
---lockstep --rtf 0``): it waits for every agent's acknowledgement of each camera frame, so
-``real_time_factor`` is the whole fleet's throughput (>= 1: it keeps up with real time
-without dropping a frame). ``--paced`` runs as plain `fleet up` (real time, frames dropped
-by an agent that falls behind); the real-time factor then only says whether the simulator
-kept up.
+By default the fleet runs as plain `fleet up` does: the simulator paced at the fleet file's
+real-time factor (1.0), each agent taking the newest camera frame when it is ready (a busy
+agent skips frames: ``frames_processed_min`` is the smallest fraction of its camera frames an
+agent processed). ``--lockstep`` runs ``fleet up --lockstep --rtf 0``: the simulator waits
+for every agent's acknowledgement of each frame, as fast as the slowest agent allows, so
+``real_time_factor`` is the whole fleet's throughput (note: agents that schedule work on
+the wall clock, as merging does today, then cost more per simulated second).
 
 Measured over the simulated window [``--warmup``, ``--duration``] (CPU from /proc: user +
 system time of each process and, for the simulator, of its render workers):
@@ -39,6 +40,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import shutil
 import sys
 import tempfile
 import threading
@@ -180,6 +182,7 @@ class Observer:
         with self.lock:
             return {"clock": self.clock, "bytes": dict(self.bytes), "alive": set(self.alive),
                     "exchanged": {n: s.bytes_exchanged for n, s in self.stats.items()},
+                    "steps": {n: s.steps for n, s in self.stats.items()},
                     "merges": {n: s.merges for n, s in self.stats.items()}}
 
     def close(self) -> None:
@@ -221,8 +224,9 @@ def _rmse_max(cfg: config.FleetCfg, merged: dict[str, msgs.Merged]) -> float | N
     return round(max(out), 4) if out else None
 
 
-def run_case(n: int, *, duration_s: float, warmup_s: float, workdir: Path, lockstep: bool = True,
-             landmarks: int | None = None, seed: int = 7, agent_timeout_s: float = 120.0) -> dict:
+def run_case(n: int, *, duration_s: float, warmup_s: float, workdir: Path, lockstep: bool = False,
+             landmarks: int | None = None, seed: int = 7, agent_timeout_s: float = 120.0,
+             agent_args: tuple[str, ...] = (), camera_hz: float | None = None) -> dict:
     fleet = workdir / f"field{n}.toml"
     new_args = ["-n", str(n), "--world", "field", "--behavior", "wander", "--seed", str(seed),
                 "--duration", str(duration_s), "-o", str(fleet), "--force"]
@@ -230,16 +234,21 @@ def run_case(n: int, *, duration_s: float, warmup_s: float, workdir: Path, locks
         new_args += ["--landmarks", str(landmarks)]
     if fleet_new.new_main(new_args) != 0:
         raise RuntimeError(f"fleet new {' '.join(new_args)} failed")
+    if camera_hz is not None:
+        with open(fleet, "a", encoding="utf-8") as f:
+            f.write(f"\n[sensors.camera]\nrate_hz = {float(camera_hz)!r}\n")
     cfg = config.load(fleet)
     names = [r.name for r in cfg.robots]
     rd = workdir / f"run{n}"
+    if rd.exists():
+        shutil.rmtree(rd)              # no checkpoints of an earlier run: every case starts with empty maps
     sim_ep, hub_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     session = open_session(NetConfig(listen=(hub_ep,), connect=(sim_ep,)))
     obs = Observer(session, names)
     sup = Supervisor()
     # the simulator runs past the window (it is stopped once the window is measured)
     for spec in fleet_children(str(fleet), names, rd, sim_ep, hub_ep, duration_s=duration_s + 30.0,
-                               lockstep=lockstep, rtf=0.0 if lockstep else None):
+                               lockstep=lockstep, rtf=0.0 if lockstep else None, agent_args=agent_args):
         sup.add(spec)
     try:
         t_start = time.monotonic()
@@ -275,11 +284,11 @@ def run_case(n: int, *, duration_s: float, warmup_s: float, workdir: Path, locks
                 raise RuntimeError("no sim/clock for 60 s")
             time.sleep(0.05)
         w1, s1, a1, c1 = sample()
-        sup.stopping = True
-        sup.stop([f"agent-{nm}" for nm in names], grace_s=10.0)
-        sup.stop(["sim"], grace_s=10.0)
         restarts = sum(sup.children[f"agent-{nm}"].restarts for nm in names)
     finally:
+        sup.stopping = True            # agents first, then the simulator (SIGINT, then SIGKILL), as fleet up
+        sup.stop([f"agent-{nm}" for nm in names], grace_s=10.0)
+        sup.stop(["sim"], grace_s=10.0)
         sup.kill_all()
         sup.close_logs()
         obs.close()
@@ -288,6 +297,8 @@ def run_case(n: int, *, duration_s: float, warmup_s: float, workdir: Path, locks
     cpu_agents = {nm: (a1[nm] - a0[nm]) / sim_s for nm in names}
     pub = sum(s1["bytes"][nm] - s0["bytes"][nm] for nm in names)
     pulled = sum(s1["exchanged"].get(nm, 0) - s0["exchanged"].get(nm, 0) for nm in names) / 2.0
+    rate = cfg.sensors.camera.rate_hz
+    frames = [(s1["steps"].get(nm, 0) - s0["steps"].get(nm, 0)) / (sim_s * rate) for nm in names]
     st = obs.status
     coll = dict(st.collisions) if st is not None else {}
     consensus_s, consensus_n = obs.consensus()
@@ -296,12 +307,15 @@ def run_case(n: int, *, duration_s: float, warmup_s: float, workdir: Path, locks
         "landmarks": len(cfg.world.landmarks),
         "field_m": round(config.world_bounds(cfg)[1][0] - config.world_bounds(cfg)[0][0], 2),
         "mode": "lockstep" if lockstep else "paced",
+        "camera_hz": cfg.sensors.camera.rate_hz if camera_hz is None else float(camera_hz),
+        "agent_args": list(agent_args),
         "sim_window_s": [round(s0["clock"], 3), round(s1["clock"], 3)],
         "wall_s": round(w1 - w0, 3),
         "real_time_factor": round(sim_s / (w1 - w0), 3),
         "cpu_s_per_agent_per_sim_s": round(sum(cpu_agents.values()) / n, 4),
         "cpu_s_per_agent_per_sim_s_max": round(max(cpu_agents.values()), 4),
         "cpu_s_sim_per_sim_s": round((c1 - c0) / sim_s, 4),
+        "frames_processed_min": round(min(frames), 3),
         "bus_bytes_per_agent_per_s": round((pub + pulled) / n / sim_s, 1),
         "posterior_bytes_per_agent_per_s": round(pulled / n / sim_s, 1),
         "merges_per_agent": round(sum(s1["merges"].get(nm, 0) for nm in names) / n, 2),
@@ -323,8 +337,12 @@ def run(argv: list[str] | None = None) -> dict:
     ap.add_argument("--warmup", type=float, default=2.0, metavar="S",
                     help="simulated seconds before the measured window starts (default 2)")
     ap.add_argument("--landmarks", type=int, default=None, metavar="M", help="landmarks (default: 2 per robot)")
-    ap.add_argument("--paced", action="store_true", help="plain `fleet up`: real time, no lockstep")
+    ap.add_argument("--lockstep", action="store_true",
+                    help="fleet up --lockstep --rtf 0: the simulator waits for every agent (throughput)")
     ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--camera-hz", type=float, default=None, metavar="HZ", help="camera rate (default: the schema's)")
+    ap.add_argument("--agent-arg", action="append", default=[], metavar="ARG",
+                    help="extra argument for every `fleet agent` (repeatable), e.g. --agent-arg=--no-merge")
     ap.add_argument("--keep", default=None, metavar="DIR", help="keep the fleet files and logs in DIR")
     ap.add_argument("--json", action="store_true", help="accepted for `fleet bench fleet --json`")
     args = ap.parse_args(argv)
@@ -336,9 +354,10 @@ def run(argv: list[str] | None = None) -> dict:
         work = Path(args.keep) if args.keep else Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
         for n in counts:
-            _progress(f"{n} robots, {args.duration:g} s simulated ({'paced' if args.paced else 'lockstep'})")
-            c = run_case(n, duration_s=args.duration, warmup_s=args.warmup, workdir=work, lockstep=not args.paced,
-                         landmarks=args.landmarks, seed=args.seed)
+            _progress(f"{n} robots, {args.duration:g} s simulated ({'lockstep' if args.lockstep else 'paced'})")
+            c = run_case(n, duration_s=args.duration, warmup_s=args.warmup, workdir=work, lockstep=args.lockstep,
+                         landmarks=args.landmarks, seed=args.seed, agent_args=tuple(args.agent_arg),
+                         camera_hz=args.camera_hz)
             _progress(f"{n} robots: rtf {c['real_time_factor']}, cpu/agent/sim-s {c['cpu_s_per_agent_per_sim_s']}, "
                       f"collisions {c['collisions']}, consensus {c['consensus_time_s']} s")
             cases.append(c)

@@ -21,6 +21,7 @@ from fleetlib.errors import SimError
 
 
 def _worker(conn, cfg_builtins: dict) -> None:
+    import os
     import signal
 
     import pybullet as p
@@ -43,7 +44,13 @@ def _worker(conn, cfg_builtins: dict) -> None:
         cam = RgbdCamera(p, client, cfg.sensors.camera, world_mod.GROUND_RGBA)
         z0 = 0.5 * world_mod.ROBOT_HEIGHT_M + world_mod.FLOAT_M
         conn.send(("ready", None))
+        parent = os.getppid()
         while True:
+            # a simulator killed outright (SIGKILL) never closes the pipe: the workers forked
+            # after this one hold its other end; so also leave when the parent is gone
+            while not conn.poll(1.0):
+                if os.getppid() != parent:
+                    return
             msg = conn.recv()
             if msg is None:
                 break

@@ -28,9 +28,9 @@ def test_bench_fleet_three_robots(tmp_path):
     out = json.loads(p.stdout)                                   # ... one JSON object to stdout
     (case,) = out["cases"]
     assert KEYS <= set(case)
-    assert case["robots"] == 3 and case["landmarks"] == 6 and case["mode"] == "lockstep"
+    assert case["robots"] == 3 and case["landmarks"] == 6 and case["mode"] == "paced"
     assert case["sim_window_s"][0] == pytest.approx(2.0, abs=0.05) and case["sim_window_s"][1] >= 30.0
-    assert 0.2 < case["real_time_factor"] < 50
+    assert 0.5 < case["real_time_factor"] < 1.1 and 0.5 < case["frames_processed_min"] <= 1.01
     assert 0.005 < case["cpu_s_per_agent_per_sim_s"] < 1.0 and 0.01 < case["cpu_s_sim_per_sim_s"] < 1.0
     # each agent publishes at least its pose and detections at the 10 Hz camera rate
     assert 1000 < case["bus_bytes_per_agent_per_s"] < 200_000
