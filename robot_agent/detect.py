@@ -450,33 +450,50 @@ def _checked(targets: tuple[Target, ...]) -> bool:
     return True
 
 
+def _classify(codes: np.ndarray, t_pts: np.ndarray, tols: np.ndarray, cfg: DetectorConfig) -> np.ndarray:
+    """Label (index of the target, or -1) of each packed 0xRRGGBB colour."""
+    u_rgb = np.stack([(codes >> 16) & 255, (codes >> 8) & 255, codes & 255], axis=-1).astype(np.uint8)
+    hsv = rgb_to_hsv(u_rgb.reshape(-1, 1, 3)).reshape(-1, 3)
+    H, S, V = hsv[:, 0], hsv[:, 1], hsv[:, 2]
+    out = np.full(len(codes), -1, dtype=np.int32)
+    chromatic = (S >= cfg.min_saturation) & (V >= cfg.min_value)
+    if chromatic.any():
+        p_pts = chroma(H[chromatic], S[chromatic])                               # (n_colours, 2)
+        dist = np.linalg.norm(p_pts[None, :, :] - t_pts[:, None, :], axis=2)   # (n_targets, n_colours)
+        best = np.argmin(dist, axis=0)
+        ok = dist[best, np.arange(best.size)] <= tols[best]
+        out[chromatic] = np.where(ok, best, -1).astype(np.int32)
+    return out
+
+
+@functools.lru_cache(maxsize=4)
+def _colour_table(targets: tuple[Target, ...], cfg: DetectorConfig) -> np.ndarray:
+    """A lazily filled table over every 24-bit colour: 0 = not classified yet, 1 = no target,
+    k + 2 = target k. Allocated zeroed (the pages a frame's colours never touch cost nothing)."""
+    return np.zeros(1 << 24, dtype=np.int8 if len(targets) < 126 else np.int16)
+
+
 def segment(rgb: np.ndarray, targets: Sequence[Target], cfg: DetectorConfig) -> np.ndarray:
     """Per-pixel label: index into ``targets`` of the colour it matches, or -1.
 
-    Every distinct colour of the frame is classified once (a rendered frame has a few
-    hundred), then the labels are spread back to the pixels: the same result as classifying
-    each pixel, at a fraction of the cost with many targets.
+    Each distinct colour is classified once and remembered (``_colour_table``: an agent
+    looks for the same targets in every frame, and rendered frames reuse their colours), so
+    a frame costs one table lookup per pixel: the same result as classifying each pixel.
     """
     a = np.ascontiguousarray(np.asarray(rgb, dtype=np.uint8))
-    labels = np.full(a.shape[:2], -1, dtype=np.int32)
     if not targets:
-        return labels
-    t_pts, tols = _target_table(tuple(targets), cfg)
-    packed = (a[..., 0].astype(np.uint32) << 16) | (a[..., 1].astype(np.uint32) << 8) | a[..., 2]
-    uniq, inverse = np.unique(packed.ravel(), return_inverse=True)
-    u_rgb = np.stack([(uniq >> 16) & 255, (uniq >> 8) & 255, uniq & 255], axis=-1).astype(np.uint8)
-    hsv = rgb_to_hsv(u_rgb.reshape(-1, 1, 3)).reshape(-1, 3)
-    H, S, V = hsv[:, 0], hsv[:, 1], hsv[:, 2]
-    u_labels = np.full(len(uniq), -1, dtype=np.int32)
-    chromatic = (S >= cfg.min_saturation) & (V >= cfg.min_value)
-    if not chromatic.any():
-        return labels
-    p_pts = chroma(H[chromatic], S[chromatic])                                   # (n_colours, 2)
-    dist = np.linalg.norm(p_pts[None, :, :] - t_pts[:, None, :], axis=2)       # (n_targets, n_colours)
-    best = np.argmin(dist, axis=0)
-    ok = dist[best, np.arange(best.size)] <= tols[best]
-    u_labels[chromatic] = np.where(ok, best, -1).astype(np.int32)
-    return u_labels[inverse].reshape(labels.shape)
+        return np.full(a.shape[:2], -1, dtype=np.int32)
+    key = tuple(targets)
+    table = _colour_table(key, cfg)
+    codes = ((a[..., 0].astype(np.uint32) << 16) | (a[..., 1].astype(np.uint32) << 8) | a[..., 2]).ravel()
+    lab = table[codes]
+    unknown = lab == 0
+    if unknown.any():
+        new = np.unique(codes[unknown])
+        t_pts, tols = _target_table(key, cfg)
+        table[new] = _classify(new, t_pts, tols, cfg) + 2
+        lab = table[codes]
+    return (lab.astype(np.int32) - 2).reshape(a.shape[:2])
 
 
 # --------------------------------------------------------------------------------------
@@ -504,25 +521,33 @@ def detect_all(rgb: np.ndarray, depth: np.ndarray, fx: float, fy: float, cx: flo
     out = DetectResult()
     labels = segment(rgb, targets, cfg)
     h, w = labels.shape
-    z_all = np.nan_to_num(depth.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
     kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * cfg.erode_px + 1, 2 * cfg.erode_px + 1))
-    present = np.bincount(labels.ravel() + 1, minlength=len(targets) + 1)[1:]
-    for k, t in enumerate(targets):
-        if not present[k]:
-            continue
-        mask = (labels == k).astype(np.uint8)
+    # each present target's pixels and their bounding box: components are found on that crop
+    rows, cols = np.nonzero(labels >= 0)
+    lab = labels[rows, cols]
+    pad = max(cfg.occlusion_ring_px, 2) + cfg.erode_px + 2     # later steps look this far beyond a blob
+    for k in np.unique(lab):
+        t = targets[int(k)]
+        sel = lab == k
+        ry, rx = rows[sel], cols[sel]
+        ty0, tx0 = int(ry.min()), int(rx.min())
+        mask = (labels[ty0:int(ry.max()) + 1, tx0:int(rx.max()) + 1] == k).astype(np.uint8)
         n, comp, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
         if n <= 1:
             continue
         j = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
         x0, y0, bw, bh, area = (int(q) for q in stats[j])
+        x0, y0 = x0 + tx0, y0 + ty0
         area = int(area)
-        # every later step looks at most a few pixels beyond the blob: work on a crop of the
-        # bounding box (the same numbers as on the whole image, at a fraction of the cost)
-        pad = max(cfg.occlusion_ring_px, 2) + cfg.erode_px + 2
+        # the blob and the depth on a crop of its bounding box (the same numbers as on the
+        # whole image, at a fraction of the cost)
         ya, xa = max(y0 - pad, 0), max(x0 - pad, 0)
         yb, xb = min(y0 + bh + pad, h), min(x0 + bw + pad, w)
-        det = _measure(t, comp[ya:yb, xa:xb] == j, area, (x0, y0, bw, bh), cents[j], z_all[ya:yb, xa:xb], (h, w),
+        blob = np.zeros((yb - ya, xb - xa), dtype=bool)
+        blob[ty0 - ya:ty0 - ya + comp.shape[0], tx0 - xa:tx0 - xa + comp.shape[1]] = comp == j
+        z_crop = np.nan_to_num(depth[ya:yb, xa:xb].astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+        centroid = (float(cents[j][0]) + tx0, float(cents[j][1]) + ty0)
+        det = _measure(t, blob, area, (x0, y0, bw, bh), centroid, z_crop, (h, w),
                        fx, fy, cx, cy, kernel, cfg, origin=(xa, ya))
         if isinstance(det, str):
             out.rejections.append(Rejection(t.key, det, area))

@@ -39,6 +39,7 @@ import numpy as np
 ROBOT_RADIUS_M = 0.177
 NEAR_GUESS_M = 0.30            # where an invalid (too near) return is placed along its ray
 MEMORY_S = 3.0                 # remembered obstacle points and robots
+MEMORY_RANGE_M = 1.2           # only points this near are remembered (the blind corners are near)
 PEER_NEAR_M = 0.75             # a peer this near (centre to centre) that we do not see blocks us
 PEER_FRESH_S = 0.4             # ... if its report is this recent
 SIGHTING_FRESH_S = 0.4         # our own sighting of a robot counts this long
@@ -232,8 +233,9 @@ class Safety:
         q = _to_frame(self.pose, mem) if len(mem) else mem
         outside = np.abs(np.arctan2(q[:, 1], q[:, 0])) > self.cfg.hfov_rad / 2 - math.radians(2.0)
         self._obstacles = np.vstack([self.points, q[outside]])
-        self._mem_pts = np.vstack([mem, _to_odom(self.pose, self.points)]) if len(self.points) else mem
-        self._mem_t = np.concatenate([mem_t, np.full(len(self.points), self.stamp)])
+        near = self.points[np.hypot(self.points[:, 0], self.points[:, 1]) < MEMORY_RANGE_M]
+        self._mem_pts = np.vstack([mem, _to_odom(self.pose, near)]) if len(near) else mem
+        self._mem_t = np.concatenate([mem_t, np.full(len(near), self.stamp)])
         for name, r, b in sightings:
             self.robots[name] = (self.stamp, _to_odom(self.pose, np.array([[r * math.cos(b), r * math.sin(b)]]))[0])
         self.robots = {n: v for n, v in self.robots.items() if self.stamp - v[0] <= MEMORY_S}

@@ -394,6 +394,8 @@ def main(argv: list[str] | None = None) -> int:
         if node.drops.total:
             log.info("dropped messages: %s", dict(node.drops.counts))
         log.info("contacts: %s (per robot %s)", sim.contacts.counts, sim.contacts.per_robot)
+        for ev in sim.contacts.events[:50]:
+            log.info("contact at %.3f s: %s %s - %s", *ev)
     finally:
         if session is not None:
             session.close()
