@@ -544,7 +544,7 @@ def detect_all(rgb: np.ndarray, depth: np.ndarray, fx: float, fy: float, cx: flo
         ya, xa = max(y0 - pad, 0), max(x0 - pad, 0)
         yb, xb = min(y0 + bh + pad, h), min(x0 + bw + pad, w)
         blob = np.zeros((yb - ya, xb - xa), dtype=bool)
-        blob[ty0 - ya:ty0 - ya + comp.shape[0], tx0 - xa:tx0 - xa + comp.shape[1]] = comp == j
+        blob[y0 - ya:y0 - ya + bh, x0 - xa:x0 - xa + bw] = comp[y0 - ty0:y0 - ty0 + bh, x0 - tx0:x0 - tx0 + bw] == j
         z_crop = np.nan_to_num(depth[ya:yb, xa:xb].astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
         centroid = (float(cents[j][0]) + tx0, float(cents[j][1]) + ty0)
         det = _measure(t, blob, area, (x0, y0, bw, bh), centroid, z_crop, (h, w),
