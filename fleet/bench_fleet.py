@@ -1,7 +1,7 @@
 """`fleet bench fleet --robots 5,10,20 --duration S --json`: whole fleets, as `fleet up` runs them.
 
 Per case (N robots): ``fleet new -n N --world field --behavior wander`` writes a field sized
-for N (fleet.worldgen: 2 landmarks per robot); then the launcher's own process set
+for N (fleet.worldgen: 2 landmarks per robot, camera at 5 Hz); then the launcher's own process set
 (``launcher.fleet_children``: one ``fleet agent`` per robot, cameras on, and ``fleet sim``)
 is started under its ``Supervisor``, agents first and the simulator once every agent's
 liveliness token is up, exactly as `fleet up` does, and watched from an observer session
@@ -232,11 +232,10 @@ def run_case(n: int, *, duration_s: float, warmup_s: float, workdir: Path, locks
                 "--duration", str(duration_s), "-o", str(fleet), "--force"]
     if landmarks is not None:
         new_args += ["--landmarks", str(landmarks)]
+    if camera_hz is not None:
+        new_args += ["--camera-hz", str(camera_hz)]
     if fleet_new.new_main(new_args) != 0:
         raise RuntimeError(f"fleet new {' '.join(new_args)} failed")
-    if camera_hz is not None:
-        with open(fleet, "a", encoding="utf-8") as f:
-            f.write(f"\n[sensors.camera]\nrate_hz = {float(camera_hz)!r}\n")
     cfg = config.load(fleet)
     names = [r.name for r in cfg.robots]
     rd = workdir / f"run{n}"
@@ -307,7 +306,7 @@ def run_case(n: int, *, duration_s: float, warmup_s: float, workdir: Path, locks
         "landmarks": len(cfg.world.landmarks),
         "field_m": round(config.world_bounds(cfg)[1][0] - config.world_bounds(cfg)[0][0], 2),
         "mode": "lockstep" if lockstep else "paced",
-        "camera_hz": cfg.sensors.camera.rate_hz if camera_hz is None else float(camera_hz),
+        "camera_hz": cfg.sensors.camera.rate_hz,
         "agent_args": list(agent_args),
         "sim_window_s": [round(s0["clock"], 3), round(s1["clock"], 3)],
         "wall_s": round(w1 - w0, 3),
@@ -340,7 +339,8 @@ def run(argv: list[str] | None = None) -> dict:
     ap.add_argument("--lockstep", action="store_true",
                     help="fleet up --lockstep --rtf 0: the simulator waits for every agent (throughput)")
     ap.add_argument("--seed", type=int, default=7)
-    ap.add_argument("--camera-hz", type=float, default=None, metavar="HZ", help="camera rate (default: the schema's)")
+    ap.add_argument("--camera-hz", type=float, default=None, metavar="HZ",
+                    help="camera rate (default: a field's, 5 Hz; see fleet new --camera-hz)")
     ap.add_argument("--agent-arg", action="append", default=[], metavar="ARG",
                     help="extra argument for every `fleet agent` (repeatable), e.g. --agent-arg=--no-merge")
     ap.add_argument("--keep", default=None, metavar="DIR", help="keep the fleet files and logs in DIR")

@@ -89,6 +89,7 @@ position = [1.8, -2.6]
 """
 
 LAYOUTS = ("grid", "circle", "line")
+FIELD_CAMERA_HZ = 5.0       # generated fields (large fleets): the detector and filter run at 5 Hz
 WORLDS = ("default", "empty", "field")
 
 
@@ -154,7 +155,8 @@ def world_toml(world: dict, comment: str) -> str:
 
 def render(names: list[str], poses: list[tuple[float, float, float]], *, world: str, behavior: str,
            seed: int, duration_s: float, half_extent_m: float, forward_m: float, command: str,
-           world_text: str | None = None, marker_colors: list | None = None) -> str:
+           world_text: str | None = None, marker_colors: list | None = None,
+           camera_hz: float | None = None) -> str:
     """The text of a fleet file (comments included). ``world_text``: a generated world's
     TOML (``world_toml``); ``marker_colors``: explicit marker colours, one per robot."""
     lines = [
@@ -169,6 +171,8 @@ def render(names: list[str], poses: list[tuple[float, float, float]], *, world: 
         'initial_pose = "unknown"        # each robot maps in its own start frame',
         "",
     ]
+    if camera_hz is not None:
+        lines += ["[sensors.camera]", f"rate_hz = {_fmt(camera_hz)}", ""]
     if world_text is not None:
         lines.append(world_text)
     elif world == "default":
@@ -247,6 +251,10 @@ def new_main(argv: list[str]) -> int:
                    help=f"field: number of landmarks (default: 2 per robot, at least 6; at most "
                         f"{len(worldgen.landmark_palette())} distinct signatures)")
     p.add_argument("--obstacles", type=int, default=0, metavar="K", help="field: grey boxes (default: 0)")
+    p.add_argument("--camera-hz", type=float, default=None, metavar="HZ",
+                   help=f"camera frames per second (default: {FIELD_CAMERA_HZ:g} in a field, where large fleets "
+                        f"run, halving every agent's perception cost; else the schema's "
+                        f"{config.CameraCfg().rate_hz:g})")
     p.add_argument("--half-extent", type=float, default=None, metavar="M",
                    help="half the side of the empty world's square bounds (default: 5) or of the field's "
                         "walls (default: sized for the fleet)")
@@ -289,6 +297,8 @@ def new_main(argv: list[str]) -> int:
     if n > 1 and ns.spacing < diameter:
         return fail(f"--spacing {ns.spacing:g} m is less than a robot's diameter ({diameter:.3f} m): "
                     "the robots would overlap")
+    if ns.camera_hz is not None and not (math.isfinite(ns.camera_hz) and ns.camera_hz > 0):
+        return fail(f"--camera-hz must be a positive rate, got {ns.camera_hz}")
     if ns.world != "field" and (ns.landmarks is not None or ns.obstacles):
         return fail("--landmarks and --obstacles are for --world field")
     if ns.output != "-" and os.path.exists(ns.output) and not ns.force:
@@ -334,7 +344,8 @@ def new_main(argv: list[str]) -> int:
     he = ns.half_extent if ns.half_extent is not None else config.DEFAULT_HALF_EXTENT_M
     text = render(names, poses, world=ns.world, behavior=ns.behavior, seed=ns.seed, duration_s=ns.duration,
                   half_extent_m=he, forward_m=ns.forward, command=command, world_text=world_text,
-                  marker_colors=markers)
+                  marker_colors=markers,
+                  camera_hz=ns.camera_hz if ns.camera_hz is not None else (FIELD_CAMERA_HZ if ns.world == "field" else None))
     try:
         config.loads(text, filename=ns.output if ns.output != "-" else "<stdout>")
     except ConfigError as e:

@@ -148,6 +148,7 @@ class PeerTracker:
         for robot, r, b in sightings:
             self._pending.append((float(stamp), self.name, robot, float(r), float(b)))
         self._match(float(stamp))
+        self._prune(float(stamp))
 
     def on_peer(self, stamp: float, peer: str, odom_pose, sightings=()) -> None:
         if peer == self.name or odom_pose is None:
@@ -159,7 +160,8 @@ class PeerTracker:
         for robot, r, b in sightings:
             if robot == self.name:
                 self._pending.append((float(stamp), peer, self.name, float(r), float(b)))
-        self._match(float(stamp))
+        if self._pending:
+            self._match(float(stamp))
 
     def _match(self, now: float) -> None:
         keep = []
@@ -181,7 +183,10 @@ class PeerTracker:
                 lst.pop(0)
             self._fit(peer, t)
         self._pending = keep
-        for d in [self.own, *self.peer_pose.values()]:       # poses older than any pending match
+
+    def _prune(self, now: float) -> None:
+        """Forget poses older than any match still pending (at our own frames only: cheap)."""
+        for d in [self.own, *self.peer_pose.values()]:
             for old in [k for k in d if now - k > 3.0]:
                 del d[old]
 

@@ -4,8 +4,9 @@ and a crowd in the real simulator (cameras, detector, behaviour, safety; no proc
 Measured before this module (the old stop: nearest valid depth in the image's central
 third, robots sighted within 0.75 m and 0.6 rad): 20 wandering robots in a 10 m field
 (`fleet new -n 20 --world field --landmarks 40 --behavior wander`) had 68 robot-robot and
-23 robot-world contacts in 60 s; with it, none (and none in `fleet bench fleet`). The test
-below runs a smaller crowd, with the old stop as the control.
+23 robot-world contacts in 60 s (10 Hz camera); with it, none. The test below runs a denser,
+smaller crowd (10 robots in 6 m x 6 m, 5 Hz camera, 20 s) with the old stop as the control:
+9 robot-robot and 2 robot-world contacts measured with the old stop, none with this one.
 """
 
 from __future__ import annotations
@@ -151,8 +152,9 @@ def test_a_crowd_wanders_without_touching(tmp_path, capsys):
     assert cli.main(["new", "-n", "10", "--world", "field", "--landmarks", "8", "--half-extent", "3.0",
                      "--behavior", "wander", "--seed", "5", "-o", str(out)]) == 0, capsys.readouterr().err
     cfg = config.load(out)
-    control = _crowd(cfg, 12.0, guarded=False)
-    assert control["robot_robot"] >= 2                       # the crowd is dense enough to collide (measured 2)
-    res = _crowd(cfg, 12.0, guarded=True)
+    assert cfg.sensors.camera.rate_hz == 5.0                 # a field's camera rate: 0.2 s between commands
+    control = _crowd(cfg, 20.0, guarded=False)
+    assert control["robot_robot"] >= 5                       # the crowd is dense enough to collide (measured 9)
+    res = _crowd(cfg, 20.0, guarded=True)
     assert res["robot_robot"] == 0 and res["robot_world"] == 0, res
-    assert res["travelled_min_m"] > 1.2                      # ... and the robots still move (measured 1.64 m)
+    assert res["travelled_min_m"] > 2.0                      # ... and the robots still move (measured 2.58 m)

@@ -70,6 +70,7 @@ def test_field_world_round_trips_and_every_robot_sees_several(tmp_path, capsys, 
     assert cli.main(["check", str(out)]) == 0, capsys.readouterr().err
     cfg = config.load(out)
     assert len(cfg.world.landmarks) == m and len(cfg.world.walls) == 4
+    assert cfg.sensors.camera.rate_hz == 5.0                 # large fleets: perception at 5 Hz
     assert len({tuple(lm.color) for lm in cfg.world.landmarks}) == m
     markers = config.robot_marker_colors(cfg)
     assert [tuple(c) for c in markers] == list(worldgen.marker_palette()[:n])
@@ -91,6 +92,12 @@ def test_field_world_round_trips_and_every_robot_sees_several(tmp_path, capsys, 
         for x in np.arange(x0 + 0.3, x1 - 0.29, 0.5) for y in np.arange(y0 + 0.3, y1 - 0.29, 0.5)
         if min(math.dist((x, y), lm.position) for lm in cfg.world.landmarks) >= 0.3)
     assert worst >= 2
+
+
+def test_camera_rate(tmp_path, capsys):
+    assert config.load(_new(tmp_path, capsys, "-n", "2", "--world", "field", "--camera-hz", "10")[1]).sensors.camera.rate_hz == 10.0
+    assert config.load(_new(tmp_path, capsys, "-n", "2")[1]).sensors.camera.rate_hz == config.CameraCfg().rate_hz
+    assert _new(tmp_path, capsys, "-n", "2", "--camera-hz", "0")[0] == 2
 
 
 def test_field_world_is_seeded(tmp_path, capsys):
