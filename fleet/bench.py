@@ -5,6 +5,7 @@
 - ``sim``: simulator real-time factor and CPU per robot (sim_server.bench).
 - ``ros2``: the ROS 2 bridge's conversion cost per sample (ros2_bridge.bench).
 - ``fleet``: whole fleets as `fleet up` runs them, 5/10/20 robots (fleet.bench_fleet).
+- ``swarm``: real agents on network-namespace hosts with Zenoh routers, partitions (fleet.bench_swarm_netns).
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ def _print(result: dict, as_json: bool) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="fleet bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", choices=["seif", "consistency", "sim", "ros2", "fleet"])
+    ap.add_argument("what", choices=["seif", "consistency", "sim", "ros2", "fleet", "swarm"])
     ap.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     ap.add_argument("--counts", default="10,100,1000,2000,10000", help="seif: landmark counts (the EKF runs up to --ekf-max)")
     ap.add_argument("--ekf-max", type=int, default=2000, help="seif: largest map for the EKF")
@@ -66,6 +67,15 @@ def main(argv: list[str] | None = None) -> int:
         res = study.run_study(list(study.VARIANTS), runs=args.runs, steps=args.steps, max_active=k)
         result = {"variants": study.summarize(res), "setup": {"runs": args.runs, "steps": args.steps, "max_active": k,
                                                              "expected_robot_nees": 3, "expected_map_nees_per_dof": 1}}
+    elif args.what == "swarm":
+        from . import bench_swarm_netns as swarm_bench
+
+        try:
+            result = swarm_bench.run([*rest, *(["--json"] if args.json else [])])
+        except RuntimeError as e:
+            print(f"fleet bench swarm: {e}", file=sys.stderr)
+            return 1
+        rest = []
     elif args.what == "ros2":
         from ros2_bridge import bench as ros2_bench
 

@@ -329,6 +329,8 @@ def _parser() -> argparse.ArgumentParser:
                          "or 0 in lockstep)")
     ap.add_argument("--stall-timeout", type=float, default=5.0, metavar="S",
                     help="lockstep: wall seconds to wait for a frame_ack before proceeding (default 5)")
+    ap.add_argument("--kinematic", action="store_true",
+                    help="no pybullet: odometry and landmark detections only, for swarms (sim_server.kinematic)")
     ap.add_argument("--render-workers", type=int, default=None, metavar="N",
                     help="camera render processes (default: 2 with 4 robots or more, else 0 = in-process)")
     return ap
@@ -342,6 +344,10 @@ def net_of(cfg: FleetCfg) -> NetConfig:
 def main(argv: list[str] | None = None) -> int:
     import zenoh
 
+    if "--kinematic" in (sys.argv[1:] if argv is None else argv):
+        from . import kinematic             # odometry and detections without pybullet (swarms)
+
+        return kinematic.main(argv)
     ap = _parser()
     args = parse_args(ap, argv)
     if isinstance(args, int):

@@ -312,10 +312,10 @@ def check_landmark_colors(cfg: FleetCfg) -> list[PathProblem]:
 def check_marker_colors(cfg: FleetCfg) -> list[PathProblem]:
     """Robot markers (explicit or default) clearly distinct from every landmark colour
     (``marker_distance`` >= ``MARKER_COLOR_MIN_DIST``) and unique in the fleet
-    (>= ``MARKER_MARKER_MIN_DIST`` from every other marker)."""
+    (>= ``MARKER_MARKER_MIN_DIST`` from every other marker), when the robots have cameras."""
     out: list[PathProblem] = []
-    if any(r is None for r in cfg.robots):
-        return out
+    if any(r is None for r in cfg.robots) or cfg.sensors.camera.enabled is False:
+        return out                      # without cameras nobody looks at the markers
     markers = robot_marker_colors(cfg)
     lms = [(k, vec(lm.color, 3)) for k, lm in enumerate(cfg.world.landmarks) if lm is not None]
     for i, (r, c) in enumerate(zip(cfg.robots, markers)):
