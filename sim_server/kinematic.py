@@ -29,7 +29,7 @@ import time
 import numpy as np
 
 from fleetlib import keys, msgs
-from fleetlib.bus import net_from_args, open_session
+from fleetlib.bus import NetConfig, net_from_args, open_session
 from fleetlib.cliargs import parse_args
 from fleetlib.config import FleetCfg, load, robot_index, world_bounds
 from fleetlib.se2 import wrap_angle
@@ -112,8 +112,6 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .node import net_of
-
     args = parse_args(_parser(), argv)
     if isinstance(args, int):
         return args
@@ -130,7 +128,9 @@ def main(argv: list[str] | None = None) -> int:
         got.append(signum)
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    session = open_session(net_from_args(net_of(cfg), args.listen, args.connect))
+    n = cfg.network
+    net = NetConfig(mode=n.mode, listen=tuple(n.listen), connect=tuple(n.connect), multicast=n.multicast)
+    session = open_session(net_from_args(net, args.listen, args.connect))
     try:
         pub = {r.name: (session.declare_publisher(keys.odom(r.name)), session.declare_publisher(keys.detections(r.name)),
                         session.declare_publisher(keys.truth(r.name))) for r in robots}

@@ -10,17 +10,14 @@ classified, components and measurement on the whole image) on rendered frames: a
 from __future__ import annotations
 
 import math
-import sys
-from pathlib import Path
 
 import cv2
 import numpy as np
 
-from fleetlib import cli, config
+from fleet import cli
+from fleetlib import config
 from robot_agent import detect
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from render_util import Scene  # noqa: E402
+from render_util import Scene
 
 
 def _reference(rgb, depth, fx, fy, cx, cy, targets, cfg) -> detect.DetectResult:

@@ -16,7 +16,8 @@ import math
 import numpy as np
 import pytest
 
-from fleetlib import cli, config
+from fleet import cli
+from fleetlib import config
 from robot_agent import behaviour, detect, safety
 
 FX = 80.0 / math.tan(math.radians(28.5))

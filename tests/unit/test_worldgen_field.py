@@ -1,4 +1,4 @@
-"""Generated worlds for large fleets (fleetlib.worldgen, `fleet new --world field`) and start
+"""Generated worlds for large fleets (fleet.worldgen, `fleet new --world field`) and start
 layouts kept clear of the world by themselves.
 
 The colour limits are measured here on frames rendered by the simulator's own camera
