@@ -297,7 +297,8 @@ class Agent:
                     fx=cam.fx, cx=cam.cx, cy=cam.cy, mount_height_m=c.mount_height_m, depth_min_m=c.depth_min_m,
                     depth_max_m=c.depth_max_m, depth_noise_m=c.depth_noise_m, hfov_rad=math.radians(c.hfov_deg)),
                     tracker=self.tracker)
-            self.safety.on_frame(cam.stamp, odom_pose, depth, sights)
+            self.safety.on_frame(cam.stamp, odom_pose, depth, sights,
+                                 [(d.id, d.range_m, d.bearing_rad) for d in dets if d.id is not None])
             self.tracker.on_own(cam.stamp, odom_pose, sights)
             self.clearance, self.robot_ahead_m = self.safety.clearance()
         det_msg = msgs.Detections(stamp=cam.stamp, detections=[d.to_msg() for d in dets], odom_pose=list(odom_pose))

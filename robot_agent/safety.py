@@ -12,7 +12,9 @@ The camera sees 57 deg; a robot's path is 0.354 m wide, so the front corners of 
   ``depth_min_m`` (placed at ``NEAR_GUESS_M``, conservatively near);
 - a short memory (``MEMORY_S``) of those points and of sighted robots, in the odometry frame,
   for what has left the image while the robot turned (the points the image shows now replace
-  the remembered ones inside its field of view);
+  the remembered ones inside its field of view); landmarks stand still, so where each was
+  last detected counts for ``LANDMARK_MEMORY_S`` (a bar passed at the side of the robot,
+  seen only from afar, is still known);
 - peers' sightings of this robot: a peer that sees us nearer than ``PEER_NEAR_M`` while we
   do not see it is beside or behind us, where the camera cannot look: no forward motion;
 - peers tracked out of sight (``PeerTracker``): every sighting between this robot and a peer
@@ -40,6 +42,8 @@ ROBOT_RADIUS_M = 0.177
 NEAR_GUESS_M = 0.30            # where an invalid (too near) return is placed along its ray
 MEMORY_S = 3.0                 # remembered obstacle points and robots
 MEMORY_RANGE_M = 1.2           # only points this near are remembered (the blind corners are near)
+LANDMARK_MEMORY_S = 60.0       # landmarks stand still: where each was last seen counts this long
+LANDMARK_MARGIN_M = 0.06       # ... as a point grown by its bar's radius and odometry drift
 PEER_NEAR_M = 0.75             # a peer this near (centre to centre) that we do not see blocks us
 PEER_FRESH_S = 0.4             # ... if its report is this recent
 SIGHTING_FRESH_S = 0.4         # our own sighting of a robot counts this long
@@ -221,6 +225,8 @@ class Safety:
     _mem_pts: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))   # remembered, odometry frame
     _mem_t: np.ndarray = field(default_factory=lambda: np.zeros(0))           # ... their stamps
     _obstacles: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # this frame's, robot frame
+    landmarks: dict = field(default_factory=dict)  # id -> (stamp, position in the odometry frame)
+    _landmarks_here: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))   # robot frame
     _peer_reports: dict = field(default_factory=dict)   # peer -> (stamp, range to us)
     tracker: PeerTracker | None = None
     vetoes: int = 0
@@ -228,8 +234,10 @@ class Safety:
 
     # -- inputs -------------------------------------------------------------------------------
     def on_frame(self, stamp: float, odom_pose, depth: np.ndarray,
-                 sightings: list[tuple[str, float, float]] = ()) -> None:
-        """A depth frame at ``stamp`` taken at ``odom_pose``, with our sightings (robot, range, bearing)."""
+                 sightings: list[tuple[str, float, float]] = (),
+                 landmarks: list[tuple[int, float, float]] = ()) -> None:
+        """A depth frame at ``stamp`` taken at ``odom_pose``, with our sightings (robot, range,
+        bearing) and landmark detections (id, range, bearing)."""
         self.stamp, self.pose = float(stamp), np.asarray(odom_pose, dtype=float)
         self.points = scan_from_depth(depth, self.cfg)
         # remembered points outside the field of view now (inside it, this frame shows what is there)
@@ -244,6 +252,11 @@ class Safety:
         for name, r, b in sightings:
             self.robots[name] = (self.stamp, _to_odom(self.pose, np.array([[r * math.cos(b), r * math.sin(b)]]))[0])
         self.robots = {n: v for n, v in self.robots.items() if self.stamp - v[0] <= MEMORY_S}
+        for j, r, b in landmarks:
+            self.landmarks[j] = (self.stamp, _to_odom(self.pose, np.array([[r * math.cos(b), r * math.sin(b)]]))[0])
+        self.landmarks = {j: v for j, v in self.landmarks.items() if self.stamp - v[0] <= LANDMARK_MEMORY_S}
+        lm = np.array([c for _, c in self.landmarks.values()]).reshape(-1, 2)
+        self._landmarks_here = _to_frame(self.pose, lm) if len(lm) else lm
 
     def on_peer_sighting(self, stamp: float, peer: str, range_m: float) -> None:
         """A peer saw this robot at ``range_m`` (centre to centre) at ``stamp``."""
@@ -286,7 +299,7 @@ class Safety:
         straight path (ahead of its centre), in the path, right of it; and the nearest robot in
         the path (0 when a peer we cannot see is near). The arc check vetoed the last command:
         the path reads 0, so that a behaviour turns."""
-        pts = self.obstacle_points()
+        pts = np.vstack([self.obstacle_points(), self._landmarks_here])
         half_w = ROBOT_RADIUS_M + self.cfg.path_margin_m
         ahead = pts[:, 0] > 0
         dist = np.hypot(pts[:, 0], pts[:, 1])
@@ -324,6 +337,9 @@ class Safety:
         pts = pts[np.hypot(pts[:, 0], pts[:, 1]) < length + ROBOT_RADIUS_M + self.cfg.point_margin_m]
         disc = [(q, 2 * ROBOT_RADIUS_M + self.cfg.robot_margin_m) for _, q, age in self.robot_centres()
                 if age <= SIGHTING_FRESH_S]
+        lm = self._landmarks_here
+        lm = lm[np.hypot(lm[:, 0], lm[:, 1]) < length + ROBOT_RADIUS_M + LANDMARK_MARGIN_M + 0.1]
+        disc += [(q, ROBOT_RADIUS_M + LANDMARK_MARGIN_M) for q in lm]
         disc += [(q, 2 * ROBOT_RADIUS_M + self.cfg.robot_margin_m + unc) for _, q, unc in self.tracked()]
         robots = np.array([q for q, _ in disc]).reshape(-1, 2)
         radii = np.array([r for _, r in disc])

@@ -93,6 +93,17 @@ def test_veto_arc_points_robots_and_blind_peers():
     assert s.blind_peer() is None and not s.veto(0.2, 0.0)
 
 
+def test_a_landmark_seen_from_afar_is_remembered_beside_the_robot():
+    s = safety.Safety(CFG)
+    s.on_frame(0.0, [0, 0, 0], _floor_depth(), landmarks=[(7, 2.0, 0.2)])   # seen 2 m ahead
+    # 30 s later the robot stands beside its bar (out of the image), about to turn into it
+    pose = [2.0 * math.cos(0.2) - 0.05, 2.0 * math.sin(0.2) - 0.26, 0.0]
+    s.on_frame(30.0, pose, _floor_depth())
+    assert s.veto(0.2, 1.0) and not s.veto(0.2, 0.0) and not s.veto(0.2, -1.0)   # only turning left hits it
+    s.on_frame(30.0 + safety.LANDMARK_MEMORY_S, pose, _floor_depth())
+    assert not s.veto(0.2, 1.0)                                    # forgotten after a minute
+
+
 def _crowd(cfg, seconds: float, guarded: bool) -> dict:
     """Every robot wanders as its agent drives it (detector, behaviour, safety), in-process."""
     from sim_server.sim import Simulator
@@ -119,7 +130,8 @@ def _crowd(cfg, seconds: float, guarded: bool) -> dict:
                 s = saf[f.name]
                 if guarded:
                     sights = [(d.robot, d.range_m, d.bearing_rad) for d in dets if d.robot]
-                    s.on_frame(f.stamp, f.odom_pose, f.depth, sights)
+                    s.on_frame(f.stamp, f.odom_pose, f.depth, sights,
+                               [(d.id, d.range_m, d.bearing_rad) for d in dets if d.id is not None])
                     s.tracker.on_own(f.stamp, f.odom_pose, sights)
                     published.append((f.stamp, f.name, f.odom_pose, sights))
                     clr, ahead = s.clearance()
