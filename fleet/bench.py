@@ -8,6 +8,8 @@
 - ``ros2``: the ROS 2 bridge's conversion cost per sample (ros2_bridge.bench).
 - ``merge-study``: one agent's merge cycle CPU, before and after consensus merging, and the NEES of
   merged maps over seeded runs (robot_agent.merge_study).
+- ``fleet``: whole fleets as `fleet up` runs them, 5/10/20 robots (fleet.bench_fleet).
+- ``swarm``: real agents on network-namespace hosts with Zenoh routers, partitions (fleet.bench_swarm_netns).
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ def _print(result: dict, as_json: bool) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="fleet bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", choices=["seif", "consistency", "merge", "merge-study", "sim", "ros2"])
+    ap.add_argument("what", choices=["seif", "consistency", "merge", "merge-study", "sim", "ros2", "fleet", "swarm"])
     ap.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     ap.add_argument("--counts", default=None,
                     help="seif: landmark counts, default 10,100,1000,2000,10000 (the EKF runs up to --ekf-max); "
@@ -86,6 +88,15 @@ def main(argv: list[str] | None = None) -> int:
         res = study.run_study(list(study.VARIANTS), runs=args.runs, steps=args.steps, max_active=k)
         result = {"variants": study.summarize(res), "setup": {"runs": args.runs, "steps": args.steps, "max_active": k,
                                                              "expected_robot_nees": 3, "expected_map_nees_per_dof": 1}}
+    elif args.what == "swarm":
+        from . import bench_swarm_netns as swarm_bench
+
+        try:
+            result = swarm_bench.run([*rest, *(["--json"] if args.json else [])])
+        except RuntimeError as e:
+            print(f"fleet bench swarm: {e}", file=sys.stderr)
+            return 1
+        rest = []
     elif args.what == "ros2":
         from ros2_bridge import bench as ros2_bench
 
@@ -107,6 +118,11 @@ def main(argv: list[str] | None = None) -> int:
             nees[filt + "_heading_error_0.2"] = merge_study.run_study(runs=args.runs, filt=filt,
                                                                       heading_error_rad={"r1": 0.2})
         result = {"cases": cases, "agent_cycle": cycle, "nees": nees}
+    elif args.what == "fleet":
+        from . import bench_fleet
+
+        result = bench_fleet.run([*rest, *(["--json"] if args.json else [])])
+        rest = []
     else:
         from sim_server import bench as sim_bench
 

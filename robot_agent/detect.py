@@ -78,6 +78,7 @@ image rendered without the correction gives bearings biased by -0.5 / fx = -0.00
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Iterable, Sequence
@@ -438,24 +439,64 @@ def check_targets(targets: Iterable[Target]) -> None:
                                   f"saturation; brightness is not used)")
 
 
-def segment(rgb: np.ndarray, targets: Sequence[Target], cfg: DetectorConfig) -> np.ndarray:
-    """Per-pixel label: index into ``targets`` of the colour it matches, or -1."""
-    hsv = rgb_to_hsv(rgb)
-    H, S, V = hsv[..., 0], hsv[..., 1], hsv[..., 2]
-    labels = np.full(H.shape, -1, dtype=np.int32)
-    if not targets:
-        return labels
-    t_pts = np.asarray([chroma(h, s) for h, s, _ in (color_hsv(t.color) for t in targets)])
-    tols = _chroma_tolerances(t_pts, cfg)
+@functools.lru_cache(maxsize=64)
+def _target_table(targets: tuple[Target, ...], cfg: DetectorConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Per target set (cached: an agent looks for the same targets in every frame): each
+    target's point in the hue-saturation disk and its tolerance."""
+    t_pts = np.asarray([chroma(h, s) for h, s, _ in (color_hsv(t.color) for t in targets)]).reshape(-1, 2)
+    return t_pts, _chroma_tolerances(t_pts, cfg)
+
+
+@functools.lru_cache(maxsize=64)
+def _checked(targets: tuple[Target, ...]) -> bool:
+    check_targets(targets)          # raises for a bad set (not cached then)
+    return True
+
+
+def _classify(codes: np.ndarray, t_pts: np.ndarray, tols: np.ndarray, cfg: DetectorConfig) -> np.ndarray:
+    """Label (index of the target, or -1) of each packed 0xRRGGBB colour."""
+    u_rgb = np.stack([(codes >> 16) & 255, (codes >> 8) & 255, codes & 255], axis=-1).astype(np.uint8)
+    hsv = rgb_to_hsv(u_rgb.reshape(-1, 1, 3)).reshape(-1, 3)
+    H, S, V = hsv[:, 0], hsv[:, 1], hsv[:, 2]
+    out = np.full(len(codes), -1, dtype=np.int32)
     chromatic = (S >= cfg.min_saturation) & (V >= cfg.min_value)
-    if not chromatic.any():
-        return labels
-    p_pts = chroma(H[chromatic], S[chromatic])                                   # (n_pixels, 2)
-    dist = np.linalg.norm(p_pts[None, :, :] - t_pts[:, None, :], axis=2)       # (n_targets, n_pixels)
-    best = np.argmin(dist, axis=0)
-    ok = dist[best, np.arange(best.size)] <= tols[best]
-    labels[chromatic] = np.where(ok, best, -1).astype(np.int32)
-    return labels
+    if chromatic.any():
+        p_pts = chroma(H[chromatic], S[chromatic])                               # (n_colours, 2)
+        dist = np.linalg.norm(p_pts[None, :, :] - t_pts[:, None, :], axis=2)   # (n_targets, n_colours)
+        best = np.argmin(dist, axis=0)
+        ok = dist[best, np.arange(best.size)] <= tols[best]
+        out[chromatic] = np.where(ok, best, -1).astype(np.int32)
+    return out
+
+
+@functools.lru_cache(maxsize=4)
+def _colour_table(targets: tuple[Target, ...], cfg: DetectorConfig) -> np.ndarray:
+    """A lazily filled table over every 24-bit colour: 0 = not classified yet, 1 = no target,
+    k + 2 = target k. Allocated zeroed (the pages a frame's colours never touch cost nothing)."""
+    return np.zeros(1 << 24, dtype=np.int8 if len(targets) < 126 else np.int16)
+
+
+def segment(rgb: np.ndarray, targets: Sequence[Target], cfg: DetectorConfig) -> np.ndarray:
+    """Per-pixel label: index into ``targets`` of the colour it matches, or -1.
+
+    Each distinct colour is classified once and remembered (``_colour_table``: an agent
+    looks for the same targets in every frame, and rendered frames reuse their colours), so
+    a frame costs one table lookup per pixel: the same result as classifying each pixel.
+    """
+    a = np.ascontiguousarray(np.asarray(rgb, dtype=np.uint8))
+    if not targets:
+        return np.full(a.shape[:2], -1, dtype=np.int32)
+    key = tuple(targets)
+    table = _colour_table(key, cfg)
+    codes = ((a[..., 0].astype(np.uint32) << 16) | (a[..., 1].astype(np.uint32) << 8) | a[..., 2]).ravel()
+    lab = table[codes]
+    unknown = lab == 0
+    if unknown.any():
+        new = np.unique(codes[unknown])
+        t_pts, tols = _target_table(key, cfg)
+        table[new] = _classify(new, t_pts, tols, cfg) + 2
+        lab = table[codes]
+    return (lab.astype(np.int32) - 2).reshape(a.shape[:2])
 
 
 # --------------------------------------------------------------------------------------
@@ -479,24 +520,38 @@ def detect_all(rgb: np.ndarray, depth: np.ndarray, fx: float, fy: float, cx: flo
     if not all(math.isfinite(q) for q in (fx, fy, cx, cy)) or fx <= 0 or fy <= 0:
         raise DetectError(f"bad intrinsics fx={fx} fy={fy} cx={cx} cy={cy}")
     targets = list(targets)
-    check_targets(targets)
+    _checked(tuple(targets))
     out = DetectResult()
     labels = segment(rgb, targets, cfg)
     h, w = labels.shape
-    z_all = np.nan_to_num(depth.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
     kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * cfg.erode_px + 1, 2 * cfg.erode_px + 1))
-    for k, t in enumerate(targets):
-        mask = (labels == k).astype(np.uint8)
-        if not mask.any():
-            continue
+    # each present target's pixels and their bounding box: components are found on that crop
+    rows, cols = np.nonzero(labels >= 0)
+    lab = labels[rows, cols]
+    pad = max(cfg.occlusion_ring_px, 2) + cfg.erode_px + 2     # later steps look this far beyond a blob
+    for k in np.unique(lab):
+        t = targets[int(k)]
+        sel = lab == k
+        ry, rx = rows[sel], cols[sel]
+        ty0, tx0 = int(ry.min()), int(rx.min())
+        mask = (labels[ty0:int(ry.max()) + 1, tx0:int(rx.max()) + 1] == k).astype(np.uint8)
         n, comp, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
         if n <= 1:
             continue
         j = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
         x0, y0, bw, bh, area = (int(q) for q in stats[j])
+        x0, y0 = x0 + tx0, y0 + ty0
         area = int(area)
-        det = _measure(t, comp == j, area, (x0, y0, bw, bh), cents[j], z_all, (h, w),
-                       fx, fy, cx, cy, kernel, cfg)
+        # the blob and the depth on a crop of its bounding box (the same numbers as on the
+        # whole image, at a fraction of the cost)
+        ya, xa = max(y0 - pad, 0), max(x0 - pad, 0)
+        yb, xb = min(y0 + bh + pad, h), min(x0 + bw + pad, w)
+        blob = np.zeros((yb - ya, xb - xa), dtype=bool)
+        blob[y0 - ya:y0 - ya + bh, x0 - xa:x0 - xa + bw] = comp[y0 - ty0:y0 - ty0 + bh, x0 - tx0:x0 - tx0 + bw] == j
+        z_crop = np.nan_to_num(depth[ya:yb, xa:xb].astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+        centroid = (float(cents[j][0]) + tx0, float(cents[j][1]) + ty0)
+        det = _measure(t, blob, area, (x0, y0, bw, bh), centroid, z_crop, (h, w),
+                       fx, fy, cx, cy, kernel, cfg, origin=(xa, ya))
         if isinstance(det, str):
             out.rejections.append(Rejection(t.key, det, area))
         else:
@@ -507,8 +562,10 @@ def detect_all(rgb: np.ndarray, depth: np.ndarray, fx: float, fy: float, cx: flo
 def _measure(t: Target, blob: np.ndarray, area: int, bbox: tuple[int, int, int, int],
              centroid: np.ndarray, z_all: np.ndarray, shape: tuple[int, int],
              fx: float, fy: float, cx: float, cy: float, kernel: np.ndarray,
-             cfg: DetectorConfig) -> Detection | str:
-    """One blob -> a Detection, or the reason it was rejected."""
+             cfg: DetectorConfig, origin: tuple[int, int] = (0, 0)) -> Detection | str:
+    """One blob -> a Detection, or the reason it was rejected. ``blob`` and ``z_all`` may be a
+    crop of the image whose top-left pixel is ``origin`` (u, v); ``bbox`` and ``shape`` are the
+    whole image's."""
     h, w = shape
     x0, y0, bw, bh = bbox
     if area < cfg.min_pixels:
@@ -516,6 +573,8 @@ def _measure(t: Target, blob: np.ndarray, area: int, bbox: tuple[int, int, int, 
     m = cfg.border_margin_px
     if x0 < m or y0 < m or x0 + bw > w - m or y0 + bh > h - m:
         return "clipped"
+    # the crop's pixel coordinates: the principal point moves with the origin
+    x0, cx, cy = x0 - origin[0], cx - origin[0], cy - origin[1]
     interior = cv2.erode(blob.astype(np.uint8), kernel).astype(bool) if cfg.erode_px > 0 else blob
     if int(interior.sum()) < cfg.min_depth_pixels:
         interior = blob                       # too thin to erode (a far ball): use every pixel

@@ -3,7 +3,7 @@
 Publishes per robot ``robot/<name>/odom`` (FIFO, congestion control BLOCK),
 ``robot/<name>/camera`` (newest-only: congestion control DROP), ``sim/truth/<name>``,
 and ``sim/clock``, ``sim/world`` (also a queryable), ``sim/status`` (drop counters,
-lockstep stalls); subscribes ``robot/<name>/cmd_vel`` and, for lockstep,
+lockstep stalls, contact events: robot-robot and robot-world collisions); subscribes ``robot/<name>/cmd_vel`` and, for lockstep,
 ``robot/<name>/frame_ack`` and the agents' liveliness tokens ``robot/*/alive``.
 Declares the liveliness token ``sim/ready`` once it is serving. A ``--connect`` endpoint that
 does not answer yet is retried in the background (a client waits for its router), and the
@@ -214,6 +214,7 @@ class SimNode:
         return msgs.SimStatus(
             stamp=self.sim.t, real_time_factor=self.measured_rtf, dropped=dropped,
             robots=list(self.sim.robots), lockstep=self.lockstep, stalls=self.stalls, alive=alive, step=self.sim.steps,
+            collisions=dict(self.sim.contacts.counts), collisions_per_robot=dict(self.sim.contacts.per_robot),
         )
 
     def publish_status(self) -> None:
@@ -330,6 +331,8 @@ def _parser() -> argparse.ArgumentParser:
                          "or 0 in lockstep)")
     ap.add_argument("--stall-timeout", type=float, default=5.0, metavar="S",
                     help="lockstep: wall seconds to wait for a frame_ack before proceeding (default 5)")
+    ap.add_argument("--kinematic", action="store_true",
+                    help="no pybullet: odometry and landmark detections only, for swarms (sim_server.kinematic)")
     ap.add_argument("--render-workers", type=int, default=None, metavar="N",
                     help="camera render processes (default: 2 with 4 robots or more, else 0 = in-process)")
     return ap
@@ -341,6 +344,12 @@ def net_of(cfg: FleetCfg) -> NetConfig:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import zenoh
+
+    if "--kinematic" in (sys.argv[1:] if argv is None else argv):
+        from . import kinematic             # odometry and detections without pybullet (swarms)
+
+        return kinematic.main(argv)
     ap = _parser()
     args = parse_args(ap, argv)
     if isinstance(args, int):
@@ -398,6 +407,9 @@ def main(argv: list[str] | None = None) -> int:
         node.close()
         if node.drops.total:
             log.info("dropped messages: %s", dict(node.drops.counts))
+        log.info("contacts: %s (per robot %s)", sim.contacts.counts, sim.contacts.per_robot)
+        for ev in sim.contacts.events[:50]:
+            log.info("contact at %.3f s: %s %s - %s", *ev)
     finally:
         if session is not None:
             session.close()
