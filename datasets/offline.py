@@ -35,11 +35,13 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
+import scipy.sparse.linalg as spla
 
 from fleetlib.se2 import between, inverse, wrap_angle
 from merger import align as malign
 from merger import fusion, posterior
 from robot_agent import gating, models
+from robot_agent.core import relocalisation_R
 from robot_agent.eif import EIF
 from robot_agent.ekf import EKF
 from robot_agent.seif import SEIF, SEIFConfig
@@ -54,19 +56,38 @@ KINDS = ("seif", "eif", "ekf")
 class NoiseModel:
     """Noise for MR.CLAM-like data: camera range-bearing (Q) and velocity-command odometry (R)."""
 
+    # Defaults: the filter study on Dataset 1 (docs/mrclam.md, "Filter study"; datasets/filter_study.py)
     range_sigma_m: float = 0.13        # documented 0.12-0.13 m: the upper end
-    bearing_sigma_rad: float = 0.011   # documented 0.008-0.011 rad: the upper end
-    v_rel: float = 0.15                # speed tracking error of the velocity loop, relative
+    bearing_sigma_rad: float = 0.012   # documented 0.008-0.011 rad, measured 0.010-0.029 against Vicon
+    v_rel: float = 0.0                 # speed tracking error of the velocity loop, relative
     v_abs_mps: float = 0.01            # absolute speed error (acceleration lag, slip)
-    w_rel: float = 0.2                 # turn rate tracking error, relative
+    w_rel: float = 0.0                 # turn rate tracking error, relative
     w_abs_rps: float = 0.05            # absolute turn rate error (lag, differential slip)
     tau_s: float = 1.0                 # correlation time of the command-tracking error
     floor_var_per_s: float = 1e-6      # isotropic random walk (m^2/s, rad^2/s) keeping R definite
-    gate_chi2: float = gating.CHI2_2_999
+    gate_chi2: float = gating.CHI2_2_99
+    gate_joint: bool = False           # gate with the robot-landmark cross covariance too
+    range_rel: float = 0.0             # range sigma grows by this fraction of the range
+    cmd_delay_s: float = 0.0           # the robot moves as commanded this long after the stamp
+    v_gain: float = 1.0                # the robot's speed / the commanded speed (calibration)
+    w_gain: float = 1.0                # the robot's turn rate / the commanded turn rate
+    # a new landmark is initialised only while the robot's heading sigma is below this (rad;
+    # inf: always): after a long stretch of dead reckoning the robot first re-localises on
+    # known landmarks, so that landmarks are not mapped in a frame rotated by the drift
+    init_max_heading_sigma: float = math.inf
+    # re-localise after this many consecutive scans with every known landmark gated (0: never):
+    # robot_agent.core.AgentCore, the same rule as the live agent (fleet file slam.relocalise_*)
+    relocalise_after: int = 0
+    relocalise_sigma: tuple[float, float] = (0.3, 0.02)
 
     @property
     def Q(self) -> np.ndarray:
         return np.diag([self.range_sigma_m ** 2, self.bearing_sigma_rad ** 2])
+
+    def Q_at(self, r: float) -> np.ndarray:
+        """Q for a measurement at range r (range sigma range_sigma_m + range_rel r)."""
+        sr = self.range_sigma_m + self.range_rel * float(r)
+        return np.diag([sr * sr, self.bearing_sigma_rad ** 2])
 
     def M(self, u, dt: float) -> np.ndarray:
         """Variance of the mean control error over a step of length dt (see module docstring)."""
@@ -90,14 +111,21 @@ class NoiseModel:
         vmax = max(float(max_speed_mps), 1e-3)
         return (self.v_rel ** 2 + (self.v_abs_mps / vmax) ** 2, 0.0, (self.w_abs_rps / vmax) ** 2, self.w_rel ** 2)
 
-    def odometry_alphas(self, rate_hz: float, typical_speed_mps: float) -> tuple[float, float, float, float]:
-        """The agent's ``motion_noise = "odometry"`` model (robot_agent.models.motion_noise:
-        per-sample s_v = a1|v| + a2|w|, s_w = a3|v| + a4|w|, step variance s^2 / (rate dt)) that
-        equals this one (variance sigma^2 tau / dt): s = sigma sqrt(rate tau); the absolute
-        terms are folded in at ``typical_speed_mps`` (it has no speed-independent term)."""
+    def odometry_alphas(self, rate_hz: float) -> tuple[float, float, float, float]:
+        """The speed-proportional part of the agent's ``motion_noise = "odometry"`` model
+        (robot_agent.models.motion_noise: per-sample s_v = a1|v| + a2|w|, s_w = a3|v| + a4|w|,
+        step variance s^2 / (rate dt)) that equals this one (variance sigma^2 tau / dt):
+        s = sigma sqrt(rate tau). The speed-independent part is ``motion_density``."""
         k = math.sqrt(max(rate_hz, 1e-6) * self.tau_s)
-        v = max(float(typical_speed_mps), 1e-3)
-        return (k * (self.v_rel + self.v_abs_mps / v), 0.0, k * self.w_abs_rps / v, k * self.w_rel)
+        return (k * self.v_rel, 0.0, 0.0, k * self.w_rel)
+
+    @property
+    def motion_density(self) -> tuple[float, float, float]:
+        """The speed-independent terms as random-walk densities (m/sqrt(s), rad/sqrt(s), no sideways term):
+        ``slam.motion_density`` of the fleet file. The agent's model adds the two in quadrature
+        where this one adds the standard deviations (the same where one term dominates)."""
+        k = math.sqrt(self.tau_s)
+        return (self.v_abs_mps * k, self.w_abs_rps * k, 0.0)
 
 
 @dataclass
@@ -124,8 +152,17 @@ class MergedRun:
     failed: list[str] = field(default_factory=list)
 
 
-def step_times(rec: RobotRecord, max_step_s: float) -> tuple[np.ndarray, list]:
-    """Filter step instants (the start, scan stamps, fill-ins every ``max_step_s``) and their scans."""
+def step_times(rec: RobotRecord, max_step_s: float, every_odometry: bool = False) -> tuple[np.ndarray, list]:
+    """Filter step instants (the start, scan stamps, fill-ins every ``max_step_s``) and their scans.
+
+    ``every_odometry``: also step at every odometry stamp (the ~100 Hz command rate)."""
+    if every_odometry:
+        ts, scans = step_times(rec, max_step_s)
+        extra = rec.odom_t[(rec.odom_t > ts[0]) & ~np.isin(rec.odom_t, ts)]
+        allt = np.concatenate([ts, extra])
+        alls = list(scans) + [None] * len(extra)
+        order = np.argsort(allt, kind="stable")
+        return allt[order], [alls[i] for i in order]
     t_prev = rec.t_start
     out_t: list[float] = [t_prev]   # the start instant: the filter's pose0, the batch's anchored pose
     out_s: list = [None]
@@ -173,6 +210,26 @@ def _marginals(f, kind: str, ids) -> tuple[np.ndarray, np.ndarray, dict[int, tup
                                    for j in ids}
 
 
+def _cross_covs(f, kind: str, ids) -> dict[int, np.ndarray]:
+    """{id: Sigma[x, m_id] (3x2)}: the robot-landmark cross covariances (for a joint gate)."""
+    index = {int(j): 3 + 2 * k for k, j in enumerate(f.ids)}
+    if kind == "seif":
+        Omega, _ = f.information()
+        E = np.zeros((Omega.shape[0], 3))
+        E[[0, 1, 2], [0, 1, 2]] = 1.0
+        X = spla.splu(Omega.tocsc()).solve(E)       # Sigma[:, x]
+        return {int(j): X[index[int(j)]:index[int(j)] + 2, :].T.copy() for j in ids}
+    Sigma = f.covariance()
+    return {int(j): Sigma[:3, index[int(j)]:index[int(j)] + 2].copy() for j in ids}
+
+
+def _set_Q(f, kind: str, Q: np.ndarray) -> None:
+    """Measurement noise of the next update (a range-dependent Q: one measurement per update)."""
+    f.Q = Q
+    if kind == "seif":
+        f._Qinv = np.linalg.inv(Q)
+
+
 def _posterior(f, kind: str, robot: str, frame: str, stamp: float) -> posterior.LocalPosterior:
     if kind == "seif":
         Omega, xi = f.information()
@@ -187,7 +244,7 @@ def _posterior(f, kind: str, robot: str, frame: str, stamp: float) -> posterior.
 
 def run_filter(rec: RobotRecord, kind: str = "seif", noise: NoiseModel | None = None, initial_pose: str = "known",
                seif_config: SEIFConfig | None = None, max_step_s: float = 1.0, landmark_ids: set[int] | None = None,
-               progress: Callable[[float], None] | None = None) -> FilterRun:
+               progress: Callable[[float], None] | None = None, every_odometry: bool = False) -> FilterRun:
     """One filter over one robot's data (see the module docstring)."""
     noise = noise or NoiseModel()
     if initial_pose not in ("known", "unknown"):
@@ -195,16 +252,19 @@ def run_filter(rec: RobotRecord, kind: str = "seif", noise: NoiseModel | None = 
     pose0 = rec.start_pose if initial_pose == "known" else np.zeros(3)
     frame = "world" if initial_pose == "known" else f"{rec.name}/start"
     f = _make_filter(kind, pose0, noise, seif_config)
-    ts, scans = step_times(rec, max_step_s)
-    odo = rec.odom_poses_at(ts)
-    t_prev, o_prev = rec.t_start, np.zeros(3)
+    ts, scans = step_times(rec, max_step_s, every_odometry)
+    # the robot executes a command cmd_delay_s after its stamp: the pose at t is odometry's at t - delay
+    odo = rec.odom_poses_at(ts - noise.cmd_delay_s)
+    t_prev, o_prev = rec.t_start, odo[0]
     stamps, poses = [], []
-    accepted = rejected = new = skipped_unknown = 0
+    accepted = rejected = new = skipped_unknown = deferred = relocalised = lockout = 0
     d2_all: list[float] = []
+    rejected_at: list[tuple[float, int]] = []
     for k, (t, sc) in enumerate(zip(ts, scans)):
         dt = float(t - t_prev)
         if dt > 0.0:
             u = increment_to_control(between(o_prev, odo[k]), dt)
+            u = (u[0] * noise.v_gain, u[1] * noise.w_gain)
             f.R_fixed = noise.R(f.mean()[:3], u, dt)
             f.step(u, dt, [])
         t_prev, o_prev = t, odo[k]
@@ -214,21 +274,54 @@ def run_filter(rec: RobotRecord, kind: str = "seif", noise: NoiseModel | None = 
             known = [j for j, _, _ in z_all if j in set(f.ids)]
             z = []
             lms: dict = {}
-            if known:
+            cross: dict = {}
+            Pxx = None
+            if known or (math.isfinite(noise.init_max_heading_sigma) and f.ids):
                 mx, Pxx, lms = _marginals(f, kind, known)
+                if noise.gate_joint and known:
+                    cross = _cross_covs(f, kind, known)
             for j, r, b in z_all:
                 if j not in lms:
+                    if Pxx is not None and not known and Pxx[2, 2] > noise.init_max_heading_sigma ** 2:
+                        deferred += 1   # lost in heading: re-localise on known landmarks first
+                        continue
                     z.append((j, r, b))
                     new += 1
                     continue
-                ok, d2 = gating.mahalanobis_gate(mx, Pxx, lms[j][0], lms[j][1], (r, b), noise.Q, noise.gate_chi2)
+                ok, d2 = gating.mahalanobis_gate(mx, Pxx, lms[j][0], lms[j][1], (r, b), noise.Q_at(r),
+                                                 noise.gate_chi2, cross.get(j))
                 d2_all.append(d2)
                 if ok:
                     z.append((j, r, b))
                     accepted += 1
                 else:
                     rejected += 1
-            if z:
+                    rejected_at.append((float(sc.t), int(j)))
+            gated_here = [zz for zz in z_all if zz[0] in lms and zz not in z]
+            if any(zz[0] in lms for zz in z):
+                lockout = 0
+            elif gated_here:
+                lockout += 1
+            if gated_here and noise.relocalise_after > 0 and lockout >= noise.relocalise_after:
+                f.R_fixed = relocalisation_R(*noise.relocalise_sigma)
+                f.step((0.0, 0.0), 1.0, [])
+                relocalised += 1
+                lockout = 0
+                mx, Pxx, lms = _marginals(f, kind, known)
+                cross = _cross_covs(f, kind, known) if noise.gate_joint else {}
+                for j, r, b in gated_here:
+                    ok, d2 = gating.mahalanobis_gate(mx, Pxx, lms[j][0], lms[j][1], (r, b), noise.Q_at(r),
+                                                     noise.gate_chi2, cross.get(j))
+                    if ok:
+                        z.append((j, r, b))
+                        accepted += 1
+                        rejected -= 1
+                        rejected_at.remove((float(sc.t), int(j)))
+            if z and noise.range_rel > 0.0:
+                for zj in z:      # a range-dependent Q: one measurement per update
+                    _set_Q(f, kind, noise.Q_at(zj[1]))
+                    f.step((0.0, 0.0), 0.0, [zj])
+            elif z:
                 f.step((0.0, 0.0), 0.0, z)
         stamps.append(float(t))
         poses.append(f.mean()[:3].copy())
@@ -237,7 +330,8 @@ def run_filter(rec: RobotRecord, kind: str = "seif", noise: NoiseModel | None = 
     _mx, Pxx, lms = _marginals(f, kind, f.ids)
     post = _posterior(f, kind, rec.name, frame, float(ts[-1]) if len(ts) else 0.0)
     d2a = np.array(d2_all) if d2_all else np.zeros(0)
-    stats = {"steps": len(ts), "accepted": accepted, "rejected": rejected, "initialised": new,
+    stats = {"steps": len(ts), "accepted": accepted, "rejected": rejected, "initialised": new, "deferred": deferred,
+             "relocalised": relocalised, "rejected_at": rejected_at,
              "unknown_landmark_measurements": skipped_unknown,
              "median_d2": float(np.median(d2a)) if len(d2a) else None,
              "mean_d2_accepted": float(d2a[d2a <= noise.gate_chi2].mean()) if len(d2a) else None}

@@ -62,12 +62,18 @@ def seif_config(cfg, **overrides) -> SEIFConfig:
     """The SEIF configuration an agent uses for a fleet file (``fleetlib.config.FleetCfg``).
 
     ``slam.motion_noise = "odometry"`` takes the motion noise from the robot's own wheel
-    odometry model (``sensors.odometry`` alphas and rate); "velocity" uses ``slam.motion_alphas``.
+    odometry model (``sensors.odometry`` alphas and rate) plus the speed-independent
+    ``slam.motion_density`` (random-walk densities; per odometry sample that is a standard
+    deviation of density * sqrt(rate), models.motion_noise); "velocity" uses ``slam.motion_alphas``.
     """
     slam, odo = cfg.slam, cfg.sensors.odometry
     kw = dict(max_active=slam.max_active, recovery=slam.recovery)
     if slam.motion_noise == "odometry":
         kw.update(motion_noise="odometry", motion_alphas=tuple(odo.alphas), odom_rate_hz=odo.rate_hz)
+        density = tuple(float(d) for d in getattr(slam, "motion_density", (0.0, 0.0, 0.0)))
+        if any(d > 0.0 for d in density):
+            k = math.sqrt(float(odo.rate_hz))
+            kw.update(motion_floor=tuple(d * k for d in density))
     else:
         kw.update(motion_alphas=tuple(slam.motion_alphas))
     kw.update(overrides)
@@ -116,20 +122,36 @@ class CoreStats:
     steps: int = 0
     detections: int = 0
     gated: int = 0
+    relocalised: int = 0
     odom_resets: int = 0
     out_of_order: int = 0
     update_s: dict = field(default_factory=dict)  # landmark id -> [total seconds, count]
     step_s: deque = field(default_factory=lambda: deque(maxlen=500))
 
 
+def relocalisation_R(sigma_xy_m: float, sigma_theta_rad: float) -> np.ndarray:
+    """The pose covariance added when the gate has locked the robot out of its own map."""
+    return np.diag([sigma_xy_m ** 2, sigma_xy_m ** 2, sigma_theta_rad ** 2])
+
+
 class AgentCore:
     def __init__(self, name: str, frame: str, pose0, Q: np.ndarray, config: SEIFConfig,
-                 gate_chi2: float = GATE_CHI2) -> None:
+                 gate_chi2: float = GATE_CHI2, relocalise_after: int = 0,
+                 relocalise_sigma: tuple[float, float] = (0.3, 0.02)) -> None:
+        """``relocalise_after``: after this many consecutive steps in which every measurement
+        of a known landmark failed the gate (0: never), the robot's pose is assumed lost (a
+        push the odometry did not see: robots in a crowd shove each other sideways) and its
+        covariance is inflated by ``relocalise_R(*relocalise_sigma)`` before the step's
+        measurements are gated again, so that the map re-localises the robot instead of the
+        gate locking it out while new landmarks are mapped at the wrong offset."""
         self.name = name
         self.frame = frame
         self.pose0 = np.asarray(pose0, dtype=float)
         self.seif = SEIF(pose0=self.pose0, pose_cov0=np.diag([1e-6, 1e-6, 1e-6]), Q=Q, config=config)
         self.gate_chi2 = gate_chi2
+        self.relocalise_after = int(relocalise_after)
+        self.relocalise_sigma = tuple(float(x) for x in relocalise_sigma)
+        self._lockout = 0
         self.last_odom: np.ndarray | None = None   # odometry pose at the last filter step
         self.last_stamp: float | None = None
         self.stats = CoreStats()
@@ -177,21 +199,46 @@ class AgentCore:
         c = self._control(stamp, odom_pose)
         u, dt = ((c[0], c[1]), c[2]) if c is not None else ((0.0, 0.0), 0.0)
         z: list[tuple[int, float, float]] = []
+        gated: list[tuple[int, float, float]] = []
         seen_robots = []
+        known_ok = 0
         for d in detections:
             if d.robot is not None:
                 seen_robots.append(d)
                 continue
             if d.id is None or d.range <= 0:
                 continue
-            if any(j == d.id for j, _, _ in z):
+            if any(j == d.id for j, _, _ in z) or any(j == d.id for j, _, _ in gated):
                 continue
-            if self.seif.has(d.id) and not self._gate(d.id, d.range, d.bearing, u, dt):
-                self.stats.gated += 1
-                continue
+            if self.seif.has(d.id):
+                if not self._gate(d.id, d.range, d.bearing, u, dt):
+                    gated.append((int(d.id), float(d.range), float(d.bearing)))
+                    continue
+                known_ok += 1
             z.append((int(d.id), float(d.range), float(d.bearing)))
+        if known_ok:
+            self._lockout = 0
+        elif gated:
+            self._lockout += 1
         ids_before = set(self.seif.ids)
         t0 = time.perf_counter()
+        if gated and self.relocalise_after > 0 and self._lockout >= self.relocalise_after:
+            # locked out of the own map: move, inflate the pose covariance, gate again
+            self.seif.step(u, dt, [])
+            self.seif.R_fixed = relocalisation_R(*self.relocalise_sigma)
+            try:
+                self.seif.step((0.0, 0.0), 1.0, [])
+            finally:
+                self.seif.R_fixed = None
+            self.refresh_marginals()
+            self.stats.relocalised += 1
+            self._lockout = 0
+            u, dt = (0.0, 0.0), 0.0
+            for j, r, b in gated:
+                if self._gate(j, r, b, u, dt):
+                    z.append((j, r, b))
+            gated = [g for g in gated if g not in z]
+        self.stats.gated += len(gated)
         self.seif.step(u, dt, z)
         elapsed = time.perf_counter() - t0
         self.stats.steps += 1

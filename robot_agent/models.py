@@ -65,23 +65,34 @@ def motion_noise(V: np.ndarray, u: tuple[float, float], alphas, floor: tuple[flo
     """Motion noise R = V M V^T in state space from control-space noise M.
 
     ``kind="velocity"``: the book's M = diag(a1 v^2 + a2 w^2, a3 v^2 + a4 w^2) (PR Table 7.2
-    lines 8-9). ``kind="odometry"``: wheel odometry whose every sample (at ``odom_rate_hz``)
-    has independent twist noise with standard deviations s_v = a1|v| + a2|w|,
-    s_w = a3|v| + a4|w| (the simulator's model); averaged over a step of ``dt`` s the
-    twist variance is s^2 / (odom_rate_hz * dt), so the pose variance grows linearly with
-    time, as for a random walk. ``floor`` adds a minimum control standard deviation so R
-    never vanishes for a robot at rest, and a tiny diagonal keeps R positive definite.
+    lines 8-9); ``floor`` adds a minimum control standard deviation per step.
+    ``kind="odometry"``: odometry whose every sample (at ``odom_rate_hz``) has independent
+    twist noise with standard deviations s_v = a1|v| + a2|w| (+) floor_v,
+    s_w = a3|v| + a4|w| (+) floor_w ((+): added in quadrature; a1..a4 the simulator's model,
+    the floor a speed-independent error); averaged over a step of ``dt`` s the twist variance
+    is s^2 / (odom_rate_hz * dt), so the pose variance grows linearly with time, as for a
+    random walk, whatever the step rate: the floor is a random-walk density of
+    floor / sqrt(odom_rate_hz) (m/sqrt(s), rad/sqrt(s)). A third floor value is a sideways
+    velocity error per sample (m/s; wheel encoders do not see a robot pushed sideways in a
+    collision or along a wall): it adds dt^2 floor_lat^2 / n along the step's lateral
+    direction (the forward direction is V's first column). A tiny diagonal keeps R positive
+    definite.
     """
     v, w = abs(float(u[0])), abs(float(u[1]))
     a1, a2, a3, a4 = (float(a) for a in alphas)
     if kind == "odometry":
         n = max(1e-9, odom_rate_hz * dt)
-        M = np.diag([(a1 * v + a2 * w) ** 2 / n + floor[0] ** 2, (a3 * v + a4 * w) ** 2 / n + floor[1] ** 2])
+        M = np.diag([((a1 * v + a2 * w) ** 2 + floor[0] ** 2) / n, ((a3 * v + a4 * w) ** 2 + floor[1] ** 2) / n])
     elif kind == "velocity":
         M = np.diag([a1 * v * v + a2 * w * w + floor[0] ** 2, a3 * v * v + a4 * w * w + floor[1] ** 2])
     else:
         raise ValueError(f"unknown motion noise kind {kind!r}")
     R = V @ M @ V.T
+    if kind == "odometry" and len(floor) > 2 and float(floor[2]) > 0.0:
+        f = V[:2, 0]
+        nf = math.hypot(float(f[0]), float(f[1]))
+        lat = np.array([-f[1] / nf, f[0] / nf, 0.0]) if nf > 0.0 else np.zeros(3)
+        R = R + np.outer(lat, lat) * (dt * dt * float(floor[2]) ** 2 / max(1e-9, odom_rate_hz * dt))
     return 0.5 * (R + R.T) + np.diag([1e-10, 1e-10, 1e-10])
 
 

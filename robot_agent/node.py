@@ -77,7 +77,9 @@ class Agent:
         start = np.asarray(self.rcfg.pose, dtype=float)
         Q = np.diag([slam.range_sigma_m**2, slam.bearing_sigma_rad**2])
         seif_cfg = seif_config(cfg)
-        self.core = AgentCore(name, self.frame, start if self.known else np.zeros(3), Q, seif_cfg)
+        self.core = AgentCore(name, self.frame, start if self.known else np.zeros(3), Q, seif_cfg,
+                              gate_chi2=slam.gate_chi2, relocalise_after=slam.relocalise_after,
+                              relocalise_sigma=tuple(slam.relocalise_sigma))
         self.camera_on = cfg.sensors.camera.enabled
         self.targets = detect.targets_from_fleet(cfg, name)
         if self.camera_on:

@@ -66,7 +66,7 @@ _SCALAR_RULES: dict[tuple[type, str], Callable[[float], tuple[bool, str]]] = {
     (LandmarkCfg, "radius_m"): _pos, (LandmarkCfg, "height_m"): _pos,
     (RobotCfg, "max_speed_mps"): _pos, (RobotCfg, "max_turn_rps"): _pos,
     (SlamCfg, "max_active"): _count, (SlamCfg, "range_sigma_m"): _pos, (SlamCfg, "bearing_sigma_rad"): _pos,
-    (SlamCfg, "map_rate_hz"): _pos,
+    (SlamCfg, "map_rate_hz"): _pos, (SlamCfg, "gate_chi2"): _pos, (SlamCfg, "relocalise_after"): _nonneg,
 }
 
 # (class, field) -> (length, element rule or None, what it is)
@@ -76,6 +76,8 @@ _VECTOR_RULES: dict[tuple[type, str], tuple[int, Any, str]] = {
     (LandmarkCfg, "position"): (2, None, "a position [x, y]"),
     (RobotCfg, "pose"): (3, None, "a pose [x, y, heading]"),
     (OdometryCfg, "alphas"): (4, _nonneg, "4 noise alphas"), (SlamCfg, "motion_alphas"): (4, _nonneg, "4 noise alphas"),
+    (SlamCfg, "motion_density"): (3, _nonneg, "3 noise densities [m/sqrt(s), rad/sqrt(s), m/sqrt(s)]"),
+    (SlamCfg, "relocalise_sigma"): (2, _pos, "[sigma_xy m, sigma_theta rad]"),
 }
 _COLOR_FIELDS = {(WallCfg, "color"), (ObstacleCfg, "color"), (LandmarkCfg, "color"), (RobotCfg, "marker_color")}
 

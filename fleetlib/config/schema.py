@@ -107,6 +107,18 @@ class SlamCfg(_Cfg):
     # simulator's wheel odometry model); "velocity" uses motion_alphas (PR Table 5.3)
     motion_noise: str = "odometry"
     motion_alphas: list[float] = msgspec.field(default_factory=lambda: [0.1, 0.02, 0.05, 0.1])
+    # "odometry" only: speed-independent odometry errors as random-walk densities [forward
+    # m/sqrt(s), heading rad/sqrt(s), sideways m/sqrt(s)]: a velocity-commanded robot's tracking
+    # error (MR.CLAM), and the sideways slip wheel encoders cannot see (robots pushed by each
+    # other or along walls in a crowd: robot_agent/crowd_study.py measured 0.004-0.009 in contact)
+    motion_density: list[float] = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.005])
+    gate_chi2: float = 13.82            # Mahalanobis gate of known-landmark measurements (chi-square, 2 dof)
+    # after this many consecutive steps with every known-landmark measurement gated, the pose is
+    # taken as lost (an unseen push) and its covariance inflated by relocalise_sigma [m, rad;
+    # small in heading: with one landmark in view a heading inflation is explained by rotation]
+    # before gating again (0: never); robot_agent/core.py
+    relocalise_after: int = 3
+    relocalise_sigma: list[float] = msgspec.field(default_factory=lambda: [0.3, 0.02])
     map_rate_hz: float = 2.0
 
 
