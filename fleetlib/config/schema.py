@@ -110,7 +110,7 @@ class SlamCfg(_Cfg):
     # "odometry" only: speed-independent odometry errors as random-walk densities [forward
     # m/sqrt(s), heading rad/sqrt(s), sideways m/sqrt(s)]: a velocity-commanded robot's tracking
     # error (MR.CLAM), and the sideways slip wheel encoders cannot see (robots pushed by each
-    # other or along walls in a crowd: robot_agent/crowd_study.py measured 0.004-0.009 in contact)
+    # other or along walls in a crowd: fleet/crowd_study.py measured 0.004-0.009 in contact)
     motion_density: list[float] = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.005])
     gate_chi2: float = 13.82            # Mahalanobis gate of known-landmark measurements (chi-square, 2 dof)
     # after this many consecutive steps with every known-landmark measurement gated, the pose is

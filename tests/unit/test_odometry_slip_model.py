@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from fleetlib import config as fconfig
+from fleetlib.errors import ConfigError
 from robot_agent import models
 from robot_agent.core import seif_config
 
@@ -52,5 +53,5 @@ def test_fleet_density_becomes_the_per_sample_floor():
 
 
 def test_bad_density_is_bad_input():
-    with pytest.raises(fconfig.ConfigError):
+    with pytest.raises(ConfigError):
         fconfig.loads("[slam]\nmotion_density = [0.01, -0.05, 0.0]\n" + ROBOT, "z.toml")

@@ -1,6 +1,6 @@
 """Why a robot's own map degrades in a crowd: an analysis of a simulation run directory.
 
-``python -m robot_agent.crowd_study RUN_DIR [--json]`` reads ``recording.mcap`` (the robots'
+``python -m fleet.crowd_study RUN_DIR [--json]`` reads ``recording.mcap`` (the robots'
 own detections and odometry, and, for evaluation only, ``sim/truth/*`` and ``sim/world``) and
 sorts every error source the issue names by what it costs:
 
@@ -46,7 +46,7 @@ GROSS_SIGMA = 5.0
 
 
 def _truth_tracks(path: str) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], dict[int, np.ndarray]]:
-    from fleetlib.recorder import read_mcap
+    from .recorder import read_mcap
 
     tr: dict[str, list] = defaultdict(list)
     world: dict[int, np.ndarray] = {}
@@ -81,7 +81,7 @@ def _seg_dist(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[float, float
 
 
 def analyse(run_dir: str) -> dict:
-    from fleetlib.recorder import read_mcap
+    from .recorder import read_mcap
 
     cfg = fconfig.load(os.path.join(run_dir, "fleet.toml"))
     sr, sb = cfg.slam.range_sigma_m, cfg.slam.bearing_sigma_rad
@@ -190,7 +190,7 @@ def _table(res: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m robot_agent.crowd_study", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m fleet.crowd_study", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run_dir")
     ap.add_argument("--json", action="store_true")
