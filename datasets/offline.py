@@ -56,7 +56,7 @@ KINDS = ("seif", "eif", "ekf")
 class NoiseModel:
     """Noise for MR.CLAM-like data: camera range-bearing (Q) and velocity-command odometry (R)."""
 
-    # Defaults: the filter study on Dataset 1 (docs/mrclam.md, "Filter study"; datasets/filter_study.py)
+    # Defaults: the filter study on Dataset 1 (docs/mrclam.md, "Filter study"; fleet/filter_study.py)
     range_sigma_m: float = 0.13        # documented 0.12-0.13 m: the upper end
     bearing_sigma_rad: float = 0.012   # documented 0.008-0.011 rad, measured 0.010-0.029 against Vicon
     v_rel: float = 0.0                 # speed tracking error of the velocity loop, relative

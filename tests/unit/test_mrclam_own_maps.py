@@ -8,19 +8,13 @@ only absorbs floating-point differences between machines: a model or filter chan
 moves a map by more than a few centimetres fails here.
 """
 
-import os
-
-import pytest
+from testkit import DATASET1, need_data
 
 from datasets import mrclam, offline
-from fleetlib import evaluate as ev
-
-ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-DATASET1 = os.environ.get("MRCLAM_DATASET1", os.path.join(ROOT, "..", "shared", "data", "mrclam", "Dataset1"))
-need_data = pytest.mark.skipif(not os.path.isdir(DATASET1), reason="MR.CLAM Dataset 1 not present")
+from fleet import evaluate as ev
 
 PLAIN_EKF = {"robot1": 0.245, "robot2": 0.124, "robot3": 0.495, "robot4": 0.421, "robot5": 0.363}
-# datasets/filter_study.py, the chosen model (docs/mrclam.md, "Filter study"): robots 2 and 5
+# fleet/filter_study.py, the chosen model (docs/mrclam.md, "Filter study"): robots 2 and 5
 # stay above the plain EKF's figures (0.136 vs 0.124, 0.451 vs 0.363), the others below
 REACHED = {"robot1": 0.194, "robot2": 0.136, "robot3": 0.380, "robot4": 0.081, "robot5": 0.451}
 NOT_YET = {"robot2", "robot5"}

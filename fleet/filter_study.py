@@ -1,5 +1,5 @@
 """Single-robot filter study on a MR.CLAM recording: which noise model, gate and stepping give
-the best own maps (known start poses). ``python -m datasets.filter_study DIR [options]``.
+the best own maps (known start poses). ``python -m fleet.filter_study DIR [options]``.
 
 Every variant is one filter (EKF, EIF or SEIF, datasets/offline.py ``run_filter``) per robot
 with one ``NoiseModel`` and stepping; the table reports, per robot, the own map's landmark
@@ -24,10 +24,10 @@ import time
 
 import numpy as np
 
-from fleetlib import evaluate as ev
+from datasets import mrclam, offline
 from robot_agent.seif import SEIFConfig
 
-from . import mrclam, offline
+from . import evaluate as ev
 
 # The plain EKF of issue 11: constant noise densities, 99 % joint gate, steps at every
 # odometry stamp (see docs/mrclam.md, "Filter study").
@@ -156,7 +156,7 @@ TARGET = [0.245, 0.124, 0.495, 0.421, 0.363]   # issue 11: robot1..5, plain EKF,
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m datasets.filter_study", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m fleet.filter_study", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("dir", help="a MR.CLAM Dataset directory")
     ap.add_argument("--variants", default="plain-ekf,project-ekf,default-seif",
