@@ -24,7 +24,7 @@ import threading
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field, replace
-from typing import Sequence
+from typing import Callable, Sequence
 
 from .constants import CONNECT_RETRY_MS, NOTICE_S, OPEN_WAIT_S
 from .errors import BusError, NotAnswering

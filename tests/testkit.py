@@ -2,7 +2,8 @@
 and wraps the common ones in fixtures).
 
 - ``free_port``, ``fleet_cmd``, ``wait_for``: loopback ports, ``python -m fleet ...``, bounded waits
-  that name what was missing; ``wait_accepting``: until an endpoint accepts connections (also
+  that name what was missing (bounds in quiet-machine seconds: ``Budget``, ``patience``; and
+  ``scaled`` for subprocess timeouts, ``wait_exit`` for a process that must end by itself); ``wait_accepting``: until an endpoint accepts connections (also
   inside a network namespace), the one way a test waits for a router or simulator to be up;
   ``wait_line``: until a process prints a line;
 - ``num_jac``: central-difference Jacobians;
@@ -49,14 +50,55 @@ def fleet_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "fleet", *args]
 
 
+MAX_PATIENCE = 8.0
+
+
+def patience() -> float:
+    """How many times slower than a quiet machine this one is now: its load per core (1-minute
+    average), between 1 and MAX_PATIENCE. CI's runner is quiet (1); a shared 2-core machine
+    with a swarm of processes of other work on it is not."""
+    try:
+        load = os.getloadavg()[0] / (os.cpu_count() or 1)
+    except OSError:
+        return 1.0
+    return min(max(load, 1.0), MAX_PATIENCE)
+
+
+def scaled(seconds: float) -> float:
+    """A subprocess's timeout (a guard against a hang, not a measurement) for the load now."""
+    return seconds * patience()
+
+
+class Budget:
+    """A wait's bound in quiet-machine seconds: while the machine is loaded its wall time counts
+    1/patience() as much, up to MAX_PATIENCE times the bound. A wait still returns as soon as its
+    condition holds; a real hang is reported later on a loaded machine, never hidden."""
+
+    def __init__(self, seconds: float) -> None:
+        self.seconds = seconds
+        self.t0 = self.last = time.monotonic()
+        self.used = 0.0
+
+    def left(self) -> bool:
+        now = time.monotonic()
+        self.used += (now - self.last) / patience()
+        self.last = now
+        return self.used < self.seconds and now - self.t0 < self.seconds * MAX_PATIENCE
+
+    def __str__(self) -> str:
+        wall = time.monotonic() - self.t0
+        return f"{self.seconds:g} s" + (f" ({wall:.0f} s of wall time on a loaded machine)" if wall > 1.1 * self.seconds
+                                        else "")
+
+
 def wait_for(cond: Callable[[], Any], timeout_s: float = 60.0, what: str = "condition", proc=None,
              poll_s: float = 0.02, detail: Callable[[], str] | None = None):
-    """``cond()``'s first truthy value within ``timeout_s``; AssertionError naming ``what`` on
-    timeout, or as soon as ``proc`` (a Popen, or a sequence of them) exits. ``detail()`` (e.g. a
-    log's tail) is appended to the message."""
+    """``cond()``'s first truthy value within ``timeout_s`` (a ``Budget``: longer in wall time
+    on a loaded machine); AssertionError naming ``what`` on timeout, or as soon as ``proc`` (a
+    Popen, or a sequence of them) exits. ``detail()`` (e.g. a log's tail) is appended."""
     procs = [] if proc is None else ([proc] if isinstance(proc, subprocess.Popen) else list(proc))
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
+    budget = Budget(timeout_s)
+    while budget.left():
         v = cond()
         if v:
             return v
@@ -65,7 +107,14 @@ def wait_for(cond: Callable[[], Any], timeout_s: float = 60.0, what: str = "cond
                 raise AssertionError(f"{_name(p)} exited ({p.returncode}) while waiting for {what}"
                                      + (":\n" + detail() if detail else ""))
         time.sleep(poll_s)
-    raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}" + (":\n" + detail() if detail else ""))
+    raise AssertionError(f"timed out after {budget} waiting for {what}" + (":\n" + detail() if detail else ""))
+
+
+def wait_exit(proc: subprocess.Popen, timeout_s: float, what: str | None = None,
+              detail: Callable[[], str] | None = None) -> int:
+    """``proc``'s exit status, once it exits by itself within ``timeout_s`` (a ``Budget``)."""
+    wait_for(lambda: proc.poll() is not None, timeout_s, what or f"{_name(proc)} to end", poll_s=0.1, detail=detail)
+    return proc.returncode
 
 
 def _name(p: subprocess.Popen) -> str:
@@ -97,17 +146,17 @@ def wait_accepting(ep: str, timeout_s: float = 60.0, what: str | None = None, pr
     if netns is None:
         wait_for(lambda: bus.tcp_accepting(ep), timeout_s, what, proc=proc, poll_s=0.05, detail=detail)
         return
-    probe = subprocess.Popen(["ip", "netns", "exec", netns, sys.executable, "-c", _ACCEPTING, ep, str(timeout_s)],
-                             cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    probe = subprocess.Popen(["ip", "netns", "exec", netns, sys.executable, "-c", _ACCEPTING, ep,
+                              str(timeout_s * MAX_PATIENCE)], cwd=ROOT, stderr=subprocess.PIPE, text=True)
     try:
-        wait_for(lambda: probe.poll() is not None, timeout_s + 30, what, proc=proc, poll_s=0.05, detail=detail)
+        wait_for(lambda: probe.poll() is not None, timeout_s, what, proc=proc, poll_s=0.05, detail=detail)
     finally:
         if probe.poll() is None:
             probe.kill()
             probe.wait()
     if probe.returncode != 0:
         err = probe.stderr.read().strip()
-        raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}" + (f": {err[-1000:]}" if err else "")
+        raise AssertionError(f"the probe ended ({probe.returncode}) before {what}" + (f": {err[-1000:]}" if err else "")
                              + (":\n" + detail() if detail else ""))
 
 
@@ -121,8 +170,8 @@ def wait_line(proc: subprocess.Popen, text: str, timeout_s: float = 60.0, stream
     sel = selectors.DefaultSelector()
     sel.register(fd, selectors.EVENT_READ)
     buf = b""
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
+    budget = Budget(timeout_s)
+    while budget.left():
         lines = buf.split(b"\n")
         for i, line in enumerate(lines[:-1]):
             if line.decode(errors="replace").startswith(text):
@@ -133,7 +182,7 @@ def wait_line(proc: subprocess.Popen, text: str, timeout_s: float = 60.0, stream
                 raise AssertionError(f"{_name(proc)} ended ({proc.wait()}) before printing {text!r}:\n"
                                      + buf.decode(errors="replace")[-2000:])
             buf += chunk
-    raise AssertionError(f"timed out after {timeout_s:g} s waiting for {text!r} from {_name(proc)}:\n"
+    raise AssertionError(f"timed out after {budget} waiting for {text!r} from {_name(proc)}:\n"
                          + buf.decode(errors="replace")[-2000:])
 
 
@@ -306,11 +355,11 @@ class Experiment:
         every ``refresh_s``; one merge round, 0.5 s, and 1 s for the query on top)."""
         from merger.exchange import PeerBook
 
-        rc = self.procs["sim"].wait(timeout=timeout_s)
-        ended = time.monotonic()
         names = [r.name for r in self.cfg.robots]
         agents = [self.procs[n] for n in names]
-        tail = lambda: "\n".join(f"--- {n}\n{self.log(n)[-1500:]}" for n in names)  # noqa: E731
+        tail = lambda: "\n".join(f"--- {n}\n{self.log(n)[-1500:]}" for n in [*names, "sim"])  # noqa: E731
+        rc = wait_exit(self.procs["sim"], timeout_s, "the simulator to end its run", detail=tail)
+        ended = time.monotonic()
         idle = wait_for(lambda: self.obs.idle_after(names, ended), 60, "every agent to map the last of its input "
                         "(two maps in a row with the same stamp)", proc=agents, poll_s=0.1, detail=tail)
         final = idle + inspect.signature(PeerBook).parameters["refresh_s"].default + 1.5

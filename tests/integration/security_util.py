@@ -7,7 +7,7 @@ from __future__ import annotations
 import subprocess
 from pathlib import Path
 
-from testkit import ROOT, fleet_cmd
+from testkit import ROOT, fleet_cmd, scaled
 
 from fleetlib import bus, config, security
 
@@ -43,7 +43,7 @@ def secure_fleet(tmp: Path, text: str = TWO_TELEOP, name: str = "fleet.toml") ->
     """A fleet file in ``tmp`` and its secrets, made by `fleet secure init`."""
     fleet = tmp / name
     fleet.write_text(text)
-    r = subprocess.run(fleet_cmd("secure", "init", str(fleet)), capture_output=True, text=True, timeout=60, cwd=ROOT)
+    r = subprocess.run(fleet_cmd("secure", "init", str(fleet)), capture_output=True, text=True, timeout=scaled(60), cwd=ROOT)
     assert r.returncode == 0, r.stderr
     return fleet
 
@@ -62,7 +62,7 @@ def stop(procs) -> None:
             p.send_signal(2)
     for p in procs:
         try:
-            p.wait(timeout=15)
+            p.wait(timeout=scaled(15))
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait()

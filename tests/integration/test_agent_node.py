@@ -12,7 +12,7 @@ from pathlib import Path
 
 import msgpack
 import pytest
-from testkit import ROOT, fleet_cmd, fleet_toml, free_port, wait_accepting, wait_for
+from testkit import ROOT, fleet_cmd, fleet_toml, free_port, scaled, wait_for
 
 from fleetlib import bus, keys, msgs
 
@@ -73,7 +73,7 @@ class Bench:
     def close(self):
         if self.proc.poll() is None:
             self.proc.kill()
-            self.proc.wait(10)
+            self.proc.wait(scaled(10))
         self.session.close()
 
 
@@ -127,7 +127,7 @@ def test_malformed_and_hostile_input_is_dropped_and_the_map_survives(bench):
     # still alive and mapping; SIGTERM ends it cleanly with 143
     assert bench.proc.poll() is None
     bench.proc.send_signal(signal.SIGTERM)
-    assert bench.proc.wait(20) == 143
+    assert bench.proc.wait(scaled(20)) == 143
 
 
 def test_killed_agent_restores_its_map_from_the_checkpoint(bench):
@@ -142,7 +142,7 @@ def test_killed_agent_restores_its_map_from_the_checkpoint(bench):
 
     bench.wait(checkpointed, 30, "a checkpoint with the two landmarks")
     bench.proc.kill()
-    bench.proc.wait(10)
+    bench.proc.wait(scaled(10))
     bench.stats.clear()
     bench.start_agent()
     st = bench.wait(lambda: (s := bench.last_stats()) and s, 30, "stats after restart")
@@ -181,7 +181,7 @@ def test_agent_survives_a_simulator_restart(tmp_path):
                   "landmarks before the restart")
         n_before, steps_before = st["landmarks"], st["steps"]
         sims[0].kill()
-        sims[0].wait(10)
+        sims[0].wait(scaled(10))
         wait_for(lambda: not bus.tcp_accepting(ep), 30, f"the killed simulator's endpoint {ep} to close")
         start_sim()
         st = wait(lambda: stats and stats[-1]["odom_resets"] >= 1 and stats[-1]["steps"] > steps_before + 20 and stats[-1],
@@ -192,7 +192,7 @@ def test_agent_survives_a_simulator_restart(tmp_path):
         for p in sims:
             if p.poll() is None:
                 p.terminate()
-                p.wait(10)
+                p.wait(scaled(10))
         agent.terminate()
-        agent.wait(15)
+        agent.wait(scaled(15))
         obs.close()

@@ -16,7 +16,7 @@ import json
 import subprocess
 
 import pytest
-from testkit import DATASET1, ROOT, fleet_cmd, free_port, need_data
+from testkit import DATASET1, ROOT, fleet_cmd, free_port, need_data, scaled
 
 from datasets import batch as core
 
@@ -29,10 +29,10 @@ def test_seed_fleet_then_eval_json_with_the_batch(tmp_path):
     p = subprocess.run(fleet_cmd("up", str(ROOT / "fleet.toml"), "--duration", "30", "--lockstep", "--rtf", "0",
                                  "--no-progress", "--no-report", "--no-camera-record", "--listen",
                                  f"tcp/127.0.0.1:{free_port()}", "--run-dir", str(run)),
-                       capture_output=True, text=True, timeout=300)
+                       capture_output=True, text=True, timeout=scaled(300))
     assert p.returncode == 0, p.stderr[-3000:]
     p = subprocess.run(fleet_cmd("eval", str(run), "--json", "--no-plots", "--batch"),
-                       capture_output=True, text=True, timeout=300)
+                       capture_output=True, text=True, timeout=scaled(300))
     assert p.returncode == 0, p.stderr[-3000:]
     out = json.loads(p.stdout)
     b = out["batch"]
@@ -56,10 +56,10 @@ def test_offline_dataset_eval_batch_is_the_offline_optimum(tmp_path):
     run = tmp_path / "run"
     p = subprocess.run(fleet_cmd("dataset", "mrclam", DATASET1, "--offline", "--robots", "1,2", "--duration", "120",
                                  "--filters", "seif,ekf", "--initial-pose", "known", "--run-dir", str(run)),
-                       capture_output=True, text=True, timeout=600)
+                       capture_output=True, text=True, timeout=scaled(600))
     assert p.returncode == 0, p.stderr[-3000:]
     p = subprocess.run(fleet_cmd("eval", str(run), "--truth", DATASET1, "--json", "--no-plots", "--batch"),
-                       capture_output=True, text=True, timeout=600)
+                       capture_output=True, text=True, timeout=scaled(600))
     assert p.returncode == 0, p.stderr[-3000:]
     out = json.loads(p.stdout)
     b = out["batch"]

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
-from testkit import ROOT, fleet_cmd, fleet_toml, free_port, wait_accepting, wait_for
+from testkit import ROOT, fleet_cmd, fleet_toml, free_port, scaled, wait_accepting, wait_exit, wait_for
 
 from fleetlib import keys, msgs
 from fleetlib.bus import NetConfig, open_session
@@ -96,14 +96,14 @@ def test_fleet_up_three_robots_survives_a_killed_agent(tmp_path):
         assert back.landmarks >= n_before
         # the others carried on
         assert run_json(rd)["restarts"].get("turtlebot1") == 0 and run_json(rd)["restarts"].get("turtlebot3") == 0
-        rc = proc.wait(timeout=240)
+        rc = wait_exit(proc, 240, "fleet up to end the run", detail=lambda: (tmp_path / "up.out").read_text()[-3000:])
     finally:
         if follower is not None:
             follower.close()
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT)
             try:
-                proc.wait(timeout=30)
+                proc.wait(timeout=scaled(30))
             except subprocess.TimeoutExpired:
                 proc.kill()
         out.close()
@@ -181,7 +181,7 @@ def test_simulator_death_ends_the_run_with_status_1_and_keeps_the_recording(tmp_
         wait_for(lambda: run_json(rd).get("status") == "running" and (rd / "recording.mcap").stat().st_size > 10_000,
                  90, "the run to record", proc)
         os.kill(run_json(rd)["processes"]["sim"]["pid"], signal.SIGKILL)
-        rc = proc.wait(timeout=120)
+        rc = wait_exit(proc, 120, "fleet up to end after the simulator's death")
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -200,7 +200,7 @@ def test_sigint_stops_agents_then_sim_and_exits_130(tmp_path):
     try:
         wait_for(lambda: run_json(rd).get("status") == "running", 90, "the run to start", proc)
         proc.send_signal(signal.SIGINT)
-        rc = proc.wait(timeout=120)
+        rc = wait_exit(proc, 120, "fleet up to stop after SIGINT")
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from testkit import ROOT, fleet_cmd, free_port
+from testkit import ROOT, fleet_cmd, free_port, scaled
 
 from fleet import replay
 from fleetlib.config import load, loads
@@ -27,7 +27,7 @@ NAMES = ["turtlebot1", "turtlebot2"]
 
 def fleet(*args: str, cwd: Path, timeout: float = 240) -> subprocess.CompletedProcess:
     return subprocess.run(fleet_cmd(*args), cwd=cwd, capture_output=True, text=True,
-                          timeout=timeout)
+                          timeout=scaled(timeout))
 
 
 def own_maps(rd: Path) -> dict[str, dict[int, np.ndarray]]:

@@ -18,7 +18,7 @@ import json
 import subprocess
 
 import pytest
-from testkit import DATASET1, fleet_cmd, need_data
+from testkit import DATASET1, fleet_cmd, need_data, scaled
 
 from datasets import mrclam, offline
 from fleet import evaluate as ev
@@ -36,7 +36,7 @@ def test_live_replay_two_robots_within_bounds_of_ekf(tmp_path):
     run = tmp_path / "run"
     cmd = fleet_cmd("dataset", "mrclam", DATASET1, "--robots", "1,2",
            "--duration", str(DURATION_S), "--speed", "10", "--initial-pose", "known", "--run-dir", str(run))
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=scaled(900))
     assert p.returncode == 0, p.stderr[-3000:]
     for n in ("robot1", "robot2"):
         for f in ("estimate.tum", "map.json", "stats.json", "truth.tum", "start_pose.json"):
@@ -46,7 +46,7 @@ def test_live_replay_two_robots_within_bounds_of_ekf(tmp_path):
     topics = {t for t, _s, _lt, _d in read_mcap(run / "recording.mcap")}
     assert {"robot/robot1/odom", "robot/robot2/detections", "robot/robot1/map", "sim/truth/robot2"} <= topics
     p = subprocess.run(fleet_cmd("eval", str(run), "--json"),
-                       capture_output=True, text=True, timeout=300)
+                       capture_output=True, text=True, timeout=scaled(300))
     assert p.returncode == 0, p.stderr
     live = json.loads(p.stdout)
 

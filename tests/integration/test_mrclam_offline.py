@@ -17,7 +17,7 @@ import subprocess
 
 import numpy as np
 import pytest
-from testkit import DATASET1, fleet_cmd, need_data
+from testkit import DATASET1, fleet_cmd, need_data, scaled
 
 from datasets import mrclam, offline
 from fleet import evaluate as ev
@@ -116,7 +116,7 @@ def test_cli_offline_then_eval_json_contract(tmp_path):
     cmd = fleet_cmd("dataset", "mrclam", DATASET1, "--offline", "--robots", "1,2",
            "--duration", "60", "--filters", "seif,ekf", "--no-batch", "--initial-pose", "unknown",
            "--run-dir", str(run))
-    p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=scaled(300))
     assert p.returncode == 0, p.stderr
     for f in ("fleet.toml", "run.json", "truth/landmarks.json", "robots/robot1/estimate.tum",
               "robots/robot1/map.json", "robots/robot1/merged.json", "robots/robot1/start_pose.json",
@@ -129,7 +129,7 @@ def test_cli_offline_then_eval_json_contract(tmp_path):
     assert {lm.id for lm in cfg.world.landmarks} == set(range(6, 21))
     assert json.loads((run / "run.json").read_text())["kind"] == "mrclam"
     p = subprocess.run(fleet_cmd("eval", str(run), "--truth", DATASET1, "--json"),
-                       capture_output=True, text=True, timeout=300)
+                       capture_output=True, text=True, timeout=scaled(300))
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
     for part in ("robots", "merged"):

@@ -33,7 +33,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from testkit import ROOT, wait_accepting, wait_line
+from testkit import ROOT, scaled, wait_accepting, wait_line
 
 pytestmark = pytest.mark.slow
 
@@ -88,7 +88,7 @@ s.close()
 
 
 def _run(*cmd: str, check: bool = True) -> subprocess.CompletedProcess:
-    return subprocess.run(list(cmd), capture_output=True, text=True, check=check, timeout=30)
+    return subprocess.run(list(cmd), capture_output=True, text=True, check=check, timeout=scaled(30))
 
 
 def _netns_available() -> str | None:
@@ -154,7 +154,7 @@ def test_sim_and_agents_in_separate_network_namespaces(tmp_path):
         obs = subprocess.run(
             ["ip", "netns", "exec", leaf_ns[3], sys.executable, "-c", OBSERVER, "tcp/10.200.3.2:0",
              f"tcp/10.200.3.1:{PORT}", ",".join(ROBOTS), "90"],
-            capture_output=True, text=True, timeout=150, cwd=ROOT,
+            capture_output=True, text=True, timeout=scaled(150), cwd=ROOT,
         )
         assert obs.returncode == 0, obs.stderr[-3000:]
         got = json.loads(obs.stdout.strip().splitlines()[-1])
@@ -174,7 +174,7 @@ def test_sim_and_agents_in_separate_network_namespaces(tmp_path):
                 p.send_signal(signal.SIGINT)
         for p in procs:
             try:
-                p.wait(timeout=15)
+                p.wait(timeout=scaled(15))
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()

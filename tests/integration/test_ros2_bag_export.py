@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 import ros2_reference as ref
-from testkit import ROOT, fleet_cmd, free_port
+from testkit import ROOT, fleet_cmd, free_port, scaled
 
 from fleetlib import msgs
 
@@ -41,7 +41,7 @@ def zenoh_session(mode: str, listen=(), connect=()):
 
 def fleet(*args: str, **kw) -> subprocess.CompletedProcess:
     return subprocess.run(fleet_cmd(*args), capture_output=True, text=True,
-                          env={**os.environ, "PYTHONUNBUFFERED": "1"}, timeout=400, **kw)
+                          env={**os.environ, "PYTHONUNBUFFERED": "1"}, timeout=scaled(400), **kw)
 
 
 @pytest.fixture(scope="module")

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import ros2_reference as ref
-from testkit import fleet_cmd, free_port, wait_for
+from testkit import fleet_cmd, free_port, scaled, wait_for
 
 from fleetlib import keys, msgs
 from fleetlib.bus import NetConfig, open_session
@@ -92,7 +92,7 @@ class Proc:
         if self.proc.poll() is None:
             self.proc.send_signal(sig)
             try:
-                self.proc.wait(timeout=20)
+                self.proc.wait(timeout=scaled(20))
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()

@@ -15,7 +15,7 @@ import time
 
 import pytest
 import ros2_reference as ref
-from testkit import fleet_cmd, free_port
+from testkit import fleet_cmd, free_port, scaled
 
 pytestmark = pytest.mark.slow
 
@@ -64,7 +64,7 @@ def test_secure_fleet_is_read_as_observer_and_driven_as_operator(tmp_path):
     f = tmp_path / "fleet.toml"
     f.write_text(FLEET)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    init = subprocess.run(fleet_cmd("secure", "init", str(f)), capture_output=True, text=True, env=env, timeout=120)
+    init = subprocess.run(fleet_cmd("secure", "init", str(f)), capture_output=True, text=True, env=env, timeout=scaled(120))
     assert init.returncode == 0, init.stderr
     router_ep = f"tcp/127.0.0.1:{free_port()}"
     router = _session("router", listen=[router_ep])
@@ -87,7 +87,7 @@ def test_secure_fleet_is_read_as_observer_and_driven_as_operator(tmp_path):
         p = subprocess.run(fleet_cmd("up", str(f), "--run-dir", str(tmp_path / "run"), "--no-progress", "--no-report",
                                      "--listen", f"tcp/127.0.0.1:{free_port()}", "--ros2",
                                      f"--ros2-arg=--connect={router_ep}"),
-                           capture_output=True, text=True, env=env, timeout=300)
+                           capture_output=True, text=True, env=env, timeout=scaled(300))
     finally:
         stop.set()
         th.join(timeout=5)

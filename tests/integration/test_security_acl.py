@@ -24,7 +24,7 @@ import time
 import pytest
 
 from security_util import PROBE, secure_fleet, session_as, stop
-from testkit import ROOT, fleet_cmd, free_port, wait_accepting, wait_for, wait_line
+from testkit import ROOT, fleet_cmd, free_port, scaled, wait_accepting, wait_for, wait_line
 
 pytestmark = pytest.mark.slow
 
@@ -83,7 +83,7 @@ def test_forged_queryable_token_and_puts_never_reach_another_process(fleet, tmp_
             robot1.put(END_KEY, f"end:{n}".encode())
             n += 1
             time.sleep(0.05)
-        out = rest + probe.communicate(timeout=30)[0]
+        out = rest + probe.communicate(timeout=scaled(30))[0]
         assert probe.returncode == 0, (out, (tmp_path / "probe.log").read_text()[-2000:])
         got = json.loads(out.strip().splitlines()[-1])
         del tokens

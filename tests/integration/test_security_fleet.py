@@ -13,7 +13,7 @@ import pytest
 import zenoh
 
 from security_util import secure_fleet
-from testkit import ROOT, fleet_cmd, free_port, wait_accepting, wait_for
+from testkit import ROOT, fleet_cmd, free_port, scaled, wait_accepting, wait_exit, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -30,7 +30,7 @@ def test_fleet_up_refuses_to_start_without_secrets(tmp_path):
     fleet = tmp_path / "fleet.toml"
     fleet.write_text(_seed_text())
     r = subprocess.run(fleet_cmd("up", str(fleet), "--duration", "5", "--no-progress", "--run-dir", str(tmp_path / "rd")),
-                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+                       cwd=ROOT, capture_output=True, text=True, timeout=scaled(60))
     assert r.returncode == 2, r.stderr[-2000:]
     line = fleet.read_text().splitlines().index("[security]") + 1
     assert f"{fleet}:{line}: security.dir: {tmp_path / 'secrets'}: no such directory" in r.stderr
@@ -57,7 +57,7 @@ def test_seed_experiment_runs_and_merges_under_mtls(tmp_path):
         # an outside Zenoh program, configured by `fleet secure zenoh-config` alone
         cfg_text = subprocess.run(fleet_cmd("secure", "zenoh-config", str(fleet), "--identity", "observer",
                                             "--connect", f"tls/127.0.0.1:{port}"),
-                                  cwd=ROOT, capture_output=True, text=True, timeout=60, check=True).stdout
+                                  cwd=ROOT, capture_output=True, text=True, timeout=scaled(60), check=True).stdout
         session = zenoh.open(zenoh.Config.from_json5(cfg_text))
         seen: set[str] = set()
         lock = threading.Lock()
@@ -70,7 +70,7 @@ def test_seed_experiment_runs_and_merges_under_mtls(tmp_path):
         wait_for(lambda: {f"robot/{n}/odom" for n in ROBOTS} <= seen, 30, "odometry at the outside program", [up])
         session.close()
         session = None
-        rc = up.wait(timeout=120)
+        rc = wait_exit(up, 120, "fleet up to end the run", detail=lambda: (tmp_path / "up.log").read_text()[-3000:])
     finally:
         if session is not None:
             session.close()

@@ -23,7 +23,7 @@ import zenoh
 from fleetlib import bus, config, keys, msgs, security
 
 from security_util import secure_fleet, session_as, stop
-from testkit import ROOT, fleet_cmd, free_port, wait_accepting, wait_for
+from testkit import ROOT, fleet_cmd, free_port, scaled, wait_accepting, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -150,6 +150,6 @@ def test_the_operator_drives_every_robot(sim):
         before = truth.last(name)
         r = subprocess.run(fleet_cmd("drive", name, "0.3", "0.0", "--seconds", "1", "--fleet", str(fleet),
                                      "--connect", ep, "--wait", "30"), cwd=ROOT, capture_output=True, text=True,
-                           timeout=120)
+                           timeout=scaled(120))
         assert r.returncode == 0, r.stderr[-2000:]
         wait_for(lambda n=name, b=before: truth.moved(n, b) > 0.1, 15, f"{name} driven by the operator")

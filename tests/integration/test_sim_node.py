@@ -18,7 +18,7 @@ from pathlib import Path
 
 import msgspec
 import pytest
-from testkit import ROOT, fleet_cmd, fleet_toml, free_port, wait_accepting, wait_for, write_fleet
+from testkit import ROOT, fleet_cmd, fleet_toml, free_port, scaled, wait_accepting, wait_for, write_fleet
 
 from fleetlib import keys, msgs
 from fleetlib.bus import NetConfig, open_session
@@ -49,7 +49,7 @@ class SimProc:
         if self.proc.poll() is None:
             self.proc.send_signal(sig)
             try:
-                self.proc.wait(timeout=20)
+                self.proc.wait(timeout=scaled(20))
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
@@ -247,7 +247,7 @@ def test_safety_timeout_stops_the_robot(five):
 def test_inspection_commands_against_a_running_sim(five, tmp_path):
     sim, bus = five
     out = subprocess.run(fleet("keys", "--connect", sim.ep, "--seconds", "2", "--json", "--wait", "30"),
-                         capture_output=True, text=True, timeout=60)
+                         capture_output=True, text=True, timeout=scaled(60))
     assert out.returncode == 0, out.stderr
     table = json.loads(out.stdout)
     found = {r["key"]: r for r in table["keys"]}
@@ -259,31 +259,31 @@ def test_inspection_commands_against_a_running_sim(five, tmp_path):
     assert keys.SIM_READY in table["liveliness"]
     # the human form too
     out = subprocess.run(fleet("keys", "--connect", sim.ep, "--seconds", "1", "--wait", "30"), capture_output=True,
-                         text=True, timeout=60)
+                         text=True, timeout=scaled(60))
     assert out.returncode == 0 and "robot/turtlebot1/odom" in out.stdout
 
     out = subprocess.run(fleet("echo", keys.odom("turtlebot2"), "--count", "2", "--connect", sim.ep, "--wait", "30"),
-                         capture_output=True, text=True, timeout=60)
+                         capture_output=True, text=True, timeout=scaled(60))
     assert out.returncode == 0, out.stderr
     lines = [ln for ln in out.stdout.splitlines() if ln.startswith("robot/turtlebot2/odom: ")]
     assert len(lines) == 2
     msg = json.loads(lines[0].split(": ", 1)[1])
     assert msg["schema"] == "Odom/1" and len(msg["pose"]) == 3 and len(msg["twist"]) == 2
     out = subprocess.run(fleet("echo", keys.camera("turtlebot2"), "--count", "1", "--connect", sim.ep, "--wait", "30"),
-                         capture_output=True, text=True, timeout=60)
+                         capture_output=True, text=True, timeout=scaled(60))
     assert out.returncode == 0 and "<57600 bytes>" in out.stdout and "<76800 bytes>" in out.stdout
 
     # without --connect: the endpoint comes from ./fleet.toml's network.listen
     write_fleet(tmp_path / "fleet.toml", [("x", [0.0, 0.0, 0.0])], tables={"network": {"listen": [sim.ep]}})
     out = subprocess.run(fleet("echo", keys.SIM_CLOCK, "--count", "1", "--wait", "30"), capture_output=True, text=True,
-                         timeout=60,
+                         timeout=scaled(60),
                          cwd=tmp_path)
     assert out.returncode == 0 and '"schema": "Clock/1"' in out.stdout, out.stderr
 
     name = "turtlebot4"
     before = list(bus.get(keys.truth(name)).pose)
     out = subprocess.run(fleet("drive", name, "0.3", "0", "--seconds", "1.5", "--connect", sim.ep, "--wait", "30"),
-                         capture_output=True, text=True, timeout=60)
+                         capture_output=True, text=True, timeout=scaled(60))
     assert out.returncode == 0, out.stderr
     wait_stopped(bus, name)
     assert dist(bus.get(keys.truth(name)).pose, before) > 0.1
@@ -365,14 +365,14 @@ def test_lockstep_stall_timeout_proceeds_and_counts(two_file, tmp_path):
 def test_duration_ends_with_status_0(two_file):
     ep = f"tcp/127.0.0.1:{free_port()}"
     out = subprocess.run(fleet("sim", str(two_file), "--listen", ep, "--duration", "1.0", "--rtf", "0"),
-                         capture_output=True, text=True, timeout=120)
+                         capture_output=True, text=True, timeout=scaled(120))
     assert out.returncode == 0, out.stderr
 
 
 def test_bad_fleet_file_is_status_2(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('[[robots]]\nname = "a b"\npose = [0, 0]\n')
-    out = subprocess.run(fleet("sim", str(bad), "--duration", "1"), capture_output=True, text=True, timeout=60)
+    out = subprocess.run(fleet("sim", str(bad), "--duration", "1"), capture_output=True, text=True, timeout=scaled(60))
     assert out.returncode == 2
     assert "bad.toml:" in out.stderr
 

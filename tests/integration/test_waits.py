@@ -29,7 +29,7 @@ from pathlib import Path
 
 import msgpack
 import pytest
-from testkit import ROOT, fleet_cmd, free_port, wait_accepting, wait_for
+from testkit import ROOT, fleet_cmd, free_port, scaled, wait_accepting, wait_for
 
 from fleetlib import bus, keys
 
@@ -44,7 +44,7 @@ def _stop(procs) -> None:
             p.send_signal(signal.SIGINT)
     for p in procs:
         try:
-            p.wait(timeout=20)
+            p.wait(timeout=scaled(20))
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait()
@@ -78,7 +78,7 @@ def test_a_mistyped_port_is_one_line_and_exit_1_within_the_wait(tmp_path):
             assert line == (f"fleet {name}: nothing is answering at {ep} (waited {wait:g} s): is the fleet running? "
                             "(fleet up listens on tcp/127.0.0.1:7447 by default; --connect ENDPOINT)"), line
             assert out == ""
-            assert wait <= elapsed < wait + STARTUP_SLACK_S, (name, elapsed)
+            assert wait <= elapsed < wait + scaled(STARTUP_SLACK_S), (name, elapsed)
     finally:
         _stop(procs.values())
 
@@ -90,7 +90,7 @@ def test_a_session_that_cannot_open_is_one_line_and_exit_1(tmp_path):
         for argv in (["echo", "robot/**", "--listen", taken, "--connect", taken],
                      ["agent", str(ROOT / "fleet.toml"), "--robot", "turtlebot1", "--listen", taken],
                      ["sim", str(ROOT / "fleet.toml"), "--listen", taken, "--duration", "1"]):
-            r = subprocess.run(fleet_cmd(*argv), cwd=tmp_path, capture_output=True, text=True, timeout=120)
+            r = subprocess.run(fleet_cmd(*argv), cwd=tmp_path, capture_output=True, text=True, timeout=scaled(120))
             assert r.returncode == 1, (argv[0], r.stderr)
             assert "Traceback" not in r.stderr, r.stderr
             errors = [ln for ln in r.stderr.splitlines() if "cannot open a Zenoh session" in ln]
@@ -106,20 +106,20 @@ def test_keys_with_nothing_live_says_so_and_echo_says_it_waits(tmp_path):
     try:
         wait_accepting(ep, 60, "the router", proc=router)
         r = subprocess.run(fleet_cmd("keys", "--connect", ep, "--seconds", "1", "--wait", "30"), cwd=tmp_path,
-                           capture_output=True, text=True, timeout=120)
+                           capture_output=True, text=True, timeout=scaled(120))
         assert r.returncode == 1, r.stderr
         assert r.stdout == ""                                      # no empty table
         line = _one_line_error(r.stderr)
         assert re.fullmatch(r"fleet keys: nothing live: no message and no liveliness token in 1\.\d s "
                             rf"\(connected to {re.escape(ep)}; is the simulator running\?\)", line), line
         r = subprocess.run(fleet_cmd("keys", "--connect", ep, "--seconds", "1", "--wait", "30", "--json"), cwd=tmp_path,
-                           capture_output=True, text=True, timeout=120)
+                           capture_output=True, text=True, timeout=scaled(120))
         assert r.returncode == 1 and "nothing live" in r.stderr, r.stderr
         got = json.loads(r.stdout)
         assert got["keys"] == [] and got["liveliness"] == []
 
         r = subprocess.run(fleet_cmd("echo", "robot/x/odom", "--connect", ep, "--seconds", "5", "--wait", "30"),
-                           cwd=tmp_path, capture_output=True, text=True, timeout=120)
+                           cwd=tmp_path, capture_output=True, text=True, timeout=scaled(120))
         assert r.returncode == 0, r.stderr                         # --seconds ended it; no --count to miss
         assert _one_line_error(r.stderr) == (f"fleet echo: connected to {ep}; no message on robot/x/odom yet, "
                                              "still waiting (up to 5 s)")

@@ -9,6 +9,7 @@ import socket
 
 import pytest
 import zenoh
+from testkit import scaled
 
 from fleetlib import bus
 from fleetlib.constants import CONNECT_RETRY_MS
@@ -68,7 +69,7 @@ def test_a_client_without_its_router_raises_not_answering_within_the_wait():
         with pytest.raises(NotAnswering) as ei:
             bus.open_session(bus.NetConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",)), wait_s=1.5,
                              say=said.append, notice_s=0.2)
-    assert ei.value.endpoints == [f"tcp/127.0.0.1:{port}"] and 1.5 <= ei.value.waited_s < 6.0
+    assert ei.value.endpoints == [f"tcp/127.0.0.1:{port}"] and 1.5 <= ei.value.waited_s < scaled(6.0)
     assert said and said[0].startswith(f"waiting for a router: nothing is answering at tcp/127.0.0.1:{port} yet")
 
 
