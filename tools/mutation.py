@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # module -> the unit tests that exercise it (tests/unit only: no processes)
 MODULES: dict[str, list[str]] = {
     "robot_agent/checkpoint.py": ["tests/unit/test_checkpoint_restore.py"],
-    "robot_agent/models.py": ["tests/unit/test_models.py", "tests/unit/test_gating.py"],
+    "robot_agent/models.py": ["tests/unit/test_models.py", "tests/unit/test_models_contract.py", "tests/unit/test_gating.py"],
     "merger/posterior.py": ["tests/unit/test_posterior.py"],
     "merger/fusion.py": ["tests/unit/test_fusion.py", "tests/unit/test_peer_protocol.py"],
     "merger/exchange.py": ["tests/unit/test_peer_protocol.py"],
@@ -97,6 +97,31 @@ def _results(work: Path, log=None) -> dict[str, str]:
     return {m.group(1): m.group(2).strip() for line in out.splitlines() if (m := LINE.match(line))}
 
 
+_DIFFS = """
+import json, sys
+from mutmut.mutation.diff_apply import find_mutant, get_diff_for_mutant
+out = {}
+for name in json.load(sys.stdin):
+    try:
+        out[name] = get_diff_for_mutant(name, path=find_mutant(name).path)
+    except Exception as e:  # noqa: BLE001 - a diff is for reading, not for the score
+        out[name] = f"(no diff: {e})"
+print(json.dumps(out))
+"""
+
+
+def _diffs(work: Path, names: list[str]) -> dict[str, str]:
+    """The diff of each mutant (what ``mutmut show`` prints), in one process."""
+    if not names:
+        return {}
+    r = subprocess.run([sys.executable, "-c", _DIFFS], cwd=work, env=_env(), input=json.dumps(names),
+                       capture_output=True, text=True)
+    try:
+        return json.loads(r.stdout.strip().splitlines()[-1])
+    except (IndexError, json.JSONDecodeError):
+        return {n: f"(no diff: {r.stderr[-500:]})" for n in names}
+
+
 def run_module(module: str, out: Path, sample: int | None, seed: int, jobs: int) -> dict:
     stem = Path(module).stem
     work = out / "work" / stem
@@ -120,10 +145,9 @@ def run_module(module: str, out: Path, sample: int | None, seed: int, jobs: int)
         counts[status] = counts.get(status, 0) + 1
     ran = sum(v for k, v in counts.items() if k not in ("not checked", "skipped"))
     killed = counts.get("killed", 0) + counts.get("timeout", 0)
-    survivors = {}
-    for name, status in sorted(results.items()):
-        if status not in ("killed", "timeout"):
-            survivors[name] = {"status": status, "diff": _mutmut(work, "show", name, check=False).stdout}
+    alive = sorted(n for n, st in results.items() if st not in ("killed", "timeout"))
+    diffs = _diffs(work, alive)
+    survivors = {n: {"status": results[n], "diff": diffs.get(n, "")} for n in alive}
     report = {
         "module": module, "tests": MODULES[module], "mutants_total": len(_results(work)) if sample else len(results),
         "sample": sample, "seed": seed if sample else None, "counts": counts, "ran": ran, "killed": killed,
