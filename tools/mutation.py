@@ -6,7 +6,7 @@ MODULE is a path below (robot_agent/checkpoint.py) or its stem (checkpoint); def
 them, the small ones first. For each module the script copies the repository (the files git
 knows, committed or not) to OUT/work/<stem>, writes a mutmut configuration there that mutates
 that one module and runs only the module's unit tests (MODULES below), runs ``mutmut run`` and
-reads ``mutmut results``. With ``--sample N`` only N mutants, drawn with a seeded generator from
+reads ``mutmut results`` (``--resume`` continues an interrupted run there). With ``--sample N`` only N mutants, drawn with a seeded generator from
 all of the module's mutants, are run (for the big modules on a loaded machine). It prints one
 line per module and writes OUT/<stem>.json: the counts, the score (killed + timeouts over the
 mutants run), the wall time and, for each surviving mutant, its diff (``mutmut show``).
@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 MODULES: dict[str, list[str]] = {
     "robot_agent/checkpoint.py": ["tests/unit/test_checkpoint_restore.py"],
     "robot_agent/models.py": ["tests/unit/test_models.py", "tests/unit/test_models_contract.py", "tests/unit/test_gating.py"],
-    "merger/posterior.py": ["tests/unit/test_posterior.py"],
+    "merger/posterior.py": ["tests/unit/test_posterior.py", "tests/unit/test_posterior_contract.py"],
     "merger/fusion.py": ["tests/unit/test_fusion.py", "tests/unit/test_peer_protocol.py"],
     "merger/exchange.py": ["tests/unit/test_peer_protocol.py"],
     "fleetlib/config/checks.py": ["tests/unit/test_config.py"],
@@ -122,13 +122,14 @@ def _diffs(work: Path, names: list[str]) -> dict[str, str]:
         return {n: f"(no diff: {r.stderr[-500:]})" for n in names}
 
 
-def run_module(module: str, out: Path, sample: int | None, seed: int, jobs: int) -> dict:
+def run_module(module: str, out: Path, sample: int | None, seed: int, jobs: int, resume: bool = False) -> dict:
     stem = Path(module).stem
     work = out / "work" / stem
     t0 = time.monotonic()
-    _copy_repo(work)
-    (work / "setup.cfg").write_text(_config(module, MODULES[module]))
-    with open(out / f"{stem}.log", "w") as log:
+    if not (resume and (work / "mutants").is_dir()):
+        _copy_repo(work)
+        (work / "setup.cfg").write_text(_config(module, MODULES[module]))
+    with open(out / f"{stem}.log", "a" if resume else "w") as log:
         if sample is None:
             _mutmut(work, "run", "--max-children", str(jobs), log=log)
         else:
@@ -166,6 +167,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--jobs", type=int, default=1, help="mutants run in parallel (default 1)")
     ap.add_argument("--out", default=str(ROOT / "runs" / "mutation"), help="where results go (default runs/mutation)")
+    ap.add_argument("--resume", action="store_true",
+                    help="continue an interrupted run in OUT/work/<stem> (mutants already run keep their result)")
     args = ap.parse_args(argv)
     if shutil.which("mutmut") is None:
         print("tools/mutation.py: mutmut is not installed (pip install -e .[dev])", file=sys.stderr)
@@ -180,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     rc = 0
     for m in mods:
         try:
-            r = run_module(m, out, args.sample, args.seed, args.jobs)
+            r = run_module(m, out, args.sample, args.seed, args.jobs, args.resume)
         except RuntimeError as e:
             print(f"{m:28} failed: {e}", file=sys.stderr)
             rc = 1

@@ -54,6 +54,32 @@ def test_odometry_motion_noise_is_a_random_walk_of_the_per_sample_noise(u):
     np.testing.assert_allclose(R2 - 1e-10 * np.eye(3), 0.5 * (R - 1e-10 * np.eye(3)), rtol=1e-9, atol=1e-20)
 
 
+def test_odometry_motion_noise_defaults_and_short_steps():
+    """Defaults dt = 1 s, 50 Hz; a step shorter than one odometry sample (rate * dt < 1) still
+    divides by rate * dt."""
+    V, u = _V(), (0.4, -0.3)
+    a = models.motion_noise(V, u, ALPHAS, floor=(0.0, 0.0), kind="odometry")
+    b = models.motion_noise(V, u, ALPHAS, floor=(0.0, 0.0), kind="odometry", dt=1.0, odom_rate_hz=50.0)
+    np.testing.assert_array_equal(a, b)
+    v, w = abs(u[0]), abs(u[1])
+    n = 50.0 * 0.01
+    M = np.diag([(ALPHAS[0] * v + ALPHAS[1] * w) ** 2 / n, (ALPHAS[2] * v + ALPHAS[3] * w) ** 2 / n])
+    R = models.motion_noise(V, u, ALPHAS, floor=(0.0, 0.0), kind="odometry", dt=0.01, odom_rate_hz=50.0)
+    np.testing.assert_allclose(R, V @ M @ V.T + 1e-10 * np.eye(3), rtol=1e-12, atol=1e-18)
+
+
+def test_an_odometry_floor_only_adds_variance_in_its_own_channel():
+    """Whatever its exact scaling: a floor on v adds variance along the motion, one on w along
+    the heading; neither removes any."""
+    V, u = _V(), (0.4, -0.3)
+    base = models.motion_noise(V, u, ALPHAS, floor=(0.0, 0.0), kind="odometry")
+    fv = models.motion_noise(V, u, ALPHAS, floor=(0.05, 0.0), kind="odometry")
+    fw = models.motion_noise(V, u, ALPHAS, floor=(0.0, 0.05), kind="odometry")
+    for R in (fv, fw):
+        assert np.linalg.eigvalsh(R - base).min() > -1e-15 and np.trace(R - base) > 1e-8
+    assert fw[2, 2] > base[2, 2] and fv[2, 2] == pytest.approx(base[2, 2], abs=1e-15)
+
+
 def test_unknown_motion_noise_kind_is_refused():
     with pytest.raises(ValueError, match="unknown motion noise kind 'wheels'"):
         models.motion_noise(_V(), (0.1, 0.0), ALPHAS, kind="wheels")
@@ -104,8 +130,8 @@ def test_check_control_refuses(u, dt, needle):
 
 
 def test_check_measurements_accepts_and_converts():
-    out = models.check_measurements([(3, 2, 0), (np.int64(5), 1.5, -0.2)])
-    assert out == [(3, 2.0, 0.0), (5, 1.5, -0.2)]
+    out = models.check_measurements([(3, 2, 0), (np.int64(5), 1.5, -0.2), (6, 0.3, 0.1)])
+    assert out == [(3, 2.0, 0.0), (5, 1.5, -0.2), (6, 0.3, 0.1)]
     assert all(type(j) is int and type(r) is float and type(b) is float for j, r, b in out)
     assert models.check_measurements([]) == []
 
@@ -134,7 +160,24 @@ def test_check_noise_accepts_spd_and_tiny_rounding_asymmetry():
     M = np.array([[0.04, 0.01], [0.01 + 1e-14, 0.02]])
     out = models.check_noise(M, 2, "Q")
     assert out.dtype == float and out.shape == (2, 2)
-    np.testing.assert_array_equal(models.check_noise([[1, 0], [0, 2]], 2, "Q"), [[1.0, 0.0], [0.0, 2.0]])
+    ints = models.check_noise([[1, 0], [0, 2]], 2, "Q")
+    assert ints.dtype == float
+    np.testing.assert_array_equal(ints, [[1.0, 0.0], [0.0, 2.0]])
+
+
+@pytest.mark.parametrize("scale,asym", [(1.0, 1e-7), (1e-6, 1e-11)])
+def test_check_noise_symmetry_is_tight_at_any_scale(scale, asym):
+    """Symmetric to 1e-9 relative (and 1e-12 absolute): an asymmetry of 1e-7 on unit entries,
+    or of 1e-11 on micro-scale ones, is refused."""
+    M = np.array([[2.0, 0.5], [0.5 + asym / scale, 1.0]]) * scale
+    with pytest.raises(ValueError, match="symmetric"):
+        models.check_noise(M, 2, "Q")
+
+
+def test_observe_refuses_a_landmark_on_the_robot():
+    with pytest.raises(ValueError) as ei:
+        models.observe(np.array([1.0, 2.0, 0.3]), np.array([1.0, 2.0 + 1e-7]))
+    assert str(ei.value) == "landmark coincides with the robot position: bearing undefined"
 
 
 @pytest.mark.parametrize("M,n,needle", [
