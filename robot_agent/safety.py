@@ -45,12 +45,13 @@ MEMORY_RANGE_M = 1.2           # only points this near are remembered (the blind
 LANDMARK_MEMORY_S = 60.0       # landmarks stand still: where each was last seen counts this long
 LANDMARK_MARGIN_M = 0.06       # ... as a point grown by its bar's radius and odometry drift
 PEER_NEAR_M = 0.75             # a peer this near (centre to centre) that we do not see blocks us
-PEER_FRESH_S = 0.4             # ... if its report is this recent
-SIGHTING_FRESH_S = 0.4         # our own sighting of a robot counts this long
+PEER_FRESH_S = 1.0             # ... if its report is this recent
+SIGHTING_FRESH_S = 1.0         # our own sighting of a robot counts this long (an overloaded agent skips frames),
+OTHER_SPEED_MPS = 0.3          # ... its disc grown by how far the robot may have moved since
 TRACK_WINDOW_S = 30.0          # correspondences kept for a peer's frame transform
 TRACK_MIN_SPREAD_M = 0.3       # ... which needs points this far apart (else no transform)
 TRACK_MARGIN_M = 0.10          # a tracked peer's disc is grown by this (plus the fit residual)
-TRACK_FRESH_S = 0.5            # a tracked peer's odometry pose counts this long
+TRACK_FRESH_S = 1.5            # a tracked peer's odometry pose counts this long (grown as sightings are)
 FLOOR_TOL_M = 0.05             # a return this much nearer than the floor (plus 3 sigma of noise) is an obstacle
 
 
@@ -211,7 +212,8 @@ class PeerTracker:
             lt = self.latest.get(peer)
             if lt is None or stamp - lt[0] > TRACK_FRESH_S:
                 continue
-            out[peer] = (_apply(T, lt[1][None, :2])[0], TRACK_MARGIN_M + 3.0 * rms)
+            age = max(stamp - lt[0], 0.0)
+            out[peer] = (_apply(T, lt[1][None, :2])[0], TRACK_MARGIN_M + 3.0 * rms + OTHER_SPEED_MPS * age)
         return out
 
 
@@ -313,8 +315,9 @@ class Safety:
             c = 0.0
         robot_ahead = math.inf
         for _, q, age in self.robot_centres():
-            if age <= SIGHTING_FRESH_S and q[0] > 0 and abs(q[1]) < 2 * ROBOT_RADIUS_M + self.cfg.path_margin_m:
-                robot_ahead = min(robot_ahead, float(math.hypot(q[0], q[1])))
+            grow = OTHER_SPEED_MPS * age
+            if age <= SIGHTING_FRESH_S and q[0] > -grow and abs(q[1]) < 2 * ROBOT_RADIUS_M + self.cfg.path_margin_m + grow:
+                robot_ahead = min(robot_ahead, max(float(math.hypot(q[0], q[1])) - grow, 0.0))
         for _, q, unc in self.tracked():
             if q[0] > 0 and abs(q[1]) < 2 * ROBOT_RADIUS_M + self.cfg.path_margin_m + unc:
                 robot_ahead = min(robot_ahead, max(float(math.hypot(q[0], q[1])) - unc, 0.0))
@@ -335,8 +338,8 @@ class Safety:
         length = v * self.cfg.horizon_s + 0.03
         pts = self.obstacle_points()
         pts = pts[np.hypot(pts[:, 0], pts[:, 1]) < length + ROBOT_RADIUS_M + self.cfg.point_margin_m]
-        disc = [(q, 2 * ROBOT_RADIUS_M + self.cfg.robot_margin_m) for _, q, age in self.robot_centres()
-                if age <= SIGHTING_FRESH_S]
+        disc = [(q, 2 * ROBOT_RADIUS_M + self.cfg.robot_margin_m + OTHER_SPEED_MPS * age)
+                for _, q, age in self.robot_centres() if age <= SIGHTING_FRESH_S]
         lm = self._landmarks_here
         lm = lm[np.hypot(lm[:, 0], lm[:, 1]) < length + ROBOT_RADIUS_M + LANDMARK_MARGIN_M + 0.1]
         disc += [(q, ROBOT_RADIUS_M + LANDMARK_MARGIN_M) for q in lm]

@@ -4,7 +4,8 @@ and a crowd in the real simulator (cameras, detector, behaviour, safety; no proc
 Measured before this module (the old stop: nearest valid depth in the image's central
 third, robots sighted within 0.75 m and 0.6 rad): 20 wandering robots in a 10 m field
 (`fleet new -n 20 --world field --landmarks 40 --behavior wander`) had 68 robot-robot and
-23 robot-world contacts in 60 s (10 Hz camera); with it, none. The test below runs a denser,
+23 robot-world contacts in 60 s (10 Hz camera); with it, none; in the field as generated
+now (5 Hz camera) 42 and 23 with the old stop, none with this one. The test below runs a denser,
 smaller crowd (10 robots in 6 m x 6 m, 5 Hz camera, 20 s) with the old stop as the control:
 9 robot-robot and 2 robot-world contacts measured with the old stop, none with this one.
 """
@@ -104,8 +105,11 @@ def test_a_landmark_seen_from_afar_is_remembered_beside_the_robot():
     assert not s.veto(0.2, 1.0)                                    # forgotten after a minute
 
 
-def _crowd(cfg, seconds: float, guarded: bool) -> dict:
-    """Every robot wanders as its agent drives it (detector, behaviour, safety), in-process."""
+def _crowd(cfg, seconds: float, guarded: bool, keep: float = 1.0) -> dict:
+    """Every robot wanders as its agent drives it (detector, behaviour, safety), in-process.
+    ``keep`` < 1: an overloaded agent, which takes only that fraction of its frames (seeded);
+    its robot keeps the last command until the next one or the simulator's command timeout."""
+    drop_rng = np.random.default_rng(11)
     from sim_server.sim import Simulator
 
     sim = Simulator(cfg, cameras=True)
@@ -125,6 +129,8 @@ def _crowd(cfg, seconds: float, guarded: bool) -> dict:
             out = sim.step()
             published = []
             for f in out.frames:
+                if keep < 1.0 and drop_rng.random() > keep:
+                    continue
                 rgb = np.frombuffer(f.rgb, np.uint8).reshape(cc.height, cc.width, 3)
                 dets = detect.detect(rgb, f.depth, cam.fx, cam.fy, cam.cx, cam.cy, targets[f.name], dcfg)
                 s = saf[f.name]
