@@ -262,8 +262,10 @@ class Agent:
             pose = self.core.seif.pose
         cmd = self.behaviour.command(pose, self.clearance, self.robot_ahead_m)
         if cmd is not None and self.safety is not None:
+            # how far simulated time has run past this step's frame (the robot drives on meanwhile)
+            lag = max(0.0, self.last_odom.stamp - self.stamp) if self.last_odom is not None else 0.0
             with self.lock:
-                if self.safety.veto(*cmd):          # the arc ahead is not free: turn only
+                if self.safety.veto(cmd[0], cmd[1], lag):   # the arc ahead is not free: turn only
                     cmd = (0.0, cmd[1])
         if cmd is not None:
             self.pub["cmd"].put(msgs.encode(msgs.CmdVel(stamp=self.stamp, linear=cmd[0], angular=cmd[1])))

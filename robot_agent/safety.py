@@ -325,9 +325,11 @@ class Safety:
             robot_ahead = 0.0
         return (lft, c, rgt), robot_ahead
 
-    def veto(self, v: float, w: float) -> bool:
+    def veto(self, v: float, w: float, latency_s: float = 0.0) -> bool:
         """True when driving (v, w) for ``horizon_s`` would bring the robot's disc within the
-        margins of an obstacle point or a sighted robot (or a near peer we cannot see)."""
+        margins of an obstacle point or a sighted robot (or a near peer we cannot see).
+        ``latency_s``: how much later (simulated time) than the frame the command takes effect;
+        the arc is checked that much further (the robot still drives meanwhile)."""
         self._vetoed = False
         if v <= 0:
             return False
@@ -335,7 +337,7 @@ class Safety:
             self._vetoed = True
             self.vetoes += 1
             return True
-        length = v * self.cfg.horizon_s + 0.03
+        length = v * (self.cfg.horizon_s + 2.0 * max(latency_s, 0.0)) + 0.03
         pts = self.obstacle_points()
         pts = pts[np.hypot(pts[:, 0], pts[:, 1]) < length + ROBOT_RADIUS_M + self.cfg.point_margin_m]
         disc = [(q, 2 * ROBOT_RADIUS_M + self.cfg.robot_margin_m + OTHER_SPEED_MPS * age)

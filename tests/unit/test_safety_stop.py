@@ -21,6 +21,7 @@ from fleet import cli
 from fleetlib import config
 from robot_agent import behaviour, detect, safety
 
+VETO_KNOWS_LATENCY = 1.0
 FX = 80.0 / math.tan(math.radians(28.5))
 CFG = safety.SafetyConfig(fx=FX, cx=80.0, cy=60.0)
 
@@ -105,10 +106,12 @@ def test_a_landmark_seen_from_afar_is_remembered_beside_the_robot():
     assert not s.veto(0.2, 1.0)                                    # forgotten after a minute
 
 
-def _crowd(cfg, seconds: float, guarded: bool, keep: float = 1.0) -> dict:
+def _crowd(cfg, seconds: float, guarded: bool, keep: float = 1.0, latency_s: float = 0.0) -> dict:
     """Every robot wanders as its agent drives it (detector, behaviour, safety), in-process.
     ``keep`` < 1: an overloaded agent, which takes only that fraction of its frames (seeded);
-    its robot keeps the last command until the next one or the simulator's command timeout."""
+    its robot keeps the last command until the next one or the simulator's command timeout.
+    ``latency_s``: a command (and what the agent publishes) takes effect that much simulated
+    time after its frame, as with a busy agent and bus."""
     drop_rng = np.random.default_rng(11)
     from sim_server.sim import Simulator
 
@@ -123,6 +126,8 @@ def _crowd(cfg, seconds: float, guarded: bool, keep: float = 1.0) -> dict:
                                depth_noise_m=cc.depth_noise_m, hfov_rad=math.radians(cc.hfov_deg))
     saf = {r.name: safety.Safety(scfg, tracker=safety.PeerTracker(r.name)) for r in cfg.robots}
     travelled = {r.name: 0.0 for r in cfg.robots}
+    delayed: list[tuple[float, str, float, float]] = []          # (when, robot, v, w)
+    delayed_msgs: list[tuple[float, list]] = []
     last = {n: sim.truth(n) for n in travelled}
     try:
         while sim.t < seconds - 1e-9:
@@ -146,9 +151,16 @@ def _crowd(cfg, seconds: float, guarded: bool, keep: float = 1.0) -> dict:
                     near = [d.range_m for d in dets if d.robot is not None and abs(d.bearing_rad) < 0.6]
                     ahead = min(near) if near else math.inf
                 v, w = beh[f.name].command(np.zeros(3), clr, ahead)
-                if guarded and s.veto(v, w):
+                if guarded and s.veto(v, w, latency_s * VETO_KNOWS_LATENCY):
                     v = 0.0
-                sim.command(f.name, v, w)
+                delayed.append((f.stamp + latency_s, f.name, v, w))
+            delayed_msgs.append((sim.t + latency_s, published))
+            for when, n, v, w in [d for d in delayed if d[0] <= sim.t + 1e-9]:
+                sim.command(n, v, w)
+            delayed = [d for d in delayed if d[0] > sim.t + 1e-9]
+            due = [p for when, p in delayed_msgs if when <= sim.t + 1e-9]
+            delayed_msgs = [(when, p) for when, p in delayed_msgs if when > sim.t + 1e-9]
+            published = [m for p in due for m in p]
             for t, n, pose, sights in published:        # each agent's detections reach the others
                 for m, other in saf.items():
                     if m != n:
