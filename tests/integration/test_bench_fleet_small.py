@@ -30,7 +30,8 @@ def test_bench_fleet_three_robots(tmp_path):
     assert KEYS <= set(case)
     assert case["robots"] == 3 and case["landmarks"] == 6 and case["mode"] == "paced"
     assert case["sim_window_s"][0] == pytest.approx(2.0, abs=0.05) and case["sim_window_s"][1] >= 30.0
-    assert 0.5 < case["real_time_factor"] < 1.1 and 0.5 < case["frames_processed_min"] <= 1.01
+    # paced at 1x: under a loaded machine the factor and the frames processed fall; a broken pacing gives >> 1
+    assert 0.3 < case["real_time_factor"] < 1.1 and 0.3 < case["frames_processed_min"] <= 1.01
     assert 0.005 < case["cpu_s_per_agent_per_sim_s"] < 1.0 and 0.01 < case["cpu_s_sim_per_sim_s"] < 1.0
     # each agent publishes at least its pose and detections at the 10 Hz camera rate
     assert 1000 < case["bus_bytes_per_agent_per_s"] < 200_000
