@@ -262,7 +262,7 @@ def test_step_cost_and_storage_do_not_grow_with_the_map():
     print(b_small / small.n_landmarks, b_large / large.n_landmarks, (b_large - b_small) / 900, empty)
     assert b_small / small.n_landmarks < 1024 and b_large / large.n_landmarks < 1024
     assert 500 < (b_large - b_small) / (large.n_landmarks - small.n_landmarks) < 900
-    assert 4_000 < empty < 7_000
+    assert 4_000 < empty < 12_000        # 9.4 KB since the step keeps its link arrays preallocated (16 landmarks)
 
 
 def _snapshot(f):
