@@ -30,6 +30,7 @@ from datasets import mrclam
 from fleetlib import keys, msgs
 from fleetlib.bus import NetConfig, open_session
 
+from . import settle
 from .dataset_files import write_truth
 from .supervisor import fleet_argv
 
@@ -149,7 +150,6 @@ def run_live(run_dir: str, ds: mrclam.Dataset, args, listen: list[str], connect:
                         ", ".join(k for k in sensor_keys if not pub(k).matching_status.matching), args.agent_timeout)
         wall0 = time.monotonic()
         n_pub = 0
-        last_scan = {n: 0.0 for n in names}
         for t, _o, kind, name, arg in events(ds):
             delay = wall0 + t / args.speed - time.monotonic()
             if delay > 0:
@@ -162,7 +162,6 @@ def run_live(run_dir: str, ds: mrclam.Dataset, args, listen: list[str], connect:
                 pub(keys.odom(name)).put(msgs.encode(m))
             elif kind == "scan":
                 pub(keys.detections(name)).put(msgs.encode(detections_msg(ds, ds.robots[name], arg)))
-                last_scan[name] = t
             elif kind == "clock":
                 pub(keys.SIM_CLOCK).put(msgs.encode(msgs.Clock(stamp=t, real_time_factor=float(args.speed),
                                                                step=int(round(t * CLOCK_HZ)))))
@@ -176,24 +175,11 @@ def run_live(run_dir: str, ds: mrclam.Dataset, args, listen: list[str], connect:
             n_pub += 1
         log.info("replayed %d events in %.1f s", n_pub, time.monotonic() - wall0)
 
-        def caught_up():
-            for n in names:
-                mp = rec.robots[n].map if n in rec.robots else None
-                if mp is None or float(mp.get("stamp", 0.0)) < last_scan[n] - 1.0:
-                    return False
-            return True
-
-        if not _wait(caught_up, 30.0):
-            log.warning("not every agent published a final map")
-
-        def merged_agree():
-            # every agent has fused the same set of posterior versions (merger.consensus: then
-            # their merged maps agree up to frame); the agents' own posteriors no longer change
-            vs = [(rec.robots[n].merged or {}).get("versions") for n in names if n in rec.robots]
-            return len(vs) == len(names) and bool(vs[0]) and all(v == vs[0] for v in vs)
-
-        if len(names) > 1 and not _wait(merged_agree, 30.0):
-            log.warning("the agents' merged maps did not settle on one set of posteriors")
+        # the agents' last maps and merge rounds on the final posteriors (fleet.settle)
+        res = settle.wait(rec, names, 30.0)
+        if not res["settled"]:
+            log.warning("after %.0f s, still waiting for %s", res["seconds"],
+                        "; ".join(f"{n}: {why}" for n, why in res["pending"].items()))
         _wait(lambda: all(rec.robots[n].stats is not None for n in names if n in rec.robots), 3.0)
     except KeyboardInterrupt:
         rc = 130

@@ -41,6 +41,7 @@ from fleetlib.security import OBSERVER, SIM, secure_net
 from .endpoints import choose_listen, free_port
 from .progress import Progress
 from .recorder import DEFAULT_CAMERA_HZ, RunRecorder, fetch_posteriors
+from . import settle
 from .rundir import write_json_atomic
 from .supervisor import GRACE_S, ChildSpec, Signals, Supervisor, fleet_argv
 
@@ -65,6 +66,9 @@ def _parser() -> argparse.ArgumentParser:
     cam.add_argument("--camera-record-all", action="store_true", help="record every camera frame")
     cam.add_argument("--no-camera-record", action="store_true", help="record no camera frames")
     ap.add_argument("--grace", type=float, default=GRACE_S, metavar="S", help="seconds before SIGKILL at shutdown")
+    ap.add_argument("--settle", type=float, default=settle.DEFAULT_TIMEOUT_S, metavar="S",
+                    help="at the end, wall seconds to wait for every agent's last merge round on the final "
+                         f"posteriors (default {settle.DEFAULT_TIMEOUT_S:.0f}; 0: stop at once)")
     ap.add_argument("--agent-timeout", type=float, default=60.0, metavar="S",
                     help="wall seconds to wait for every agent's liveliness before starting the simulator anyway")
     ap.add_argument("--no-report", action="store_true", help="do not build the report at the end")
@@ -179,6 +183,8 @@ class Run:
             self._add_children(sim_ep, hub_ep)
             self._start_agents_then_sim(rec)
             self._supervise(rec, progress)
+            if not self.sig.signum and self.status == 0:
+                self._settle(rec)
             if not self.sig.forced:          # posteriors for the sparsity figures, while the agents are up
                 fetch_posteriors(session, self.names, self.run_dir)
             self._stop_children()
@@ -268,6 +274,18 @@ class Run:
         if self.sig.signum:
             self.reason = f"signal {signal.Signals(self.sig.signum).name}"
             self.status = 128 + self.sig.signum
+
+    def _settle(self, rec: RunRecorder) -> None:
+        """The simulator is done: wait for the agents' last merge rounds (fleet.settle)."""
+        if self.args.settle <= 0:
+            return
+        self.set_status("settling")
+        res = settle.wait(rec, self.names, self.args.settle, stop=lambda: bool(self.sig.signum))
+        self.meta["settle"] = res
+        if not res["settled"] and not self.sig.signum:
+            print(f"fleet up: after {res['seconds']:.0f} s, still waiting for "
+                  + "; ".join(f"{n}: {why}" for n, why in res["pending"].items())
+                  + " (the run directory keeps the merged maps of that moment)", file=sys.stderr)
 
     def _stop_children(self) -> None:
         self.set_status("stopping")

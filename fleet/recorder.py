@@ -82,6 +82,7 @@ class _Robot:
         self.stats: dict | None = None
         self.first_truth: list[float] | None = None
         self.last_truth_stamp = -math.inf
+        self.last_pose_stamp = -math.inf
 
 
 class RunRecorder:
@@ -271,6 +272,7 @@ class RunRecorder:
             if m is not None:
                 r = self._robot(name)
                 r.estimate.append(tum_line(m.stamp, m.pose))
+                r.last_pose_stamp = max(r.last_pose_stamp, m.stamp)
                 r.frame = m.frame
         elif topic == "map":
             m = self._decode(key, data, msgs.Map)

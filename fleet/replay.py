@@ -51,6 +51,7 @@ from robot_agent.core import IDLE_STEP_S
 
 from .endpoints import free_port
 from .progress import Progress
+from . import settle
 from .recorder import RunRecorder, fetch_posteriors, read_mcap
 from .rundir import write_json_atomic
 from .supervisor import ChildSpec, Signals, Supervisor, fleet_argv
@@ -328,11 +329,11 @@ def main(argv: list[str] | None = None) -> int:
                 sup.poll()
                 progress.update(rec.snapshot(), sup)
         if not stop.is_set():
-            # one more map and stats from every agent, then their posteriors
-            t_end = time.monotonic() + 1.5 / max(cfg.slam.map_rate_hz, 0.5) + 1.5
-            while time.monotonic() < t_end and not stop.is_set():
-                sup.poll()
-                stop.wait(0.1)
+            # the agents' last maps and merge rounds on the final posteriors, then their posteriors
+            res = settle.wait(rec, names, settle.DEFAULT_TIMEOUT_S, stop=stop.is_set)
+            if not res["settled"] and not stop.is_set():
+                log.warning("replay: after %.0f s, still waiting for %s", res["seconds"],
+                            "; ".join(f"{n}: {why}" for n, why in res["pending"].items()))
             fetch_posteriors(session, names, rd)
         if sig.signum:
             status, reason = 128 + sig.signum, "interrupted"

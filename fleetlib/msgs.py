@@ -121,6 +121,13 @@ class AgentStats(Msg, kw_only=True):
     merge_rejections: int = 0
     bytes_exchanged: int = 0
     restored_from_checkpoint: bool = False
+    # the end of a run waits until every agent's merge has caught up (fleet.settle):
+    revision: int = -1                  # the revision of the posterior this agent serves now
+    posterior_current: bool = False     # that posterior includes the latest step
+    merge_rounds: int = -1              # merge rounds completed (-1: merging is off)
+    merge_seen: dict[str, int] = {}     # last round: the revision each robot announced (own included)
+    merge_held: dict[str, int] = {}     # last round: the revision of each posterior it merged (own included)
+    merge_due: list[str] = []           # last round: linked peers whose announced revision it does not hold
 
 
 class PeerPose(msgspec.Struct, kw_only=True):

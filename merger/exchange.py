@@ -116,6 +116,20 @@ class PeerBook:
                 out.append(name)
         return out
 
+    def outstanding(self, own_ids, own_frame: str = "") -> tuple[dict[str, int], list[str]]:
+        """(the posterior revision each peer announced, the linked peers whose announced
+        revision is not held yet), rate limits aside: the merge has caught up with what it
+        knows when the second is empty (the run's end waits for that: fleet.settle)."""
+        own = {int(i) for i in own_ids}
+        seen, due = {}, []
+        for name, st in sorted(self.peers.items()):
+            seen[name] = st.revision
+            if not st.ids or not self._linked(name, st, own, own_frame):
+                continue
+            if (st.revision != st.pulled_revision) if st.revision >= 0 else (st.version != st.pulled_version):
+                due.append(name)
+        return seen, due
+
     def posteriors(self) -> dict[str, LocalPosterior]:
         return {n: st.posterior for n, st in sorted(self.peers.items()) if st.posterior is not None}
 

@@ -140,6 +140,8 @@ class Agent:
         self._post_steps = -1
         self.bytes_sent = 0
         self.merged_with: list[str] = []
+        # the last merge round, for the run's end (fleet.settle): rounds, seen, held, due
+        self.merge_round: tuple[int, dict, dict, list] = (0 if merge else -1, {}, {}, [])
         # the Zenoh side, set by start()
         self.session = None
         self.subs: list = []
@@ -409,12 +411,14 @@ class Agent:
                 step_ms_median=float(np.median(steps) * 1e3) if steps else 0.0,
                 merges=self.peers.merges, merge_rejections=self.peers.rejections,
                 bytes_exchanged=self.peers.bytes_received + self.bytes_sent,
-                restored_from_checkpoint=self.restored)
+                restored_from_checkpoint=self.restored, revision=self.post_revision,
+                posterior_current=self.posterior_cache is not None and self._post_steps == st.steps,
+                merge_rounds=self.merge_round[0], merge_seen=dict(self.merge_round[1]),
+                merge_held=dict(self.merge_round[2]), merge_due=list(self.merge_round[3]))
         self.pub["stats"].put(msgs.encode(msg))
 
     # ----------------------------------------------------------------- merge
     def _merge_loop(self) -> None:
-        from merger.fusion import to_merged_msg
         from merger.posterior import from_msg
 
         last_pub = -1e9
@@ -458,25 +462,52 @@ class Agent:
                 nbytes = self.peers.bytes_received + self.bytes_sent
             if own is None:
                 continue
+            seen, due = self._round_inputs(own, held)
             # the consensus is computed outside the lock (the filter keeps stepping meanwhile),
             # on the snapshot taken under it; it is recomputed only when the set of posterior
             # versions held has changed
             fused, changed = self.peers.merge(own, held)
-            if fused is None:
-                why = dict(self.peers.last_failures)
-                if why and why != self._last_why:
-                    log.info("no merge this round: %s", "; ".join(f"{k}: {v}" for k, v in why.items()))
-                    self._last_why = why
-                continue
-            self._last_why = None
-            if changed and set(fused.excluded) != self._last_excluded:
-                if fused.excluded:   # logged when the set changes (the reasons' figures change every merge)
-                    log.info("not fused: %s", "; ".join(f"{k}: {v}" for k, v in sorted(fused.excluded.items())))
-                self._last_excluded = set(fused.excluded)
-            if changed or now - last_pub >= 2.0:
-                self.merged_with = list(fused.merged_with)
-                self.pub["merged"].put(msgs.encode(to_merged_msg(fused, stamp=stamp, bytes_exchanged=nbytes)))
-                last_pub = now
+            last_pub = self._publish_merged(fused, changed, stamp, nbytes, now, last_pub)
+            self._end_round(own, held, seen, due)    # after the merged map it produced
+
+    def _publish_merged(self, fused, changed: bool, stamp: float, nbytes: int, now: float, last_pub: float) -> float:
+        """Publish the round's merged map (when it changed, and every 2 s); the new last_pub."""
+        from merger.fusion import to_merged_msg
+
+        if fused is None:
+            why = dict(self.peers.last_failures)
+            if why and why != self._last_why:
+                log.info("no merge this round: %s", "; ".join(f"{k}: {v}" for k, v in why.items()))
+                self._last_why = why
+            return last_pub
+        self._last_why = None
+        if changed and set(fused.excluded) != self._last_excluded:
+            if fused.excluded:   # logged when the set changes (the reasons' figures change every merge)
+                log.info("not fused: %s", "; ".join(f"{k}: {v}" for k, v in sorted(fused.excluded.items())))
+            self._last_excluded = set(fused.excluded)
+        if changed or now - last_pub >= 2.0:
+            self.merged_with = list(fused.merged_with)
+            self.pub["merged"].put(msgs.encode(to_merged_msg(fused, stamp=stamp, bytes_exchanged=nbytes)))
+            return now
+        return last_pub
+
+    def _round_inputs(self, own, held: dict) -> tuple[dict, list]:
+        with self.lock:
+            seen, due = self.peers.outstanding(own.ids, own.frame)
+        seen[self.name] = self.post_revision
+        return seen, due
+
+    def _end_round(self, own, held: dict, seen: dict, due: list) -> None:
+        """Record the round; a new state of the inputs is told at once (the run's end waits on it)."""
+        held_v = {self.name: int(own.version), **{p: int(q.version) for p, q in held.items() if p != self.name}}
+        with self.lock:
+            new = (seen, held_v, due) != self.merge_round[1:]
+            self.merge_round = (self.merge_round[0] + 1, seen, held_v, due)
+        if new:
+            try:
+                self._publish_stats()
+            except Exception as e:  # noqa: BLE001 - a Zenoh error must not stop the merge thread
+                log.debug("stats after a merge round: %s", e)
 
     def _say_what_it_waits_for(self, t0: float) -> None:
         """Until the first sensor message: after NOTICE_S (then every REMIND_S) log that the

@@ -31,6 +31,13 @@ def test_seed_fleet_then_eval_json_with_the_batch(tmp_path):
                                  f"tcp/127.0.0.1:{free_port()}", "--run-dir", str(run)),
                        capture_output=True, text=True, timeout=scaled(300))
     assert p.returncode == 0, p.stderr[-3000:]
+    # the run ends once both agents merged both final posteriors (fleet.settle), however fast
+    # the 30 simulated seconds went by
+    assert json.loads((run / "run.json").read_text())["settle"]["settled"] is True
+    for n in ("turtlebot1", "turtlebot2"):
+        mg = json.loads((run / "robots" / n / "merged.json").read_text())
+        st = json.loads((run / "robots" / n / "stats.json").read_text())
+        assert mg["versions"] == st["merge_held"] and st["merge_due"] == []
     p = subprocess.run(fleet_cmd("eval", str(run), "--json", "--no-plots", "--batch"),
                        capture_output=True, text=True, timeout=scaled(300))
     assert p.returncode == 0, p.stderr[-3000:]
