@@ -23,6 +23,11 @@ OPEN_WAIT_S = 30.0
 NOTICE_S = 3.0
 INSPECT_WAIT_S = 5.0
 
+# Merging (robot_agent.node): an agent whose sensors have been silent this long (wall
+# seconds: a run's end, a paused replay) runs a merge round at every wait, with every newer
+# posterior, instead of one per slam.merge_period_s of simulated time.
+IDLE_WALL_S = 1.0
+
 # The words some fleet-file fields take (docs/interfaces.md, "Fleet file").
 BEHAVIORS = ("waypoints", "spin", "wander", "teleop")
 INITIAL_POSES = ("known", "unknown")

@@ -63,8 +63,8 @@ from fleetlib.errors import GeometryError, MergeError
 from fleetlib.se2 import compose, inverse, rot, wrap_angle
 
 from . import joint
-from .fusion import FusedMap, transform_information
-from .posterior import LocalPosterior, Solver, check_frame
+from .fusion import FusedMap, slices_layout, transform_dense, transform_information
+from .posterior import DENSE_MAX, LocalPosterior, Solver, check_frame
 
 J2 = joint.J2
 
@@ -229,14 +229,19 @@ def _fuse(preps: list[Prepared], T: dict, s2: dict, Sigma_theta: np.ndarray, fra
         for i in g:
             # covariance intersection with equal weights inside a group of dependent posteriors
             weight[i] = 1.0 / len(g)
+    dense = n <= DENSE_MAX
     rows, cols, vals = [], [], []
+    Od = np.zeros((n, n)) if dense else None
     xi = np.zeros(n)
     B = np.zeros((n, 3 * len(preps)))
     for i, p in enumerate(preps):
         post = p.post
         Ti = np.asarray(T[post.robot], dtype=float)
         # Omega_i' = A Omega A^T,  xi_i' = A xi + Omega_i' Tvec   (fusion.transform_information, E8)
-        Om_t, xi_t = transform_information(post.Omega, post.xi, Ti)
+        if dense:
+            Om_t, xi_t = transform_dense(post.Omega, post.xi, Ti)
+        else:
+            Om_t, xi_t = transform_information(post.Omega, post.xi, Ti)
         w = weight[i] / s2[post.robot]
         target = [slices[("robot", post.robot)].start + r for r in range(3)]
         for j in post.ids:
@@ -245,18 +250,26 @@ def _fuse(preps: list[Prepared], T: dict, s2: dict, Sigma_theta: np.ndarray, fra
         target = np.asarray(target, dtype=np.int64)
         # Omega = sum_i M_i^T Omega_i' M_i,  xi = sum_i M_i^T xi_i'   (E9, exact collapse; M_i maps the
         # origin's variables to the fused ones, so M_i^T X M_i is X with rows and columns renamed)
-        C = Om_t.tocoo()
-        rows.append(target[C.row])
-        cols.append(target[C.col])
-        vals.append(w * C.data)
-        np.add.at(xi, target, w * xi_t)
+        if dense:
+            Od[np.ix_(target, target)] += w * Om_t       # the targets of one origin are distinct
+        else:
+            C = Om_t.tocoo()
+            rows.append(target[C.row])
+            cols.append(target[C.col])
+            vals.append(w * C.data)
+        xi[target] += w * xi_t
         mu_t = rotation_apply(np.asarray(p.mu, dtype=float), Ti)
         G = _state_jacobian(mu_t, Ti[:2])
         # B_i = M_i^T Omega_i' G_i  (so that d mu / d theta_i = Omega^-1 B_i)
-        np.add.at(B[:, 3 * i:3 * i + 3], target, w * (Om_t @ G))
-    Omega = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
-    Omega = sp.csr_matrix(0.5 * (Omega + Omega.T))
-    solver = Solver(Omega)
+        B[target, 3 * i:3 * i + 3] += w * (Om_t @ G)
+    if dense:
+        Od = 0.5 * (Od + Od.T)
+        Omega = sp.csr_matrix(Od)
+        solver = Solver(Od)
+    else:
+        Omega = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+        Omega = sp.csr_matrix(0.5 * (Omega + Omega.T))
+        solver = Solver(Omega)
     # mu = Omega^-1 xi
     mu = solver.mean(xi)
     # K = Omega^-1 B  (3M sparse solves)
@@ -377,10 +390,7 @@ def view(cons: Consensus, self_name: str, own: Prepared | None = None) -> FusedM
             m[2] = wrap_angle(mean[2] - T_a[2])
         return m, 0.5 * (C + C.T)
 
-    landmarks = {}
-    for key in cons.slices:
-        if key[0] == "landmark":
-            landmarks[key[1]] = express(key, cons.mu[cons.slices[key]], False)
+    landmarks = _express_landmarks(cons, world, Ra, ta, E_cols, Sa)
     poses = {nm: express(("robot", nm), cons.mu[cons.slices[("robot", nm)]], True) for nm in cons.included}
     if self_name in poses:
         pose, pose_cov = poses.pop(self_name)
@@ -399,13 +409,43 @@ def view(cons: Consensus, self_name: str, own: Prepared | None = None) -> FusedM
     if world:
         Omega, xi, mu = cons.Omega, cons.xi, cons.mu
     else:
-        Omega, xi = transform_information(cons.Omega, cons.xi, T_self_canon)
+        Omega, xi = transform_information(cons.Omega, cons.xi, T_self_canon, slices_layout(cons.slices))
         mu = rotation_apply_all(cons.mu, cons.slices, T_self_canon)
     frame = own_frame if own_post is not None else cons.frame
     return FusedMap(robot=self_name, frame=frame, pose=pose, pose_cov=pose_cov, peer_poses=poses,
                     landmarks=landmarks, merged_with=tuple(nm for nm in cons.included if nm != self_name),
                     T_self_peer=T_self_peer, Omega=sp.csr_matrix(Omega), xi=np.asarray(xi), mu=mu,
                     slices=dict(cons.slices), versions=dict(cons.versions), excluded=dict(cons.excluded))
+
+
+def _express_landmarks(cons: Consensus, world: bool, Ra, ta, E_cols, Sa) -> dict:
+    """``view``'s ``express`` for every landmark at once (the same formulas, vectorised)."""
+    keys = [k for k in cons.slices if k[0] == "landmark"]
+    if not keys:
+        return {}
+    starts = np.array([cons.slices[k].start for k in keys])
+    idx = np.stack([starts, starts + 1], axis=1)                        # (L, 2)
+    means = cons.mu[idx]                                                # (L, 2)
+    Kl = cons.K[idx]                                                    # (L, 2, 3M)
+    base = np.stack([cons.base_cov[k] for k in keys])                   # (L, 2, 2)
+    if world:
+        C = base + Kl @ cons.Sigma_theta @ np.swapaxes(Kl, 1, 2)
+        C = 0.5 * (C + np.swapaxes(C, 1, 2))
+        return {k[1]: (means[i].copy(), C[i]) for i, k in enumerate(keys)}
+    # E = [I, J (m - t_a)] per landmark
+    E = np.zeros((len(keys), 2, 3))
+    E[:, 0, 0] = E[:, 1, 1] = 1.0
+    E[:, :, 2] = (means - ta) @ J2.T
+    if E_cols is not None:
+        Kl = Kl.copy()
+        Kl[:, :, E_cols] -= E
+        C = base + Kl @ cons.Sigma_theta @ np.swapaxes(Kl, 1, 2)
+    else:
+        C = base + Kl @ cons.Sigma_theta @ np.swapaxes(Kl, 1, 2) + E @ Sa @ np.swapaxes(E, 1, 2)
+    C = Ra.T @ C @ Ra
+    C = 0.5 * (C + np.swapaxes(C, 1, 2))
+    m = (means - ta) @ Ra                                               # R_a^T (m - t_a), row-wise
+    return {k[1]: (m[i], C[i]) for i, k in enumerate(keys)}
 
 
 def rotation_apply_all(mu: np.ndarray, slices: dict, T) -> np.ndarray:

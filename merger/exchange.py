@@ -8,7 +8,9 @@ serves now). ``PeerBook.peers_to_pull`` says whose posterior to query now:
   list, or with another known peer's list (a chain: robots that share no landmark still merge
   through a common peer); a world-frame peer (known start poses) is linked by one landmark;
 - when its announced revision differs from the one held (scheduling driven by version
-  changes), never more often than ``min_interval_s``; a peer that announces no revision (an
+  changes), never more often than ``min_interval_s``; between the node's refresh rounds
+  (``slam.merge_refresh_s``) only when its correspondence list changed too (new landmarks):
+  a posterior that only sharpened waits for the next refresh; a peer that announces no revision (an
   older agent) is re-pulled every ``refresh_s``, one whose reply failed after ``retry_s``.
 
 ``PeerBook.merge`` runs merger.consensus on the set of latest posteriors held (own included):
@@ -100,7 +102,9 @@ class PeerBook:
             return True
         return any(len(st.ids & o.ids) >= self.min_common for n, o in self.peers.items() if n != name)
 
-    def peers_to_pull(self, own_ids, now: float, own_frame: str = "") -> list[str]:
+    def peers_to_pull(self, own_ids, now: float, own_frame: str = "", refresh: bool = True) -> list[str]:
+        """``refresh`` False: only peers whose correspondence list changed since their posterior
+        was pulled (new landmarks), or never pulled; True: every peer with a newer revision."""
         own = {int(i) for i in own_ids}
         out = []
         for name, st in sorted(self.peers.items()):
@@ -110,6 +114,8 @@ class PeerBook:
                 continue
             if st.revision >= 0:
                 due = st.revision != st.pulled_revision
+                if due and not refresh:
+                    due = st.posterior is None or st.version != st.pulled_version
             else:  # an agent that does not announce revisions: its list version, or a refresh
                 due = st.version != st.pulled_version or now - st.pulled_at >= self.refresh_s
             if due:

@@ -50,13 +50,35 @@ def rotation_blocks(n: int, alpha: float) -> sp.csr_matrix:
     """A = blockdiag([R_alpha 0; 0 1], R_alpha, R_alpha, ...) for a state of size n = 3 + 2N."""
     c, s = math.cos(alpha), math.sin(alpha)
     N = (n - 3) // 2
-    rows, cols, vals = [0, 0, 1, 1, 2], [0, 1, 0, 1, 2], [c, -s, s, c, 1.0]
-    for k in range(N):
-        i = 3 + 2 * k
-        rows += [i, i, i + 1, i + 1]
-        cols += [i, i + 1, i, i + 1]
-        vals += [c, -s, s, c]
+    i = 3 + 2 * np.arange(N)
+    rows = np.concatenate([[0, 0, 1, 1, 2], np.stack([i, i, i + 1, i + 1], axis=1).reshape(-1)])
+    cols = np.concatenate([[0, 1, 0, 1, 2], np.stack([i, i + 1, i, i + 1], axis=1).reshape(-1)])
+    vals = np.concatenate([[c, -s, s, c, 1.0], np.tile([c, -s, s, c], N)])
     return sp.csr_matrix((vals, (rows, cols)), shape=(n, n))
+
+
+def single_layout(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(first index of every position, every heading index) of a local state: pose, landmarks."""
+    return np.r_[0, np.arange(3, n, 2)].astype(np.int64), np.array([2], dtype=np.int64)
+
+
+def slices_layout(slices: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The same for a fused state laid out by ``slices`` (("robot", name) / ("landmark", id))."""
+    xs = np.array(sorted(s.start for s in slices.values()), dtype=np.int64)
+    hs = np.array(sorted(s.start + 2 for k, s in slices.items() if k[0] == "robot"), dtype=np.int64)
+    return xs, hs
+
+
+def rotate_rows(X: np.ndarray, alpha: float, xs: np.ndarray) -> np.ndarray:
+    """A X for a dense X (A rotates every position pair (i, i+1), i in ``xs``; headings stay)."""
+    c, s = math.cos(alpha), math.sin(alpha)
+    out = np.array(X, dtype=float, copy=True)
+    out[xs] = c * X[xs] - s * X[xs + 1]
+    out[xs + 1] = s * X[xs] + c * X[xs + 1]
+    return out
+
+
+DENSE_TRANSFORM_MAX = 600    # a state up to this size is transformed dense (much faster when small)
 
 
 def shift_vector(n: int, T) -> np.ndarray:
@@ -79,14 +101,48 @@ def transform_posterior(post: LocalPosterior, T_self_peer) -> tuple[sp.csr_matri
     return transform_information(post.Omega, post.xi, T_self_peer)
 
 
-def transform_information(Omega: sp.spmatrix, xi: np.ndarray, T) -> tuple[sp.csr_matrix, np.ndarray]:
+def transform_information(Omega: sp.spmatrix, xi: np.ndarray, T, layout=None) -> tuple[sp.csr_matrix, np.ndarray]:
+    """(Omega', xi') of a state moved by T: every position p -> R p + t, every heading + alpha.
+    ``layout``: (position starts, heading indices), default a local state's (single_layout)."""
     n = Omega.shape[0]
-    A = rotation_blocks(n, float(T[2]))
+    xs, hs = single_layout(n) if layout is None else layout
+    a = float(T[2])
+    # Tvec = (t_x, t_y) at every position, alpha at every heading (seif.md E8)
+    tvec = np.zeros(n)
+    tvec[xs], tvec[xs + 1], tvec[hs] = float(T[0]), float(T[1]), a
+    if n <= DENSE_TRANSFORM_MAX:
+        Od, xi_t = transform_dense(Omega, xi, T, (xs, hs))
+        return sp.csr_matrix(Od), xi_t
+    A = rotation_matrix(n, a, xs)
     # Omega^{j->k} = A Omega^j A^T   (Figure C.1 line 4; seif.md section 7)
     Omega_t = sp.csr_matrix(A @ Omega @ A.T)
-    # xi^{j->k} = A xi^j + Omega^{j->k} Tvec   (seif.md E8, Kabsch form of Figure C.1 line 5)
-    xi_t = A @ xi + Omega_t @ shift_vector(n, T)
+    xi_t = A @ xi + Omega_t @ tvec
     return Omega_t, xi_t
+
+
+def transform_dense(Omega, xi: np.ndarray, T, layout=None) -> tuple[np.ndarray, np.ndarray]:
+    """transform_information with a dense Omega' (the fast form for small states)."""
+    n = Omega.shape[0]
+    xs, hs = single_layout(n) if layout is None else layout
+    a = float(T[2])
+    tvec = np.zeros(n)
+    tvec[xs], tvec[xs + 1], tvec[hs] = float(T[0]), float(T[1]), a
+    # Omega^{j->k} = A Omega^j A^T: A applied to the rows, then to the columns
+    Od = Omega.toarray() if sp.issparse(Omega) else np.asarray(Omega, dtype=float)
+    Od = rotate_rows(rotate_rows(Od, a, xs).T, a, xs).T
+    Od = 0.5 * (Od + Od.T)
+    # xi^{j->k} = A xi^j + Omega^{j->k} Tvec   (seif.md E8, Kabsch form of Figure C.1 line 5)
+    return Od, rotate_rows(np.asarray(xi, dtype=float), a, xs) + Od @ tvec
+
+
+def rotation_matrix(n: int, alpha: float, xs: np.ndarray) -> sp.csr_matrix:
+    """A of ``rotate_rows``, sparse: R_alpha on every position pair, 1 elsewhere."""
+    c, s = math.cos(alpha), math.sin(alpha)
+    other = np.setdiff1d(np.arange(n), np.concatenate([xs, xs + 1]))
+    rows = np.concatenate([np.stack([xs, xs, xs + 1, xs + 1], axis=1).reshape(-1), other])
+    cols = np.concatenate([np.stack([xs, xs + 1, xs, xs + 1], axis=1).reshape(-1), other])
+    vals = np.concatenate([np.tile([c, -s, s, c], len(xs)), np.ones(len(other))])
+    return sp.csr_matrix((vals, (rows, cols)), shape=(n, n))
 
 
 def transform_posterior_book(post: LocalPosterior, T_self_peer) -> tuple[sp.csr_matrix, np.ndarray]:

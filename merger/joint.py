@@ -215,12 +215,19 @@ class _Problem:
         self.prior_scale_common = 1.0
         self.Pinv = np.array([np.linalg.inv(np.asarray(mp.prior_cov, float)) if mp.prior_cov is not None else np.zeros((3, 3))
                               for mp in maps])
+        K = len(self.om)
+        # sums over the observations of each map / of each landmark, as one-hot products
+        self.Sm = np.zeros((self.M, K))
+        self.Sm[self.om, np.arange(K)] = 1.0
+        self.Sl = np.zeros((self.nL, K))
+        self.Sl[self.ol, np.arange(K)] = 1.0
+        self.hrows = 3 * self.om[:, None] + np.arange(3)          # (K, 3): an observation's theta rows
 
     # e_k = p_k - R_i^T (m_l - t_i) for observation k = (map i, landmark l)
     def residuals(self, theta, m):
         Rt = _rt(theta[self.om, 2])
         d = m[self.ol] - theta[self.om, :2]
-        e = self.p - np.einsum("kij,kj->ki", Rt, d)
+        e = self.p - (Rt @ d[:, :, None])[:, :, 0]
         return e, Rt, d
 
     def prior_residuals(self, theta):
@@ -230,41 +237,39 @@ class _Problem:
 
     def cost(self, theta, m, s2, k2) -> float:
         e, _, _ = self.residuals(theta, m)
-        c = float(np.sum(np.einsum("ki,kij,kj->k", e, self.Ci, e) / s2[self.om]))
+        c = float(np.sum(np.sum(e * (self.Ci @ e[:, :, None])[:, :, 0], axis=1) / s2[self.om]))
         ep = self.prior_residuals(theta)
-        c += float(np.sum(np.einsum("ki,kij,kj->k", ep, self.Pinv, ep)[self.has_prior] / k2[self.has_prior]))
+        c += float(np.sum(np.sum(ep * (self.Pinv @ ep[:, :, None])[:, :, 0], axis=1)[self.has_prior]
+                          / k2[self.has_prior]))
         return c
 
     def normal(self, theta, m, s2, k2):
         """Reduced normal equations: (H_red, g_red, pieces for the back substitution)."""
         M, nL = self.M, self.nL
+        K = len(self.om)
         e, Rt, d = self.residuals(theta, m)
         W = self.Ci / s2[self.om][:, None, None]
         # de/dt = R^T, de/dalpha = R^T J (m - t), de/dm = -R^T
-        Aa = np.einsum("kij,kj->ki", Rt, d @ J2.T)
+        Aa = (Rt @ (d @ J2.T)[:, :, None])[:, :, 0]
         Ath = np.concatenate([Rt, Aa[:, :, None]], axis=2)            # (K, 2, 3)
         WAth = W @ Ath
-        Htt = np.zeros((M, 3, 3))
-        np.add.at(Htt, self.om, np.einsum("kia,kib->kab", Ath, WAth))
-        gt = np.zeros((M, 3))
-        np.add.at(gt, self.om, np.einsum("kia,ki->ka", WAth, e))
+        WAthT = np.swapaxes(WAth, 1, 2)                              # (K, 3, 2)
+        Htt = (self.Sm @ (np.swapaxes(Ath, 1, 2) @ WAth).reshape(K, 9)).reshape(M, 3, 3)
+        gt = self.Sm @ (WAthT @ e[:, :, None])[:, :, 0]
         # H_theta_m = A_th^T W A_m = -(W A_th)^T R^T ; H_mm = R W R^T ; g_m = -(R W e)
-        Htm_k = -np.einsum("kia,kij->kaj", WAth, Rt)                 # (K, 3, 2)
-        R = np.swapaxes(Rt, 1, 2)
-        Hmm = np.zeros((nL, 2, 2))
-        np.add.at(Hmm, self.ol, R @ W @ Rt)
-        gm = np.zeros((nL, 2))
-        np.add.at(gm, self.ol, -np.einsum("kij,kj->ki", R @ W, e))
+        Htm_k = -(WAthT @ Rt)                                         # (K, 3, 2)
+        RW = np.swapaxes(Rt, 1, 2) @ W
+        Hmm = (self.Sl @ (RW @ Rt).reshape(K, 4)).reshape(nL, 2, 2)
+        gm = -(self.Sl @ (RW @ e[:, :, None])[:, :, 0])
         ep = self.prior_residuals(theta)
         hp = self.has_prior
         Wp = self.Pinv / k2[:, None, None]
         Htt[hp] += Wp[hp]
-        gt[hp] += np.einsum("kab,kb->ka", Wp[hp], ep[hp])
+        gt[hp] += (Wp[hp] @ ep[hp][:, :, None])[:, :, 0]
         Hmm_inv = np.linalg.inv(Hmm)
         Htm = np.zeros((3 * M, nL, 2))
-        rows = 3 * self.om[:, None] + np.arange(3)
-        np.add.at(Htm, (rows, self.ol[:, None]), Htm_k)
-        B = np.einsum("alj,ljk->alk", Htm, Hmm_inv)                  # H_theta_m H_mm^-1
+        Htm[self.hrows, self.ol[:, None]] = Htm_k                     # one observation per (map, landmark)
+        B = (Htm[:, :, None, :] @ Hmm_inv[None])[:, :, 0, :]          # H_theta_m H_mm^-1
         Hbd = np.zeros((3 * M, 3 * M))
         for i in range(M):
             Hbd[3 * i:3 * i + 3, 3 * i:3 * i + 3] = Htt[i]
@@ -297,8 +302,10 @@ class _Problem:
         # Sigma_tm = -Sigma_t H_tm H_mm^-1 ; Sigma_mm = H_mm^-1 + (H_mm^-1 H_mt) Sigma_t (H_tm H_mm^-1)
         Stm = -St @ Bf
         Smm = Bf.T @ St @ Bf
-        for l in range(nL):
-            Smm[2 * l:2 * l + 2, 2 * l:2 * l + 2] += Hmm_inv[l]
+        d = 2 * np.arange(nL)
+        for a in range(2):
+            for b in range(2):
+                Smm[d + a, d + b] += Hmm_inv[:, a, b]
         return St, Stm, 0.5 * (Smm + Smm.T)
 
 
@@ -472,15 +479,12 @@ def _with_frame_uncertainty(St: np.ndarray, theta: np.ndarray, maps: list[MapInp
         St[3 * i:3 * i + 3, 3 * i:3 * i + 3] += Ji @ np.asarray(maps[i].frame_cov, float) @ Ji.T
     if gauge is not None and maps[gauge].frame_cov is not None:
         Fg = np.asarray(maps[gauge].frame_cov, float)
-        Jl = {}
-        for i in range(len(maps)):
-            if i != gauge:
-                J = np.eye(3)
-                J[0, 2], J[1, 2] = -theta[i, 1], theta[i, 0]
-                Jl[i] = J
-        for i in Jl:
-            for j in Jl:
-                St[3 * i:3 * i + 3, 3 * j:3 * j + 3] += Jl[i] @ Fg @ Jl[j].T
+        others = np.array([i for i in range(len(maps)) if i != gauge], dtype=np.int64)
+        J = np.tile(np.eye(3), (len(others), 1, 1))
+        J[:, 0, 2], J[:, 1, 2] = -theta[others, 1], theta[others, 0]
+        Jst = J.reshape(-1, 3)                                   # the J_ref,i stacked
+        idx = (3 * others[:, None] + np.arange(3)).reshape(-1)
+        St[np.ix_(idx, idx)] += Jst @ Fg @ Jst.T                  # every block J_ref,i F_ref J_ref,j^T
     return 0.5 * (St + St.T)
 
 

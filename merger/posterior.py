@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.linalg as sla
 import scipy.sparse.linalg as spla
 
 from fleetlib import msgs
@@ -215,26 +216,53 @@ def encoded_size(post: LocalPosterior) -> int:
 # ---------------------------------------------------------------------------------------------
 # Exact mean and marginals (sparse solves), shared by align and fusion.
 
-class Solver:
-    """Sparse LU of a symmetric positive definite Omega, for mean and block marginals."""
+DENSE_MAX = 1500    # a state of at most this size is factored dense (faster than sparse below it)
 
-    def __init__(self, Omega: sp.spmatrix):
+
+class Solver:
+    """Cholesky (dense, up to DENSE_MAX) or sparse LU of a symmetric positive definite Omega,
+    for the exact mean and block marginals. A dense factorisation that finds Omega not
+    positive definite falls back to the sparse LU, so both paths accept the same matrices."""
+
+    def __init__(self, Omega):
+        self.n = Omega.shape[0]
+        self.cho = None
+        self._inv = None
+        if self.n <= DENSE_MAX:
+            A = Omega.toarray() if sp.issparse(Omega) else np.asarray(Omega, dtype=float)
+            try:
+                self.cho = sla.cho_factor(A, lower=True, check_finite=False)
+                return
+            except (np.linalg.LinAlgError, ValueError):
+                self.cho = None
         try:
             self.lu = spla.splu(sp.csc_matrix(Omega))
         except RuntimeError as e:
             raise MergeError(f"information matrix is singular: {e}") from None
-        self.n = Omega.shape[0]
 
     def solve(self, B: np.ndarray) -> np.ndarray:
         """Omega^-1 B for a vector or a matrix of right-hand sides."""
-        return self.lu.solve(np.asarray(B, dtype=float))
+        B = np.asarray(B, dtype=float)
+        if self.cho is not None:
+            return sla.cho_solve(self.cho, B, check_finite=False)
+        return self.lu.solve(B)
 
     def mean(self, xi: np.ndarray) -> np.ndarray:
         # mu = Omega^-1 xi   (seif.md section 7: one exact sparse solve for mu)
         return self.solve(xi)
 
+    def inverse(self) -> np.ndarray:
+        """Sigma = Omega^-1, dense (dense factorisations only; computed once)."""
+        if self._inv is None:
+            S = self.solve(np.eye(self.n))
+            self._inv = 0.5 * (S + S.T)
+        return self._inv
+
     def marginals(self, starts: list[int], sizes: list[int], chunk_cols: int = 256) -> list[np.ndarray]:
         """Diagonal blocks Sigma[s:s+k, s:s+k] of Sigma = Omega^-1, solving only their columns."""
+        if self.cho is not None and 4 * sum(sizes) >= self.n:
+            S = self.inverse()
+            return [S[s:s + k, s:s + k].copy() for s, k in zip(starts, sizes)]
         out: list[np.ndarray] = []
         cols: list[int] = []
         spans: list[tuple[int, int]] = []

@@ -54,7 +54,7 @@ from fleetlib import config as fconfig
 from fleetlib import keys, msgs
 from fleetlib.bus import (REMIND_S, DropCounter, NetConfig, answering, connect_endpoints, net_from_args, open_session,
                           payload_bytes, sender_of)
-from fleetlib.constants import NOTICE_S
+from fleetlib.constants import IDLE_WALL_S, NOTICE_S
 from fleetlib.errors import BusError, ConfigError, MergeError, MessageError
 from fleetlib.security import secure_net
 
@@ -73,7 +73,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--identity", default=None, metavar="NAME",
                     help="with [security] mode = \"mtls\": whose certificate the session presents (default: the robot)")
     ap.add_argument("--state-dir", default=None, help="where checkpoints live (default: none kept)")
-    ap.add_argument("--checkpoint-s", type=float, default=2.0, help="seconds between checkpoints")
+    ap.add_argument("--checkpoint-s", type=float, default=2.0,
+                    help="seconds between checkpoints (at least this much wall and simulated time)")
     ap.add_argument("--no-merge", action="store_true", help="map alone, do not merge with peers")
     return ap
 
@@ -129,6 +130,7 @@ class Agent:
         self.tracker = safety.PeerTracker(name)
         self.last_odom: msgs.Odom | None = None
         self.first_input_at: float | None = None     # monotonic time of the first sensor message
+        self.last_input_at = -math.inf               # and of the latest
         self.last_step_stamp = -math.inf
         self.stamp = 0.0
         self.posterior_cache: bytes | None = None
@@ -152,6 +154,7 @@ class Agent:
         self._last_frame = -1
         self._lm_at = 0.0
         self._own_post = None
+        self._built_revision = 0                    # the revision _own_post / posterior_cache hold
         self._last_why: dict | None = None
         self._last_excluded: set | None = None
         if self.state_dir is not None:
@@ -207,6 +210,7 @@ class Agent:
             _, m = dec_odom(sample)
             if m is not None:
                 self.first_input_at = self.first_input_at or time.monotonic()
+                self.last_input_at = time.monotonic()
                 try:
                     self.odom_q.put_nowait(m)
                 except queue.Full:
@@ -216,6 +220,7 @@ class Agent:
             _, m = dec_cam(sample)
             if m is not None:
                 self.first_input_at = self.first_input_at or time.monotonic()
+                self.last_input_at = time.monotonic()
                 self.camera_slot = m  # newest only
                 self.camera_event.set()
 
@@ -223,6 +228,7 @@ class Agent:
             _, m = dec_det(sample)
             if m is not None:
                 self.first_input_at = self.first_input_at or time.monotonic()
+                self.last_input_at = time.monotonic()
                 try:
                     self.det_q.put_nowait(m)
                 except queue.Full:
@@ -253,7 +259,7 @@ class Agent:
 
         def on_query(query):
             with self.lock:
-                data = self.posterior_cache
+                data = self._served_posterior()[1]
             if data is None:
                 query.reply_err(b"no posterior yet")
                 return
@@ -376,12 +382,11 @@ class Agent:
             stamp = self.stamp
             map_msg = self.core.map_msg(stamp)
             lm_msg = self.core.landmarks_msg(stamp)
-            if self.core.stats.steps != self._post_steps or self.posterior_cache is None:
-                # a new posterior content: a new revision (peers pull on revision changes)
+            if self.core.stats.steps != self._post_steps or self.post_revision == 0:
+                # a new posterior content: a new revision (peers pull on revision changes); the
+                # posterior itself is built when asked for (a peer's query, a merge round)
                 self._post_steps = self.core.stats.steps
                 self.post_revision += 1
-                post = self._posterior(stamp)
-                self.posterior_cache = msgs.encode(post)
             lm_msg.revision = self.post_revision
         self.pub["map"].put(msgs.encode(map_msg))
         key = (lm_msg.version, lm_msg.revision)
@@ -389,6 +394,16 @@ class Agent:
             self.pub["landmarks"].put(msgs.encode(lm_msg))
             self.published_version = key
             self._lm_at = time.monotonic()
+
+    def _served_posterior(self):
+        """(LocalPosterior, its encoded message) of the current revision, built on first
+        demand (call under the lock); (None, None) before the first map publish."""
+        if self.post_revision == 0:
+            return None, None
+        if self._built_revision != self.post_revision:
+            self.posterior_cache = msgs.encode(self._posterior(self.stamp))
+            self._built_revision = self.post_revision
+        return self._own_post, self.posterior_cache
 
     def _posterior(self, stamp: float) -> msgs.Posterior:
         from merger.posterior import LocalPosterior, to_msg
@@ -412,7 +427,7 @@ class Agent:
                 merges=self.peers.merges, merge_rejections=self.peers.rejections,
                 bytes_exchanged=self.peers.bytes_received + self.bytes_sent,
                 restored_from_checkpoint=self.restored, revision=self.post_revision,
-                posterior_current=self.posterior_cache is not None and self._post_steps == st.steps,
+                posterior_current=self.post_revision > 0 and self._post_steps == st.steps,
                 merge_rounds=self.merge_round[0], merge_seen=dict(self.merge_round[1]),
                 merge_held=dict(self.merge_round[2]), merge_due=list(self.merge_round[3]))
         self.pub["stats"].put(msgs.encode(msg))
@@ -422,11 +437,25 @@ class Agent:
         from merger.posterior import from_msg
 
         last_pub = -1e9
+        period, refresh_s = float(self.cfg.slam.merge_period_s), float(self.cfg.slam.merge_refresh_s)
+        last_round = last_refresh = -math.inf
         while not self.stop_event.wait(0.5):
+            # a round every merge_period_s of simulated time, pulling the peers whose maps grew;
+            # every merge_refresh_s, and at every wait while the clock stands still, all news
+            stamp_now = self.stamp
+            # the clock stands still: no sensor message for IDLE_WALL_S (a run's end, a pause)
+            idle = time.monotonic() - self.last_input_at >= IDLE_WALL_S
+            if not idle and stamp_now - last_round < period:
+                continue
+            last_round = stamp_now
+            refresh = idle or stamp_now - last_refresh >= refresh_s
+            if refresh:
+                last_refresh = stamp_now
             now = time.monotonic()
             with self.lock:
-                own = self._own_post
-                todo = self.peers.peers_to_pull(self.core.seif.ids, now, self.frame) if own is not None else []
+                own = self._served_posterior()[0]
+                todo = (self.peers.peers_to_pull(self.core.seif.ids, now, self.frame, refresh=refresh)
+                        if own is not None else [])
             for peer in todo:
                 try:
                     replies = list(self.session.get(keys.posterior(peer), timeout=2.0))
@@ -537,6 +566,7 @@ class Agent:
         if self.merge_enabled:
             threading.Thread(target=self._merge_loop, name="merge", daemon=True).start()
         t_map = t_stats = t_ckpt = time.monotonic()
+        ckpt_stamp, ckpt_steps = -math.inf, -1
         start = time.monotonic()
         map_period = 1.0 / max(0.5, self.cfg.slam.map_rate_hz)
         log.info("agent %s up: frame %s, camera %s, behaviour %s", self.name, self.frame,
@@ -574,9 +604,13 @@ class Agent:
             if now - t_stats >= 1.0:
                 self._publish_stats()
                 t_stats = now
-            if now - t_ckpt >= self.checkpoint_s:
+            # every checkpoint_s of wall time and of simulated time (a slow run writes no more
+            # often than its state changes), and once when the inputs stop (a frozen state)
+            if now - t_ckpt >= self.checkpoint_s and self.core.stats.steps != ckpt_steps and (
+                    self.stamp - ckpt_stamp >= self.checkpoint_s or now - self.last_input_at >= IDLE_WALL_S):
+                ckpt_steps = self.core.stats.steps
                 self.save_checkpoint()
-                t_ckpt = now
+                t_ckpt, ckpt_stamp = now, self.stamp
 
     def close(self) -> None:
         self.stop_event.set()

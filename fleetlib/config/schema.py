@@ -120,6 +120,13 @@ class SlamCfg(_Cfg):
     relocalise_after: int = 3
     relocalise_sigma: list[float] = msgspec.field(default_factory=lambda: [0.3, 0.02])
     map_rate_hz: float = 2.0
+    # simulated seconds between an agent's merge rounds (pull the peers' new posteriors, fuse);
+    # while the simulated clock stands still (a run's end, a paused replay) rounds go on, twice a
+    # wall second, as long as something new arrives
+    merge_period_s: float = 2.0
+    # between refreshes a round pulls only the peers whose landmark lists changed (new
+    # landmarks); every merge_refresh_s simulated seconds it pulls every newer posterior
+    merge_refresh_s: float = 10.0
 
 
 class NetworkCfg(_Cfg):

@@ -170,9 +170,17 @@ def test_killed_agent_restores_its_map_from_the_checkpoint(bench):
     bench.wait(lambda: (s := bench.last_stats()) and s["landmarks"] == 2, 30, "two landmarks")
     # every input consumed: a map at the last stamp driven; then a checkpoint written after it
     bench.wait(lambda: bench.maps and abs(bench.maps[-1]["stamp"] - bench.t) < 1e-9, 30, "a map at the last stamp")
-    seen_at, n_maps = time.time(), len(bench.maps)
+    n_maps = len(bench.maps)
     ck = bench.state / "checkpoint.npz"
-    bench.wait(lambda: ck.exists() and ck.stat().st_mtime > seen_at + 0.05, 30, "a checkpoint after the last step")
+
+    def checkpointed_last_step():
+        try:
+            with np.load(ck) as d:
+                return abs(float(d["core.last_stamp"][0]) - bench.t) < 1e-9
+        except (OSError, KeyError, ValueError):
+            return False
+
+    bench.wait(checkpointed_last_step, 30, "a checkpoint of the last step")
     bench.wait(lambda: len(bench.maps) > n_maps, 30, "a map after that checkpoint")
     before_map = bench.maps[-1]
     before_post = bench.wait(lambda: _posterior(bench), 30, "the posterior before the kill")

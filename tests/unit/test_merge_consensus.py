@@ -252,6 +252,37 @@ def test_agents_holding_the_same_posteriors_agree_to_1e9(known):
         assert rms(fused["r0"].landmarks) < 0.7 * rms(naive.landmarks)
 
 
+@pytest.mark.parametrize("known", [True, False])
+def test_the_merged_information_form_is_the_merged_mean_in_the_own_frame(known):
+    """FusedMap (Omega, xi) in the own frame: Omega^-1 xi is the fused mean (every robot's pose,
+    heading included, and every landmark), and Omega^-1 holds the consensus' own-frame
+    covariance less the offsets' part: (Omega^-1)_ll = R_a^T (Omega_c^-1)_ll R_a."""
+    rng = np.random.default_rng(21)
+    offs = {"r0": (0, 0, 0), "r1": (0.2, -0.1, 0.08), "r2": (-0.3, 0.2, -0.12)}
+    if not known:
+        offs = {n: (*rng.uniform(-2, 2, 2), rng.uniform(-3, 3)) for n in offs}
+    _truth, posts = fleet(rng, offs, frame_world=known)
+    for me in ("r1", "r2"):
+        fm, _ = CS.Merger(me).merge(posts[me], [p for n, p in posts.items() if n != me])
+        mu = np.linalg.solve(fm.Omega.toarray(), fm.xi)
+        assert np.max(np.abs(mu - fm.mu)) < 1e-9
+        s = fm.slices[("robot", me)]
+        assert np.max(np.abs(mu[s][:2] - fm.pose[:2])) < 1e-9 and abs(wrap_angle(mu[s][2] - fm.pose[2])) < 1e-9
+        for j, (m, _C) in fm.landmarks.items():
+            assert np.max(np.abs(mu[fm.slices[("landmark", j)]] - m)) < 1e-9
+        # the dense and the sparse transform are one transform
+        lay = F.slices_layout(fm.slices)
+        T = np.array([0.7, -1.1, 2.3])
+        Od, xd = F.transform_information(fm.Omega, fm.xi, T, lay)
+        old = F.DENSE_TRANSFORM_MAX
+        try:
+            F.DENSE_TRANSFORM_MAX = 0
+            Os, xs = F.transform_information(fm.Omega, fm.xi, T, lay)
+        finally:
+            F.DENSE_TRANSFORM_MAX = old
+        assert abs(Od - Os).max() < 1e-9 and np.max(np.abs(xd - xs)) < 1e-9
+
+
 def test_excluded_reason_travels_in_the_merged_message_and_old_decoders_still_work():
     rng = np.random.default_rng(7)
     _truth, posts = fleet(rng, {f"r{k}": (0, 0, 0) for k in range(5)}, frame_world=True, warp={"r3": 0.5})
@@ -360,6 +391,22 @@ def test_pulls_follow_revisions_and_are_rate_limited():
     old.on_posterior("p", post(2), 100, now=11.0)
     old.on_landmarks("p", ids, 6, "p/start")
     assert old.peers_to_pull(ids, now=12.0) == ["p"]
+
+
+def test_between_refreshes_only_grown_maps_are_pulled():
+    rng = np.random.default_rng(3)
+    truth = field_of(rng)
+    ids = sorted(truth)[:10]
+    b = _book()
+    b.on_landmarks("p", ids, 1, "p/start", revision=1)
+    assert b.peers_to_pull(ids, now=0.0, refresh=False) == ["p"]            # never pulled: at once
+    b.on_posterior("p", synth(rng, "p", truth, ids, version=1), 100, now=0.0)
+    b.on_landmarks("p", ids, 1, "p/start", revision=2)                      # sharper, same landmarks
+    assert b.peers_to_pull(ids, now=5.0, refresh=False) == []
+    assert b.peers_to_pull(ids, now=5.0, refresh=True) == ["p"]
+    b.on_landmarks("p", ids + [sorted(truth)[10]], 2, "p/start", revision=3)  # a new landmark
+    assert b.peers_to_pull(ids, now=5.0, refresh=False) == ["p"]
+    assert b.outstanding(ids, "q/start") == ({"p": 3}, ["p"])              # the end of a run sees it either way
 
 
 def test_no_double_counting_and_recompute_only_on_new_versions():

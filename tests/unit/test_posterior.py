@@ -213,3 +213,25 @@ def test_marginals_match_dense_inverse():
     pm, pc = P.pose_marginal(post)
     np.testing.assert_allclose(pc, Sigma[:3, :3], rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(pm, mu[:3], atol=1e-10)
+
+
+@pytest.mark.parametrize("dense_max", [0, 10_000])
+def test_solver_dense_and_sparse_paths_agree(dense_max, monkeypatch):
+    """Below posterior.DENSE_MAX the Solver factors dense (Cholesky), above it sparse (LU):
+    one mean and one set of marginals either way; a matrix that is not positive definite
+    falls back to the sparse LU instead of failing."""
+    monkeypatch.setattr(P, "DENSE_MAX", dense_max)
+    rng = np.random.default_rng(8)
+    post = random_posterior(rng, N=30)
+    Sigma = np.linalg.inv(post.Omega.toarray())
+    s = P.Solver(post.Omega)
+    assert (s.cho is not None) == (dense_max > 0)
+    np.testing.assert_allclose(s.mean(post.xi), Sigma @ post.xi, rtol=0, atol=1e-9)
+    starts = [0] + [post.landmark_index(j) for j in post.ids[::3]]
+    for few in (starts[:2], starts):            # a few blocks (column solves) and many (the inverse)
+        sizes = [3 if k == 0 else 2 for k in few]
+        for (k, n), C in zip(zip(few, sizes), s.marginals(few, sizes)):
+            np.testing.assert_allclose(C, Sigma[k:k + n, k:k + n], rtol=1e-9, atol=1e-12)
+    indefinite = sp.csr_matrix(np.diag([1.0, -1.0, 2.0]))
+    s = P.Solver(indefinite)
+    assert s.cho is None and np.allclose(s.solve(np.ones(3)), [1.0, -1.0, 0.5])
