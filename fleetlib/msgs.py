@@ -148,6 +148,7 @@ class Merged(Msg, kw_only=True):
     # extensions (defaults keep old decoders and old senders working):
     excluded: dict[str, str] = {}      # robots whose posterior is held but not fused -> reason
     versions: dict[str, int] = {}      # posterior version of every fused origin (self included)
+    links: list[list[str]] = []        # [a, b]: fused maps sharing >= 2 landmarks (a chain merges the rest)
 
 
 class SparseMatrix(msgspec.Struct, kw_only=True):

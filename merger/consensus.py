@@ -164,6 +164,7 @@ class Consensus:
     fit: joint.JointFit | None = None
     posts: dict[str, LocalPosterior] = field(default_factory=dict)
     ci_groups: list = field(default_factory=list)
+    links: tuple = ()                        # pairs of fused maps sharing >= joint.MIN_COMMON landmarks
 
     def theta_cols(self, name: str) -> slice:
         i = self.included.index(name)
@@ -281,7 +282,16 @@ def _fuse(preps: list[Prepared], T: dict, s2: dict, Sigma_theta: np.ndarray, fra
                      slices=slices, base_cov=dict(zip(keys, covs)), K=K,
                      versions={p.post.robot: int(p.post.version) for p in preps}, fit=fit,
                      posts={p.post.robot: p.post for p in preps},
-                     ci_groups=[[names[i] for i in g] for g in groups if len(g) > 1])
+                     ci_groups=[[names[i] for i in g] for g in groups if len(g) > 1],
+                     links=_links(preps))
+
+
+def _links(preps: list[Prepared]) -> tuple[tuple[str, str], ...]:
+    """The pairs of maps (name order) that share at least joint.MIN_COMMON landmarks: the graph
+    through which every fused map's offset is tied to the others. A robot merged with one it
+    has no link to is merged through a chain of links."""
+    ids = [(p.post.robot, {int(j) for j in p.post.ids}) for p in preps]
+    return tuple((a, b) for k, (a, sa) in enumerate(ids) for b, sb in ids[k + 1:] if len(sa & sb) >= joint.MIN_COMMON)
 
 
 def rotation_apply(mu: np.ndarray, T) -> np.ndarray:
@@ -415,7 +425,8 @@ def view(cons: Consensus, self_name: str, own: Prepared | None = None) -> FusedM
     return FusedMap(robot=self_name, frame=frame, pose=pose, pose_cov=pose_cov, peer_poses=poses,
                     landmarks=landmarks, merged_with=tuple(nm for nm in cons.included if nm != self_name),
                     T_self_peer=T_self_peer, Omega=sp.csr_matrix(Omega), xi=np.asarray(xi), mu=mu,
-                    slices=dict(cons.slices), versions=dict(cons.versions), excluded=dict(cons.excluded))
+                    slices=dict(cons.slices), versions=dict(cons.versions), excluded=dict(cons.excluded),
+                    links=tuple(cons.links))
 
 
 def _express_landmarks(cons: Consensus, world: bool, Ra, ta, E_cols, Sa) -> dict:

@@ -176,6 +176,7 @@ class FusedMap:
     slices: dict[tuple, slice] = field(default_factory=dict)  # ("robot", name) / ("landmark", id)
     versions: dict[str, int] = field(default_factory=dict)    # version of each origin used
     excluded: dict[str, str] = field(default_factory=dict)    # origin held but not fused -> reason
+    links: tuple = ()                                          # (a, b): fused maps sharing >= 2 landmarks
 
     @property
     def n(self) -> int:
@@ -289,4 +290,5 @@ def to_merged_msg(fused: FusedMap, stamp: float = 0.0, bytes_exchanged: int = 0)
         T_self_peer={nm: [float(v) for v in T] for nm, T in fused.T_self_peer.items()},
         peer_poses={nm: [float(v) for v in p] for nm, (p, _C) in fused.peer_poses.items()},
         bytes_exchanged=int(bytes_exchanged), excluded=dict(fused.excluded),
-        versions={nm: int(v) for nm, v in fused.versions.items()})
+        versions={nm: int(v) for nm, v in fused.versions.items()},
+        links=[[a, b] for a, b in fused.links])

@@ -138,6 +138,10 @@ def test_three_robots_every_merged_map_covers_the_union(tmp_path):
         assert sorted(merged["merged_with"]) == sorted(set(names) - {n}), (n, merged["merged_with"])
         _check_merged(exp, n, union)
         assert len(merged["landmarks"]) == len(union)  # each landmark once: common ones collapsed
+        # the chain: turtlebot2 and turtlebot3 are linked through turtlebot1 only
+        links = {tuple(p) for p in merged["links"]}
+        assert {("turtlebot1", "turtlebot2"), ("turtlebot1", "turtlebot3")} <= links, (n, links)
+        assert ("turtlebot2", "turtlebot3") not in links, (n, links)
 
 
 # Real time (not lockstep): under load an agent may skip frames and the merge rounds come at

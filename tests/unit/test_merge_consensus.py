@@ -283,6 +283,27 @@ def test_the_merged_information_form_is_the_merged_mean_in_the_own_frame(known):
         assert abs(Od - Os).max() < 1e-9 and np.max(np.abs(xd - xs)) < 1e-9
 
 
+@pytest.mark.parametrize("known", [True, False])
+def test_a_robot_merges_one_it_shares_no_landmark_with_through_a_chain(known):
+    """r0 and r2 share no landmark; both share several with r1: r0's merged map holds r2's
+    landmarks, and its links (the Merged message's ``links``) show the chain r0-r1-r2."""
+    rng = np.random.default_rng(31)
+    truth = field_of(rng)
+    order = sorted(truth, key=lambda j: truth[j][0])          # west to east
+    ids = {"r0": order[0:9], "r1": order[6:16], "r2": order[13:22]}
+    assert not set(ids["r0"]) & set(ids["r2"])
+    offs = {"r0": (0, 0, 0), "r1": (0.1, -0.1, 0.05), "r2": (-0.2, 0.1, -0.08)}
+    if not known:
+        offs = {n: (*rng.uniform(-2, 2, 2), rng.uniform(-3, 3)) for n in offs}
+    posts = {n: synth(rng, n, truth, sorted(ids[n]), offs[n], frame="world" if known else None) for n in ids}
+    fm, _ = CS.Merger("r0").merge(posts["r0"], [posts["r1"], posts["r2"]])
+    assert sorted(fm.merged_with) == ["r1", "r2"]
+    assert fm.links == (("r0", "r1"), ("r1", "r2"))
+    assert set(fm.landmarks) == set(ids["r0"]) | set(ids["r1"]) | set(ids["r2"])
+    msg = msgs.decode(msgs.encode(F.to_merged_msg(fm)), msgs.Merged)
+    assert msg.links == [["r0", "r1"], ["r1", "r2"]]
+
+
 def test_excluded_reason_travels_in_the_merged_message_and_old_decoders_still_work():
     rng = np.random.default_rng(7)
     _truth, posts = fleet(rng, {f"r{k}": (0, 0, 0) for k in range(5)}, frame_world=True, warp={"r3": 0.5})
