@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         _progress("merge cases (two posteriors, 10-200 landmarks)")
         cases = merge_study.bench_cases()
         cycle = []
-        for n in (3, 5, 10):
+        for n in (3, 5, 10, 20):
             _progress(f"one agent's merge cycle, {n} robots")
             cycle.append(merge_study.bench_merge(robots=n, cycles=6, progress=_progress))
         nees = {}
