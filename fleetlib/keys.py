@@ -32,6 +32,12 @@ def odom(name: str) -> str:
     return _robot(name, "odom")
 
 
+def robot_any(name: str) -> str:
+    """robot/<name>/*: one subscriber for a robot's inputs keeps their publisher's order
+    (two subscribers may deliver on two threads, out of order across the keys)."""
+    return _robot(name, "*")
+
+
 def camera(name: str) -> str:
     return _robot(name, "camera")
 

@@ -59,7 +59,7 @@ from fleetlib.errors import BusError, ConfigError, MergeError, MessageError
 from fleetlib.security import secure_net
 
 from . import behaviour, checkpoint, detect, safety
-from .core import IDLE_STEP_S, AgentCore, seif_config, uses_motion_only_steps
+from .core import IDLE_STEP_S, AgentCore, seif_config
 
 log = logging.getLogger("robot_agent")
 
@@ -121,7 +121,9 @@ class Agent:
         self.lock = threading.RLock()
         self.stop_event = threading.Event()
         self.odom_q: queue.Queue = queue.Queue(maxsize=2000)
-        self.det_q: queue.Queue = queue.Queue(maxsize=2000)
+        # without a camera, odometry and detections share one queue, in arrival order (the
+        # publisher's order), so that the filter's schedule does not depend on wall-clock timing
+        self.det_q: queue.Queue = queue.Queue(maxsize=20000)
         self.camera_slot: msgs.Camera | None = None
         self.camera_event = threading.Event()
         self.clearance = (math.inf, math.inf, math.inf)
@@ -212,7 +214,7 @@ class Agent:
                 self.first_input_at = self.first_input_at or time.monotonic()
                 self.last_input_at = time.monotonic()
                 try:
-                    self.odom_q.put_nowait(m)
+                    (self.odom_q if self.camera_on else self.det_q).put_nowait(m)
                 except queue.Full:
                     self.drops.drop(keys.odom(n), "self", "odometry queue full")
 
@@ -267,15 +269,23 @@ class Agent:
             with self.lock:
                 self.bytes_sent += len(data)
 
-        self.subs = [
-            s.declare_subscriber(keys.odom(n), on_odom),
-            s.declare_subscriber(keys.ALL_ROBOTS_LANDMARKS, on_peer_landmarks),
-        ]
+        self.subs = [s.declare_subscriber(keys.ALL_ROBOTS_LANDMARKS, on_peer_landmarks)]
         if self.camera_on:       # (with a camera, peers' detections feed the safety stop)
+            self.subs.append(s.declare_subscriber(keys.odom(n), on_odom))
             self.subs.append(s.declare_subscriber(keys.camera(n), on_camera))
             self.subs.append(s.declare_subscriber(keys.ALL_ROBOTS_DETECTIONS, on_peer_detections))
         else:
-            self.subs.append(s.declare_subscriber(keys.detections(n), on_own_detections))
+            # odometry and detections through one subscriber: one callback thread, so they
+            # reach the queue in their publisher's order (the filter's schedule follows it)
+            own_topics = {keys.odom(n): on_odom, keys.detections(n): on_own_detections}
+
+            def on_own_input(sample):
+                cb = own_topics.get(str(sample.key_expr))
+                if cb is not None:
+                    cb(sample)
+
+            self.subs.append(s.declare_subscriber(keys.robot_any(n), on_own_input,
+                                                  allowed_origin=zenoh.Locality.REMOTE))
         self.queryable = s.declare_queryable(keys.posterior(n), on_query)
         block = zenoh.CongestionControl.BLOCK
         self.pub = {
@@ -575,7 +585,6 @@ class Agent:
             if duration_s and time.monotonic() - start > duration_s:
                 break
             self._drain_odom()
-            worked = False
             if self.camera_on:
                 if self.camera_event.wait(0.02):
                     self.camera_event.clear()
@@ -583,20 +592,21 @@ class Agent:
                     if cam is not None:
                         self._drain_odom()
                         self._process_camera(cam)
-                        worked = True
             else:
+                # no camera (a dataset replay): odometry and detections in arrival order, the
+                # schedule of core.run_recorded: a step per detections message, and odometry
+                # alone advances the estimate once IDLE_STEP_S passed without a step. With a
+                # camera every frame is a step, so steps (and commands) happen at frame
+                # instants only, as lockstep reproducibility needs.
                 try:
                     m = self.det_q.get(timeout=0.02)
-                    self._drain_odom()
-                    self._process_detections(m)
-                    worked = True
                 except queue.Empty:
-                    pass
-            if not worked and uses_motion_only_steps(self.cfg):
-                # no camera (a dataset replay): odometry alone advances the estimate between
-                # detections. With a camera every frame is a step, so steps (and commands)
-                # happen at frame instants only, as lockstep reproducibility needs.
-                self._motion_only_if_stale()
+                    m = None
+                if isinstance(m, msgs.Odom):
+                    self.last_odom = m
+                    self._motion_only_if_stale()
+                elif m is not None:
+                    self._process_detections(m)
             now = time.monotonic()
             if now - t_map >= map_period:
                 self._publish_map()

@@ -260,3 +260,51 @@ def test_agent_survives_a_simulator_restart(tmp_path):
         agent.terminate()
         agent.wait(scaled(15))
         obs.close()
+
+
+def test_without_a_camera_the_schedule_follows_the_stream_not_the_wall_clock(bench):
+    """Odometry at 50 Hz and detections at 5 Hz with a 1.2 s gap, published as fast as the bus
+    takes them (a burst the agent cannot step in real time): the agent's posterior equals
+    core.run_recorded on the same messages to 1e-9 (a step per detections message, odometry
+    alone after IDLE_STEP_S without a step), as at any pace. Before, the agent stepped on
+    whichever odometry message was the newest when it looked: the result depended on timing."""
+    from fleetlib import config as fconfig
+    from robot_agent.core import AgentCore, run_recorded, seif_config
+
+    bench.wait(lambda: bench.stats, 30, "first stats")
+    odom, dets = [], []
+    v, w = 0.15, 0.1
+    for k in range(1, 301):                                   # 6 s of odometry at 50 Hz
+        t = 0.02 * k
+        th = w * t
+        x, y = v / w * math.sin(th), v / w * (1.0 - math.cos(th))
+        pose = [x, y, th]
+        odom.append(msgs.Odom(stamp=t, pose=pose, twist=[v, w], seq=k))
+        if k % 10 == 0 and not 2.0 < t < 3.2:                 # detections at 5 Hz, a 1.2 s gap
+            ds = []
+            for lid, (lx, ly) in ((1, (2.0, 0.5)), (2, (2.0, -0.5)), (3, (3.0, 1.5))):
+                dx, dy = lx - x, ly - y
+                ds.append(msgs.Detection(id=lid, range=math.hypot(dx, dy),
+                                         bearing=math.atan2(dy, dx) - th + 0.001 * math.sin(7 * t + lid)))
+            dets.append(msgs.Detections(stamp=t, detections=ds, odom_pose=pose))
+    stream = sorted([(o.stamp, 0, o) for o in odom] + [(d.stamp, 1, d) for d in dets], key=lambda e: (e[0], e[1]))
+    for _t, kind, m in stream:                                # one publisher, in stamp order, no pacing
+        bench.session.put(keys.detections("r1") if kind else keys.odom("r1"), msgs.encode(m))
+    cfg = fconfig.load(str(bench.fleet))
+    slam = cfg.slam
+    core = AgentCore("r1", "world", np.zeros(3), np.diag([slam.range_sigma_m ** 2, slam.bearing_sigma_rad ** 2]),
+                     seif_config(cfg), gate_chi2=slam.gate_chi2, relocalise_after=slam.relocalise_after,
+                     relocalise_sigma=tuple(slam.relocalise_sigma))
+    run_recorded(core, odom, dets, motion_only_steps=True)
+    want_steps = core.stats.steps
+    assert want_steps > len(dets)                              # the gap made motion-only steps
+    bench.wait(lambda: (s := bench.last_stats()) and s["steps"] == want_steps
+               and abs(s["stamp"] - odom[-1].stamp) < 1e-9 or (s or {}).get("steps", 0) > want_steps,
+               scaled(60), f"{want_steps} steps")
+    assert bench.last_stats()["steps"] == want_steps
+    got = bench.wait(lambda: (p := _posterior(bench)) and abs(p.stamp - odom[-1].stamp) < 1e-9 and p, 30,
+                     "the posterior of the last step")
+    Om, xi = core.seif.information()
+    assert list(got.ids) == [int(j) for j in core.seif.ids]
+    np.testing.assert_allclose(_dense(got.omega), Om.toarray(), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got.xi, xi, rtol=0, atol=1e-9)
