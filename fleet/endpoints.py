@@ -3,6 +3,7 @@ simulator's listen endpoint."""
 
 from __future__ import annotations
 
+import random
 import socket
 from collections.abc import Sequence
 
@@ -10,7 +11,38 @@ from fleetlib.config import FleetCfg
 from fleetlib.constants import DEFAULT_ENDPOINT
 
 
+# A listener's port is drawn below the kernel's ephemeral range (net.ipv4.ip_local_port_range,
+# 32768-60999 by default). A port from that range may be taken between the choice and the bind
+# by any outgoing connection's local end, and a session that keeps retrying a connection to a
+# port nobody listens on yet can connect to itself there (TCP simultaneous open on loopback):
+# the listener then finds its port "already in use". Measured once in a full test run.
+LISTEN_PORTS = (20000, 32000)
+
+
+def _ephemeral_range() -> tuple[int, int]:
+    try:
+        with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
+            lo, hi = (int(v) for v in f.read().split()[:2])
+        return lo, hi
+    except (OSError, ValueError):
+        return 32768, 60999
+
+
 def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port on ``host`` that nothing is bound to now, outside the ephemeral range when
+    one is free there (LISTEN_PORTS), else any free port."""
+    e_lo, e_hi = _ephemeral_range()
+    rng = random.SystemRandom()
+    for _ in range(200):
+        port = rng.randrange(*LISTEN_PORTS)
+        if e_lo <= port <= e_hi:
+            continue
+        with socket.socket() as s:
+            try:
+                s.bind((host, port))
+            except OSError:
+                continue
+            return port
     with socket.socket() as s:
         s.bind((host, 0))
         return s.getsockname()[1]

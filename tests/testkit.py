@@ -18,7 +18,6 @@ from __future__ import annotations
 import inspect
 import json
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -42,10 +41,11 @@ need_data = pytest.mark.skipif(
 
 
 def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A TCP port on 127.0.0.1 that nothing is bound to now, below the ephemeral range
+    (fleet.endpoints.free_port: an outgoing connection cannot take it before the bind)."""
+    from fleet.endpoints import free_port as _free
+
+    return _free("127.0.0.1")
 
 
 def fleet_cmd(*args: str) -> list[str]:

@@ -82,3 +82,17 @@ def test_a_session_that_cannot_listen_is_a_bus_error():
             bus.open_session(bus.NetConfig(listen=(f"tcp/127.0.0.1:{port}",)))
     assert not isinstance(ei.value, NotAnswering)
     assert isinstance(ei.value.__cause__, zenoh.ZError) and " at /" not in str(ei.value)
+
+
+def test_free_ports_are_drawn_below_the_ephemeral_range():
+    """A listener's port cannot be taken by an outgoing connection's local end (or by a
+    connection retried to it that connects to itself) before it binds: fleet.endpoints.free_port
+    draws it outside net.ipv4.ip_local_port_range."""
+    from fleet import endpoints
+
+    lo, hi = endpoints._ephemeral_range()
+    ports = {endpoints.free_port() for _ in range(50)}
+    assert all(not lo <= p <= hi for p in ports) and len(ports) > 40
+    for p in list(ports)[:5]:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", p))          # free when handed out
