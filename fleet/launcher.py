@@ -38,10 +38,10 @@ from fleetlib.config import FleetCfg, load
 from fleetlib.errors import ConfigError, MrslamError
 from fleetlib.security import OBSERVER, SIM, secure_net
 
+from . import settle
 from .endpoints import choose_listen, free_port
 from .progress import Progress
 from .recorder import DEFAULT_CAMERA_HZ, RunRecorder, fetch_posteriors
-from . import settle
 from .rundir import write_json_atomic
 from .supervisor import GRACE_S, ChildSpec, Signals, Supervisor, fleet_argv
 

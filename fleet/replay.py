@@ -49,9 +49,9 @@ from fleetlib.constants import NOTICE_S
 from fleetlib.errors import ConfigError, MrslamError
 from robot_agent.core import IDLE_STEP_S
 
+from . import settle
 from .endpoints import free_port
 from .progress import Progress
-from . import settle
 from .recorder import RunRecorder, fetch_posteriors, read_mcap
 from .rundir import write_json_atomic
 from .supervisor import ChildSpec, Signals, Supervisor, fleet_argv

@@ -50,6 +50,12 @@ class PeerState:
     rejected: str = ""
 
 
+def _news(st: PeerState) -> bool:
+    """The peer announced a posterior revision (or, without revisions, a list version) newer
+    than the one held."""
+    return st.revision != st.pulled_revision if st.revision >= 0 else st.version != st.pulled_version
+
+
 class PeerBook:
     def __init__(self, self_name: str, min_common: int = 2, min_interval_s: float = 1.0, refresh_s: float = 10.0,
                  retry_s: float = 2.0, **_ignored) -> None:
@@ -112,12 +118,12 @@ class PeerBook:
                 continue
             if now - st.pulled_at < self.min_interval_s or now - st.failed_at < self.retry_s:
                 continue
+            due = _news(st)
             if st.revision >= 0:
-                due = st.revision != st.pulled_revision
                 if due and not refresh:
                     due = st.posterior is None or st.version != st.pulled_version
             else:  # an agent that does not announce revisions: its list version, or a refresh
-                due = st.version != st.pulled_version or now - st.pulled_at >= self.refresh_s
+                due = due or now - st.pulled_at >= self.refresh_s
             if due:
                 out.append(name)
         return out
@@ -132,7 +138,7 @@ class PeerBook:
             seen[name] = st.revision
             if not st.ids or not self._linked(name, st, own, own_frame):
                 continue
-            if (st.revision != st.pulled_revision) if st.revision >= 0 else (st.version != st.pulled_version):
+            if _news(st):
                 due.append(name)
         return seen, due
 

@@ -48,13 +48,7 @@ MAX_ABS_TRANSLATION_M = 1.0e6
 
 def rotation_blocks(n: int, alpha: float) -> sp.csr_matrix:
     """A = blockdiag([R_alpha 0; 0 1], R_alpha, R_alpha, ...) for a state of size n = 3 + 2N."""
-    c, s = math.cos(alpha), math.sin(alpha)
-    N = (n - 3) // 2
-    i = 3 + 2 * np.arange(N)
-    rows = np.concatenate([[0, 0, 1, 1, 2], np.stack([i, i, i + 1, i + 1], axis=1).reshape(-1)])
-    cols = np.concatenate([[0, 1, 0, 1, 2], np.stack([i, i + 1, i, i + 1], axis=1).reshape(-1)])
-    vals = np.concatenate([[c, -s, s, c, 1.0], np.tile([c, -s, s, c], N)])
-    return sp.csr_matrix((vals, (rows, cols)), shape=(n, n))
+    return rotation_matrix(n, alpha, single_layout(n)[0])
 
 
 def single_layout(n: int) -> tuple[np.ndarray, np.ndarray]:

@@ -52,6 +52,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg as sla
+import scipy.sparse as sp
 from scipy.stats import chi2 as _chi2
 
 from fleetlib.errors import GeometryError
@@ -216,11 +217,10 @@ class _Problem:
         self.Pinv = np.array([np.linalg.inv(np.asarray(mp.prior_cov, float)) if mp.prior_cov is not None else np.zeros((3, 3))
                               for mp in maps])
         K = len(self.om)
-        # sums over the observations of each map / of each landmark, as one-hot products
-        self.Sm = np.zeros((self.M, K))
-        self.Sm[self.om, np.arange(K)] = 1.0
-        self.Sl = np.zeros((self.nL, K))
-        self.Sl[self.ol, np.arange(K)] = 1.0
+        # sums over the observations of each map / of each landmark, as sparse one-hot products
+        ones = np.ones(K)
+        self.Sm = sp.csr_matrix((ones, (self.om, np.arange(K))), shape=(self.M, K))
+        self.Sl = sp.csr_matrix((ones, (self.ol, np.arange(K))), shape=(self.nL, K))
         self.hrows = 3 * self.om[:, None] + np.arange(3)          # (K, 3): an observation's theta rows
 
     # e_k = p_k - R_i^T (m_l - t_i) for observation k = (map i, landmark l)

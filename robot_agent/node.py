@@ -501,7 +501,7 @@ class Agent:
                 nbytes = self.peers.bytes_received + self.bytes_sent
             if own is None:
                 continue
-            seen, due = self._round_inputs(own, held)
+            seen, due = self._round_inputs(own)
             # the consensus is computed outside the lock (the filter keeps stepping meanwhile),
             # on the snapshot taken under it; it is recomputed only when the set of posterior
             # versions held has changed
@@ -530,7 +530,7 @@ class Agent:
             return now
         return last_pub
 
-    def _round_inputs(self, own, held: dict) -> tuple[dict, list]:
+    def _round_inputs(self, own) -> tuple[dict, list]:
         with self.lock:
             seen, due = self.peers.outstanding(own.ids, own.frame)
         seen[self.name] = self.post_revision
