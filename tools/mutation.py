@@ -44,6 +44,8 @@ MODULES: dict[str, list[str]] = {
 }
 # every package is copied (so nothing is imported from an installed copy); one is mutated
 PACKAGES = ["fleetlib", "robot_agent", "merger", "sim_server", "datasets", "fleet"]
+# files the unit tests read besides the packages (mutmut copies only sources and tests/)
+ALSO_COPY = ["fleet.toml", "README.md", "examples", "docs"]
 LINE = re.compile(r"^\s+(\S+): (.+)$")
 
 
@@ -72,6 +74,7 @@ def _copy_repo(work: Path) -> None:
 def _config(module: str, tests: list[str]) -> str:
     lines = ["[mutmut]", "source_paths ="] + [f"    {p}" for p in PACKAGES]
     lines += ["only_mutate =", f"    {module}", "pytest_add_cli_args_test_selection ="] + [f"    {t}" for t in tests]
+    lines += ["also_copy ="] + [f"    {p}" for p in ALSO_COPY]
     lines += ["pytest_add_cli_args =", "    -p", "    no:cacheprovider", "use_git_change_detection = false"]
     return "\n".join(lines) + "\n"
 

@@ -346,7 +346,7 @@ def test_new_default_output_is_fleet_toml(tmp_path, capsys, monkeypatch):
 def test_world_bounds():
     cfg = config.loads(BASE)
     assert config.world_bounds(cfg) == ((-5.0, -5.0), (5.0, 5.0))     # one wall: +-5 grown to hold it
-    square = config.load("fleet.toml")
+    square = config.load(ROOT / "fleet.toml")
     (x0, y0), (x1, y1) = config.world_bounds(square)
     assert (x0, x1) == pytest.approx((-4.25, 4.25)) and (y0, y1) == pytest.approx((-3.55, 3.85))
     explicit = config.loads(edit("[[world.walls]]", BOUNDS))
@@ -354,7 +354,7 @@ def test_world_bounds():
 
 
 def test_default_markers_seed_world():
-    cfg = config.load("fleet.toml")
+    cfg = config.load(ROOT / "fleet.toml")
     colors = [config.robot_marker_color(cfg, r.name) for r in cfg.robots]
     assert len(set(colors)) == 2
     for c in colors:
@@ -362,7 +362,7 @@ def test_default_markers_seed_world():
         for lm in cfg.world.landmarks:
             assert marker_distance(c, lm.color) >= 0.45
     # deterministic
-    assert colors == [config.robot_marker_color(config.load("fleet.toml"), r.name) for r in cfg.robots]
+    assert colors == [config.robot_marker_color(config.load(ROOT / "fleet.toml"), r.name) for r in cfg.robots]
 
 
 def test_explicit_marker_kept_and_avoided():

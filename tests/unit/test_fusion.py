@@ -450,3 +450,29 @@ def test_known_initial_pose_mode_world_frames(two_robot):
     assert fused.frame == "world" and set(fused.landmarks) == set(k.ids) | set(j.ids)
     with pytest.raises(MergeError, match="identity"):
         F.fuse(kw, [(jw, np.array([1.0, 0.0, 0.0]))])
+    with pytest.raises(MergeError, match="identity"):
+        F.fuse(kw, [(jw, np.array([0.0, 0.0, 0.01]))])      # a rotation alone is not the identity either
+
+
+def test_transform_dense_takes_dense_arrays_and_integer_vectors(two_robot):
+    locals_, *_ = two_robot
+    post = locals_["j"]
+    T = np.array([1.5, -0.5, 0.7])
+    xi_int = np.round(post.xi).astype(np.int64)
+    Od_s, xi_s = F.transform_dense(post.Omega, xi_int.astype(float), T)
+    Od_d, xi_d = F.transform_dense(post.Omega.toarray(), xi_int, T)
+    np.testing.assert_allclose(Od_d, Od_s, rtol=1e-14, atol=0.0)
+    np.testing.assert_allclose(xi_d, xi_s, rtol=1e-14, atol=0.0)
+    Om_b, xi_b = F.transform_information(post.Omega, xi_int.astype(float), T)
+    np.testing.assert_allclose(Od_d, Om_b.toarray(), rtol=1e-12, atol=1e-9)
+
+
+def test_fuse_without_marginals_has_the_same_means_and_no_covariances(two_robot):
+    locals_, _central, T_true, *_ = two_robot
+    full = F.fuse(locals_["k"], [(locals_["j"], T_true["j"])])
+    bare = F.fuse(locals_["k"], [(locals_["j"], T_true["j"])], marginals=False)
+    assert set(bare.landmarks) == set(full.landmarks)
+    for j, (m, C) in bare.landmarks.items():
+        np.testing.assert_allclose(m, full.landmarks[j][0], rtol=0, atol=1e-12)
+        assert C.shape == (2, 2) and np.isnan(C).all()
+    assert bare.pose_cov.shape == (3, 3) and np.isnan(bare.pose_cov).all()

@@ -455,3 +455,63 @@ def test_no_double_counting_and_recompute_only_on_new_versions():
     b.on_posterior("p1", p1b, 10, now=2.0)
     _f3, ch3 = b.merge(posts["me"])
     assert ch3 and b.merger.stats["prepared"] == prepared + 1 and b.merges == 2
+
+
+def test_peer_book_counts_pulls_bytes_and_rejections():
+    rng = np.random.default_rng(4)
+    truth = field_of(rng)
+    ids = sorted(truth)[:8]
+    b = EX.PeerBook("me")
+    assert (b.bytes_received, b.pulls, b.rejections, b.merges, b.last_failures) == (0, 0, 0, 0, {})
+    assert (b.min_common, b.min_interval_s, b.refresh_s, b.retry_s) == (2, 1.0, 10.0, 2.0)   # the documented defaults
+    b.on_landmarks("p", ids, 1, "p/start", revision=1)
+    b.on_posterior("p", synth(rng, "p", truth, ids), 100, now=0.0)
+    b.on_posterior("p", synth(rng, "p", truth, ids, version=2), 50, now=1.0)
+    assert (b.bytes_received, b.pulls, b.rejections) == (150, 2, 0)
+    b.on_rejected("p", "forged", now=2.0)
+    b.on_rejected("p", "forged", now=3.0)
+    assert (b.pulls, b.rejections, b.peer("p").rejected) == (2, 2, "forged")
+
+
+def test_one_world_frame_peer_link_needs_both_frames_in_the_world():
+    b = _book()
+    b.on_landmarks("p1", [1], 1, "p1/start", revision=1)            # a free frame, one common landmark
+    assert b.peers_to_pull([1, 2], now=0.0, own_frame="world") == []
+    assert b.outstanding([1, 2], "world")[1] == []
+    w = _book()
+    w.on_landmarks("p1", [1], 1, "world", revision=1)
+    assert w.peers_to_pull([1, 2], now=0.0, own_frame="me/start") == []
+    assert w.outstanding([1, 2], "me/start")[1] == [] and w.outstanding([1, 2], "world")[1] == ["p1"]
+
+
+def test_revision_zero_is_an_announced_revision():
+    """A peer announcing revision 0 is scheduled by revisions (not by list versions or the
+    refresh of agents that announce none)."""
+    rng = np.random.default_rng(6)
+    truth = field_of(rng)
+    ids = sorted(truth)[:8]
+    b = _book()
+    b.on_landmarks("p", ids, 1, "p/start", revision=0)
+    b.on_posterior("p", synth(rng, "p", truth, ids, version=0), 100, now=0.0)
+    assert b.peers_to_pull(ids, now=30.0) == []                      # held: never again
+    b.on_landmarks("p", ids, 2, "p/start", revision=0)               # a new list version, same revision
+    assert b.outstanding(ids, "me/start")[1] == [] and b.peers_to_pull(ids, now=30.0) == []
+
+
+def test_merge_takes_the_snapshot_drops_the_own_posterior_and_reports_failures(caplog):
+    rng = np.random.default_rng(9)
+    truth, posts = fleet(rng, {"me": (0, 0, 0), "p1": (0, 0, 0)}, frame_world=True)
+    b = EX.PeerBook("me")
+    assert b.merge(posts["me"]) == (None, False)                     # nothing held, nothing given
+    fused, changed = b.merge(posts["me"], {"me": posts["me"], "p1": posts["p1"]})   # the snapshot, own dropped
+    assert changed and fused is not None and b.merges == 1 and b.last_failures == dict(fused.excluded) == {}
+    caplog.set_level("WARNING", logger="merger.exchange")
+    twice = {"p1": posts["p1"], "p1 again": posts["p1"]}
+    assert b.merge(posts["me"], twice) == (None, False)
+    assert b.rejections == 1 and list(b.last_failures) == ["merge"] and "exactly once" in b.last_failures["merge"]
+    assert any(r.getMessage() == f"merge failed: {b.last_failures['merge']}" for r in caplog.records)
+    far = {j + 1000: p for j, p in truth.items()}                   # a peer that shares nothing
+    lone = synth(rng, "p2", far, sorted(far)[:6], frame="p2/start")
+    c = EX.PeerBook("me")
+    fused, changed = c.merge(posts["me"], {"p2": lone})
+    assert fused is None and changed and c.last_failures == {"merge": "no peer in this robot's group"}

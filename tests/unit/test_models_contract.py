@@ -194,3 +194,33 @@ def test_check_noise_refuses(M, n, needle):
     with pytest.raises(ValueError) as ei:
         models.check_noise(M, n, "Q")
     assert needle in str(ei.value)
+
+
+def test_odometry_floor_adds_in_quadrature_and_a_third_value_is_a_sideways_error():
+    """Floor (f_v, f_w) adds f^2 / (rate dt) to each control variance; a third value f_lat adds
+    dt^2 f_lat^2 / (rate dt) along the step's lateral direction only (perpendicular to V's
+    first column, the forward direction), and nothing when it is 0 or the step has no
+    forward direction."""
+    dt, rate, u = 0.5, 40.0, (0.4, -0.3)
+    V = _V(u, dt)
+    v, w = abs(u[0]), abs(u[1])
+    n = rate * dt
+    M = np.diag([((ALPHAS[0] * v + ALPHAS[1] * w) ** 2 + 0.3 ** 2) / n,
+                 ((ALPHAS[2] * v + ALPHAS[3] * w) ** 2 + 0.2 ** 2) / n])
+    kw = dict(kind="odometry", dt=dt, odom_rate_hz=rate)
+    R2 = models.motion_noise(V, u, ALPHAS, floor=(0.3, 0.2), **kw)
+    np.testing.assert_allclose(R2, V @ M @ V.T + 1e-10 * np.eye(3), rtol=1e-12, atol=1e-18)
+    R3 = models.motion_noise(V, u, ALPHAS, floor=(0.3, 0.2, 0.05), **kw)
+    fwd = np.array([V[0, 0], V[1, 0], 0.0]) / math.hypot(V[0, 0], V[1, 0])
+    lat = np.array([-fwd[1], fwd[0], 0.0])
+    np.testing.assert_allclose(R3 - R2, np.outer(lat, lat) * dt * dt * 0.05 ** 2 / n, rtol=1e-9, atol=1e-18)
+    assert abs(float(fwd @ (R3 - R2) @ fwd)) < 1e-18                          # nothing along the motion
+    assert float(lat @ (R3 - R2) @ lat) == pytest.approx(dt * dt * 0.05 ** 2 / n, rel=1e-9)
+    np.testing.assert_array_equal(models.motion_noise(V, u, ALPHAS, floor=(0.3, 0.2, 0.0), **kw), R2)
+    # the velocity model has no sideways term
+    np.testing.assert_array_equal(models.motion_noise(V, u, ALPHAS, floor=(0.3, 0.2, 0.05)),
+                                  models.motion_noise(V, u, ALPHAS, floor=(0.3, 0.2)))
+    V0 = V.copy()
+    V0[:, 0] = 0.0                                                            # no forward direction
+    np.testing.assert_array_equal(models.motion_noise(V0, u, ALPHAS, floor=(0.3, 0.2, 0.05), **kw),
+                                  models.motion_noise(V0, u, ALPHAS, floor=(0.3, 0.2), **kw))

@@ -258,3 +258,25 @@ def test_marginals_of_some_landmarks_only_and_in_chunks():
 def test_a_singular_information_matrix_is_a_merge_error():
     with pytest.raises(MergeError, match="information matrix is singular"):
         P.Solver(sp.csr_matrix(np.diag([1.0, 0.0, 2.0])))
+
+
+def test_a_variable_without_any_entry_in_the_full_form_is_rejected_as_singular():
+    """The same in the full form (both triangles on the wire): the matrix keeps its n x n shape
+    even when the last variable has no entry at all."""
+    post = post_of(2)
+    D = post.Omega.toarray()
+    D[6, :] = D[:, 6] = 0.0
+    C = sp.coo_matrix(D)
+    assert np.any(C.row > C.col)
+    msg = msgs.Posterior(stamp=0.0, frame="r2/start", ids=[int(i) for i in post.ids], robot="r2",
+                         omega=msgs.SparseMatrix(rows=C.row.tolist(), cols=C.col.tolist(), vals=C.data.tolist()),
+                         xi=post.xi.tolist(), mu=post.mu.tolist())
+    _rejects(msg, "posterior of 'r2'", "not positive definite")
+
+
+def test_the_solver_takes_a_dense_array_or_a_sparse_matrix():
+    post = post_of(3)
+    D = post.Omega.toarray()
+    for Omega in (D, post.Omega):
+        s = P.Solver(Omega)
+        np.testing.assert_allclose(s.mean(post.xi), np.linalg.solve(D, post.xi), rtol=1e-12)
