@@ -220,6 +220,62 @@ def hue_distance_deg(h1: np.ndarray | float, h2: np.ndarray | float) -> np.ndarr
     return np.minimum(d, 360.0 - d)
 
 
+def median(a: np.ndarray) -> float:
+    """``np.median`` of an array (the same value), by one partition: the detector takes
+    several medians of a few hundred values per blob, where np.median's overhead dominates."""
+    a = np.asarray(a, dtype=np.float64).reshape(-1)
+    n = a.size
+    if n == 0:
+        return math.nan
+    k = n // 2
+    if n % 2:
+        return float(np.partition(a, k)[k])
+    p = np.partition(a, (k - 1, k))
+    return float((p[k - 1] + p[k]) / 2.0)
+
+
+def percentile(a: np.ndarray, q: float) -> float:
+    """``np.percentile(a, q)`` (linear interpolation, the same value) by one partition."""
+    a = np.asarray(a, dtype=np.float64).reshape(-1)
+    n = a.size
+    if n == 0:
+        return math.nan
+    virtual = (q / 100.0) * (n - 1)
+    lo = min(max(int(math.floor(virtual)), 0), n - 1)
+    hi = min(lo + 1, n - 1)
+    p = np.partition(a, (lo, hi)) if hi != lo else np.partition(a, lo)
+    x0, x1, t = float(p[lo]), float(p[hi]), virtual - lo
+    d = x1 - x0
+    return x1 - d * (1.0 - t) if t >= 0.5 else x0 + d * t
+
+
+def _row_norms(d: np.ndarray) -> np.ndarray:
+    return np.sqrt(np.einsum("ij,ij->i", d, d))
+
+
+def _solve_small(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """A^-1 b for the 2x2 and 3x3 normal equations of the fits (Cramer's rule: np.linalg.solve
+    costs tens of microseconds per call at this size); LinAlgError when A is singular."""
+    if A.shape == (2, 2):
+        a, c, d, e = float(A[0, 0]), float(A[0, 1]), float(A[1, 0]), float(A[1, 1])
+        det = a * e - c * d
+        if det == 0.0 or not math.isfinite(det):
+            raise np.linalg.LinAlgError("singular 2x2 system")
+        b0, b1 = float(b[0]), float(b[1])
+        return np.array([(e * b0 - c * b1) / det, (a * b1 - d * b0) / det])
+    if A.shape == (3, 3):
+        (a, b_, c), (d, e, f), (g, h, i) = A.tolist()
+        co = (e * i - f * h, f * g - d * i, d * h - e * g)
+        det = a * co[0] + b_ * co[1] + c * co[2]
+        if det == 0.0 or not math.isfinite(det):
+            raise np.linalg.LinAlgError("singular 3x3 system")
+        inv = np.array([[co[0], c * h - b_ * i, b_ * f - c * e],
+                        [co[1], a * i - c * g, c * d - a * f],
+                        [co[2], b_ * g - a * h, a * e - b_ * d]]) / det
+        return inv @ b
+    return np.linalg.solve(A, b)
+
+
 def backproject(u: np.ndarray, v: np.ndarray, z: np.ndarray,
                 fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     """Pixel coordinates (u, v) with Z-depth z -> (N, 3) robot-frame points (x fwd, y left, z up).
@@ -246,18 +302,17 @@ def fit_center(points: np.ndarray, radius: float, c0: np.ndarray,
     """
     P = np.asarray(points, dtype=np.float64)
     c = np.asarray(c0, dtype=np.float64).copy()
+    damp = 1e-9 * np.eye(len(c))
     for _ in range(iterations):
         d = P - c
-        n = np.linalg.norm(d, axis=1)
-        n = np.maximum(n, 1e-9)
+        n = np.maximum(_row_norms(d), 1e-9)
         res = n - radius                      # r_i = |p_i - c| - radius
         J = -d / n[:, None]                   # dr_i/dc = -(p_i - c)/|p_i - c|
-        JTJ = J.T @ J + 1e-9 * np.eye(len(c))
-        step = np.linalg.solve(JTJ, -J.T @ res)
+        step = _solve_small(J.T @ J + damp, -(res @ J))
         c = c + step
-        if float(np.linalg.norm(step)) < 1e-7:
+        if math.sqrt(float(step @ step)) < 1e-7:
             break
-    res = np.linalg.norm(P - c, axis=1) - radius
+    res = _row_norms(P - c) - radius
     return c, res
 
 
@@ -272,14 +327,14 @@ def fit_distance_on_ray(points: np.ndarray, radius: float, a: np.ndarray, s0: fl
     s = float(s0)
     for _ in range(iterations):
         d = P - s * a
-        n = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+        n = np.maximum(_row_norms(d), 1e-9)
         res = n - radius                      # r_i = |p_i - s a| - radius
         J = -(d @ a) / n                      # dr_i/ds = -(p_i - s a) . a / |p_i - s a|
         step = -float(J @ res) / max(float(J @ J), 1e-12)
         s += step
         if abs(step) < 1e-7:
             break
-    return s, np.linalg.norm(P - s * a, axis=1) - radius
+    return s, _row_norms(P - s * a) - radius
 
 
 def silhouette_axis(u: np.ndarray, v: np.ndarray, fx: float, fy: float, cx: float,
@@ -291,7 +346,7 @@ def silhouette_axis(u: np.ndarray, v: np.ndarray, fx: float, fy: float, cx: floa
     angle to the optical axis), points at the centre (sub-pixel, no perspective bias).
     """
     rays = backproject(u, v, np.ones(np.shape(u)), fx, fy, cx, cy)     # (1, y, z) per pixel
-    norm = np.linalg.norm(rays, axis=1)
+    norm = _row_norms(rays)
     w = 1.0 / norm ** 3                       # solid angle of a pixel ~ cos^3(theta)
     m = (rays / norm[:, None] * w[:, None]).sum(axis=0)
     return m / np.linalg.norm(m)
@@ -312,28 +367,29 @@ def fit_center_with_silhouette(points: np.ndarray, sigma_d: np.ndarray, edge_ray
     wd = 1.0 / np.asarray(sigma_d, dtype=np.float64)
     c = np.asarray(c0, dtype=np.float64).copy()
     A = np.eye(3)
+    damp = 1e-12 * np.eye(3)
     for _ in range(iterations):
         d = P - c
-        n = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+        n = np.maximum(_row_norms(d), 1e-9)
         r_d = (n - radius) * wd
-        J_d = -d / n[:, None] * wd[:, None]            # d|p - c|/dc = -(p - c)/|p - c|
-        q = c[None, :] - (E @ c)[:, None] * E           # perpendicular from each ray to c
-        dq = np.maximum(np.linalg.norm(q, axis=1), 1e-9)
-        we = 1.0 / (max(float(np.linalg.norm(c)), 1e-6) * sigma_edge_rad)
-        r_e = (dq - radius) * we
-        J_e = q / dq[:, None] * we                      # d|q|/dc = q/|q| (q is normal to e)
-        J = np.vstack([J_d, J_e])
-        res = np.concatenate([r_d, r_e])
-        A = J.T @ J + 1e-12 * np.eye(3)
-        step = np.linalg.solve(A, -J.T @ res)
+        J = -d * (wd / n)[:, None]                      # d|p - c|/dc = -(p - c)/|p - c|
+        res = r_d
+        if len(E):
+            q = c[None, :] - (E @ c)[:, None] * E       # perpendicular from each ray to c
+            dq = np.maximum(_row_norms(q), 1e-9)
+            we = 1.0 / (max(math.sqrt(float(c @ c)), 1e-6) * sigma_edge_rad)
+            J = np.vstack([J, q / dq[:, None] * we])    # d|q|/dc = q/|q| (q is normal to e)
+            res = np.concatenate([r_d, (dq - radius) * we])
+        A = J.T @ J + damp
+        step = _solve_small(A, -(res @ J))
         c = c + step
-        if float(np.linalg.norm(step)) < 1e-7:
+        if math.sqrt(float(step @ step)) < 1e-7:
             break
     try:
         cov = np.linalg.inv(A)
     except np.linalg.LinAlgError:
         cov = np.full((3, 3), np.inf)
-    return c, np.linalg.norm(P - c, axis=1) - radius, cov
+    return c, _row_norms(P - c) - radius, cov
 
 
 def _free_edge_rays(blob: np.ndarray, z_all: np.ndarray, z_blob: np.ndarray, fx: float, fy: float,
@@ -348,7 +404,7 @@ def _free_edge_rays(blob: np.ndarray, z_all: np.ndarray, z_blob: np.ndarray, fx:
     it lies on the silhouette to within half a pixel.
     """
     h, w = blob.shape
-    near = float(np.percentile(z_blob, 10)) - cfg.occlusion_margin_m
+    near = percentile(z_blob, 10.0) - cfg.occlusion_margin_m
     us, vs = [], []
     rows, cols = np.nonzero(blob)
     for dr, dc in ((0, 1), (0, -1), (1, 0), (-1, 0)):
@@ -378,22 +434,26 @@ def _occludes(z: np.ndarray, near: float, cfg: DetectorConfig, invalid_occludes:
 
 def _inliers(res: np.ndarray) -> np.ndarray:
     """Residuals within 3 robust sigmas (and at least 1 cm) of their median."""
-    med = float(np.median(res))
-    mad = 1.4826 * float(np.median(np.abs(res - med)))
+    med = median(res)
+    mad = 1.4826 * median(np.abs(res - med))
     return np.abs(res - med) <= max(3.0 * mad, 0.01)
 
 
-def _is_occluded(blob: np.ndarray, z_all: np.ndarray, z_blob: np.ndarray,
-                 cfg: DetectorConfig) -> bool:
-    """True when a pixel just outside the blob is nearer than the blob: something hides part of it."""
+def _occlusion(blob: np.ndarray, z_all: np.ndarray, z_blob: np.ndarray,
+               cfg: DetectorConfig) -> tuple[bool, bool]:
+    """(a pixel just outside the blob is nearer than the blob: something hides part of it,
+    some pixel just outside has no valid depth: something nearer than depth_min_m may hide
+    part of it unseen)."""
     k = 2 * cfg.occlusion_ring_px + 1
     ring = cv2.dilate(blob.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool) & ~blob
     zr = z_all[ring]
-    zr = zr[(zr >= cfg.depth_min_m) & (zr <= cfg.depth_max_m)]
+    ok = (zr >= cfg.depth_min_m) & (zr <= cfg.depth_max_m)
+    unknown = not bool(ok.all())
+    zr = zr[ok]
     if zr.size == 0:
-        return False
-    near = float(np.percentile(z_blob, 10)) - cfg.occlusion_margin_m
-    return bool((zr < near).any())
+        return False, unknown
+    near = percentile(z_blob, 10.0) - cfg.occlusion_margin_m
+    return bool((zr < near).any()), unknown
 
 
 def chroma(hue_deg: np.ndarray | float, saturation: np.ndarray | float) -> np.ndarray:
@@ -587,7 +647,7 @@ def _measure(t: Target, blob: np.ndarray, area: int, bbox: tuple[int, int, int, 
     rows, cols = np.nonzero(interior)
     pts = backproject(cols[valid] + 0.5, rows[valid] + 0.5, z[valid], fx, fy, cx, cy)
     r = t.radius_m
-    occluded = _is_occluded(blob, z_all, z[valid], cfg)
+    occluded, ring_unknown = _occlusion(blob, z_all, z[valid], cfg)
     if t.shape == "cylinder":
         pts = pts[:, :2]                      # a vertical cylinder: a circle in the ground plane
     surface = np.linalg.norm(pts, axis=1)
@@ -597,23 +657,27 @@ def _measure(t: Target, blob: np.ndarray, area: int, bbox: tuple[int, int, int, 
         # the distance along it (one well-conditioned unknown).
         rows_all, cols_all = np.nonzero(blob)
         a = silhouette_axis(cols_all + 0.5, rows_all + 0.5, fx, fy, cx, cy)
-        s0 = float(np.median(surface)) + r
+        s0 = median(surface) + r
         s_fit, res = fit_distance_on_ray(pts, r, a, s0, cfg.fit_iterations)
         keep = _inliers(res)
         if int(keep.sum()) >= cfg.min_depth_pixels and not keep.all():
             s_fit, res = fit_distance_on_ray(pts[keep], r, a, s_fit, cfg.fit_iterations)
         c = a * s_fit
         # Cross-check with the centre from depth alone: an occluder nearer than depth_min_m
-        # has no depth and is not seen by _is_occluded, but it shifts the silhouette.
-        sigma_d = np.maximum(cfg.depth_noise_m * pts[:, 0] ** 2 / 4.0, cfg.depth_floor_m)
-        c_d, _, cov_d = fit_center_with_silhouette(pts, sigma_d, np.zeros((0, 3)), 1.0, r, c,
-                                                   2 * cfg.fit_iterations)
-        # 4 sigmas: at 3, depth noise alone flagged ~1 in 500 whole far balls (> 4 m, ~12 depth
-        # pixels) as occluded, and the occluded fit then ranged them 3-6 cm off (seeded renders
-        # of tests/unit/test_detect.py); no occluder test detects one more wrong range at 4.
-        gap = float(np.hypot(*(c_d[:2] - c[:2])))
-        if np.all(np.isfinite(cov_d)) and gap > 4.0 * math.sqrt(max(cov_d[0, 0] + cov_d[1, 1], 0.0)) + 0.01:
-            occluded = strict_edges = True
+        # has no depth and is not seen by _occlusion, but it shifts the silhouette. Such an
+        # occluder borders the blob with pixels of no valid depth: where every pixel around
+        # the blob has a valid depth there is none, and the check is skipped.
+        if ring_unknown:
+            sigma_d = np.maximum(cfg.depth_noise_m * pts[:, 0] ** 2 / 4.0, cfg.depth_floor_m)
+            c_d, _, cov_d = fit_center_with_silhouette(pts, sigma_d, np.zeros((0, 3)), 1.0, r, c,
+                                                       2 * cfg.fit_iterations)
+            # 4 sigmas: at 3, depth noise alone flagged ~1 in 500 whole far balls (> 4 m, ~12
+            # depth pixels) as occluded, and the occluded fit then ranged them 3-6 cm off (seeded
+            # renders of tests/unit/test_detect.py); no occluder test detects one more wrong
+            # range at 4.
+            gap = float(np.hypot(*(c_d[:2] - c[:2])))
+            if np.all(np.isfinite(cov_d)) and gap > 4.0 * math.sqrt(max(cov_d[0, 0] + cov_d[1, 1], 0.0)) + 0.01:
+                occluded = strict_edges = True
     if t.shape == "sphere" and occluded:
         # Partly hidden: fit the centre to the visible surface points (depth) and to the free
         # part of the silhouette (its rays are tangent to the ball), each by its own noise.
@@ -621,7 +685,7 @@ def _measure(t: Target, blob: np.ndarray, area: int, bbox: tuple[int, int, int, 
         dirs = pts / surface[:, None]
         ray = dirs.mean(axis=0)
         ray /= np.linalg.norm(ray)
-        c0 = ray * (float(np.median(surface)) + r)
+        c0 = ray * (median(surface) + r)
         sigma_d = np.maximum(cfg.depth_noise_m * pts[:, 0] ** 2 / 4.0, cfg.depth_floor_m)
         c, res, cov = fit_center_with_silhouette(pts, sigma_d, edges, cfg.edge_sigma_px / fx, r,
                                                  c0, 2 * cfg.fit_iterations)
@@ -639,7 +703,7 @@ def _measure(t: Target, blob: np.ndarray, area: int, bbox: tuple[int, int, int, 
         dirs = pts / surface[:, None]
         ray = dirs.mean(axis=0)
         ray /= np.linalg.norm(ray)
-        c0 = ray * (float(np.median(surface)) + r)
+        c0 = ray * (median(surface) + r)
         c, res = fit_center(pts, r, c0, cfg.fit_iterations)
         keep = _inliers(res)
         if int(keep.sum()) >= cfg.min_depth_pixels and not keep.all():
@@ -664,7 +728,7 @@ def _measure(t: Target, blob: np.ndarray, area: int, bbox: tuple[int, int, int, 
         return "bad_fit"
     dist = float(np.linalg.norm(c))
     # The fitted centre must lie behind the visible surface.
-    if not dist > float(np.median(surface)):
+    if not dist > median(surface):
         return "bad_fit"
     if not (cfg.depth_min_m <= dist - r <= cfg.depth_max_m):
         return "out_of_range"
