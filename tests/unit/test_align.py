@@ -127,10 +127,10 @@ def test_one_landmark_returns_none():
 
 def test_coincident_landmarks_raise():
     p = np.array([[1.0, 2.0], [1.0, 2.0]])
-    with pytest.raises(GeometryError):
+    with pytest.raises(GeometryError, match="the common points coincide"):
         A.align(pairs_from(p, np.array([1.0, 2.0, 0.3])))
     p3 = np.array([[1.0, 2.0]] * 3)
-    with pytest.raises(GeometryError):
+    with pytest.raises(GeometryError, match="the common points coincide"):
         A.align(pairs_from(p3, np.array([1.0, 2.0, 0.3])))
 
 
@@ -310,3 +310,60 @@ def test_two_contradicting_landmarks_return_none():
     bad = A.LandmarkPair(1, pairs[1].mean_self + np.array([0.8, 0.0]) @ rot(0.4).T, pairs[1].cov_self,
                          pairs[1].mean_peer, pairs[1].cov_peer)  # distance 5.8 m in one frame, 5 in the other
     assert A.align([pairs[0], bad]) is None
+
+
+def test_chi2_of_every_constraint_is_reported_at_the_estimate():
+    rng = np.random.default_rng(21)
+    T = np.array([0.5, -1.0, 0.8])
+    pairs = noisy_pairs(rng, T, 8, sigma_max=0.03)
+    pairs[3] = A.LandmarkPair(pairs[3].id, pairs[3].mean_self + 2.0, pairs[3].cov_self, pairs[3].mean_peer,
+                              pairs[3].cov_peer)                             # one wrong correspondence
+    al = A.align(pairs)
+    assert set(al.chi2) == {p.id for p in pairs} and al.outliers == (pairs[3].id,)
+    for p in pairs:                                                          # r^T (S_q + R S_p R^T)^-1 r
+        R = rot(al.T_self_peer[2])
+        r = p.mean_self - (R @ p.mean_peer + al.T_self_peer[:2])
+        S = p.cov_self + R @ p.cov_peer @ R.T
+        assert al.chi2[p.id] == pytest.approx(float(r @ np.linalg.solve(S, r)), rel=1e-9)
+    assert max(al.chi2[i] for i in al.inliers) < A.CHI2_2_99 < al.chi2[pairs[3].id]
+
+
+def _posterior_of(robot, pts, pose, sigma=0.02):
+    """A posterior with independent landmarks ``pts`` (id -> xy) and a robot pose, in robot's frame."""
+    from merger import posterior as post_mod
+    ids = sorted(pts)
+    mu = np.concatenate([pose, *[pts[i] for i in ids]])
+    covs = [np.diag([1e-4, 1e-4, 1e-4])] + [np.diag([sigma ** 2, (1.5 * sigma) ** 2]) for _ in ids]
+    Omega = np.zeros((mu.size, mu.size))
+    at = 0
+    for C in covs:
+        k = C.shape[0]
+        Omega[at:at + k, at:at + k] = np.linalg.inv(C)
+        at += k
+    return post_mod.make(robot, f"{robot}/start", ids, Omega, Omega @ mu, mu=mu)
+
+
+def test_align_posteriors_uses_the_common_landmarks_marginals_and_the_sightings():
+    rng = np.random.default_rng(22)
+    T, x_k, x_j = scene(rng)
+    world_in_peer = {i: rng.uniform(-5, 5, 2) for i in range(10, 16)}
+    peer = _posterior_of("peer", world_in_peer, x_j)
+    mine = {i: transform_points(T, world_in_peer[i][None])[0] for i in (10, 11, 12, 13)}
+    mine[40] = np.array([9.0, 9.0])                                          # not common
+    me = _posterior_of("self", mine, x_k)
+    pairs = A.landmark_pairs(me, peer)
+    assert [p.id for p in pairs] == [10, 11, 12, 13]
+    for p in pairs:
+        np.testing.assert_allclose(p.mean_self, mine[p.id], atol=1e-12)
+        np.testing.assert_allclose(p.mean_peer, world_in_peer[p.id], atol=1e-12)
+        np.testing.assert_allclose(p.cov_self, np.diag([0.02 ** 2, 0.03 ** 2]), rtol=1e-9)
+        np.testing.assert_allclose(p.cov_peer, np.diag([0.02 ** 2, 0.03 ** 2]), rtol=1e-9)
+    assert [p.id for p in A.landmark_pairs(me, peer, ids=[12, 10, 99])] == [10, 12]
+    al = A.align_posteriors(me, peer)
+    assert_T_close(al.T_self_peer, T, 1e-9)
+    # one common landmark: a sighting between the two robots (named as the posteriors are) completes it
+    one = _posterior_of("self", {10: mine[10]}, x_k)
+    assert A.align_posteriors(one, peer) is None
+    al = A.align_posteriors(one, peer, [self_saw_peer(T, x_k, x_j)])
+    assert al is not None and al.n_constraints == 2
+    assert_T_close(al.T_self_peer, T, 1e-6)
