@@ -351,3 +351,33 @@ def test_state_dict_round_trip_is_exact_and_continues_identically():
         g.step((0.4, 0.08), 0.5, z)
     for a, b in zip(_snapshot(f), _snapshot(g)):
         assert np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b
+
+
+@pytest.mark.parametrize("recovery", ["block", "gauss_seidel"])
+def test_exact_every_solves_exactly_on_every_kth_step_only(recovery):
+    """exact_every = 4: steps 4, 8 and 12 end with the exact mean Omega^-1 xi (sparsification keeps
+    an exact mean exact, E4); the amortized steps in between do not."""
+    rng = np.random.default_rng(31)
+    world = LandmarkWorld(rng.uniform(-6, 6, (30, 2)), range_max_m=5.0, fov_rad=2.5,
+                          range_sigma_m=0.1, bearing_sigma_rad=0.03, motion_alphas=ALPHAS, motion_floor=FLOOR)
+    f = SEIF(pose0=np.zeros(3), Q=world.Q, config=SEIFConfig(max_active=2, recovery=recovery, exact_every=4,
+                                                               passive_per_step=0, motion_alphas=ALPHAS,
+                                                               motion_floor=FLOOR))
+    x = np.zeros(3)
+    errs = []
+    for k in range(1, 13):
+        u = (0.5, 0.4)
+        x = world.move(x, u, 0.5, rng)
+        f.step(u, 0.5, world.measure(x, rng))
+        errs.append(float(np.abs(f.mean() - f.exact_mean()).max()))
+    exact = [k for k, e in enumerate(errs, start=1) if e < 1e-10]
+    assert [k for k in exact if k > 1] == [4, 8, 12], errs     # (step 1: nothing passive yet, exact anyway)
+
+
+def test_odometry_motion_noise_uses_the_step_length_and_the_odometry_rate():
+    cfg = SEIFConfig(motion_noise="odometry", odom_rate_hz=40.0, motion_alphas=ALPHAS, motion_floor=FLOOR)
+    f = SEIF(config=cfg)
+    from robot_agent import models
+    V = models.motion(np.array([0.0, 0.0, 0.3]), (0.4, 0.2), 0.25)[2]
+    np.testing.assert_array_equal(f._R(V, (0.4, 0.2), 0.25),
+                                  models.motion_noise(V, (0.4, 0.2), ALPHAS, FLOOR, "odometry", 0.25, 40.0))
