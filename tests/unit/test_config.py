@@ -452,3 +452,56 @@ def test_config_modules_are_pure():
     code = ("import sys; sys.modules['zenoh'] = None; sys.modules['pybullet'] = None; "
             "import fleetlib.config, fleet.visibility, fleet.new, fleet.check")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)
+
+
+# Each cross-field rule's exact message, as `fleet check` prints it (file:line: field: message):
+# users read these, so a changed word is a changed contract.
+MTLS = '\n[security]\nmode = "mtls"\n'
+MESSAGES = [
+    (edit('initial_pose = "unknown"', 'initial_pose = "unknown"\nmax_active = 0'),
+     'f.toml:7: slam.max_active: must be >= 1, got 0'),
+    (edit('listen = ["tcp/127.0.0.1:7447"]', 'listen = ["127.0.0.1:7447"]'),
+     "f.toml:9: network.listen[0]: must be a Zenoh endpoint like 'tcp/127.0.0.1:7447', got '127.0.0.1:7447'"),
+    (edit('waypoints = [[0.0, 1.5], [-2.0, 1.5]]', 'waypoints = [[0.0, 1.5], [-20.0, 1.5]]'),
+     'f.toml:33: robots[0].waypoints[1]: waypoint [-20.0, 1.5] is outside the world bounds [-5, 5] x [-5, 5] '
+     '(robot radius 0.177 m)'),
+    (BASE + "\n[sensors.camera]\ndepth_min_m = 3.0\ndepth_max_m = 2.0\n",
+     'f.toml:42: sensors.camera.depth_max_m: must be > depth_min_m (3.0), got 2.0'),
+    (BASE.split("[[robots]]")[0],
+     'f.toml:1: robots: the fleet has no robots (add a [[robots]] table with name and pose)'),
+    (edit("[[world.walls]]", '[world]\nbounds = [[-4.0, -4.0], [-4.0, 4.0]]\n\n[[world.walls]]'),
+     'f.toml:12: world.bounds: must have xmin < xmax and ymin < ymax, got [[-4.0, -4.0], [-4.0, 4.0]]'),
+    (edit('pose = [2.0, -1.0, 0.0]', 'pose = [-1.0, 0.2, 1.0]'),
+     "f.toml:37: robots[1].pose: overlaps (centres 0.200 m apart, < 0.354 m) robots[0] ('turtlebot1')"),
+    (edit('pose = [2.0, -1.0, 0.0]', 'pose = [-1.0, 0.0, 1.0]'),
+     "f.toml:37: robots[1].pose: same start position as robots[0] ('turtlebot1')"),
+    (BASE + '\n[security]\nmode = "foo"\n', "f.toml:41: security.mode: must be one of 'none', 'mtls', got 'foo'"),
+    (BASE + '\n[security]\nmode = "mtl"\n',
+     "f.toml:41: security.mode: must be one of 'none', 'mtls', got 'mtl' (did you mean 'mtls'?)"),
+    (edit('listen = ["tcp/127.0.0.1:7447"]', 'listen = ["udp/127.0.0.1:7447"]') + MTLS,
+     "f.toml:9: network.listen[0]: with security.mode = \"mtls\" every link is TLS: use a tls/ endpoint, "
+     "got 'udp/127.0.0.1:7447'"),
+    (edit('name = "turtlebot2"', 'name = "sim"') + MTLS,
+     "f.toml:36: robots[1].name: 'sim' is an identity of its own with security.mode = \"mtls\" "
+     "(sim, operator, observer, router): rename the robot"),
+    (edit('behavior = "spin"', 'behavior = "spin"\nmarker_color = [1.0, 0.0, 0.0]'),
+     "f.toml:39: robots[1].marker_color: marker_color [1.0, 0.0, 0.0] is too close to world.landmarks[0].color "
+     "[1.0, 0.0, 0.0] (distance 0.000 < 0.3)"),
+    (edit('behavior = "spin"', 'behavior = "spin"\nmarker_color = [1.0, 0.01234, 0.0]',
+          text=edit("color = [1.0, 0.0, 0.0]", "color = [0.98765, 0.0, 0.0]")),
+     "marker_color [1.0, 0.012, 0.0] is too close to world.landmarks[0].color [0.98765, 0.0, 0.0] "
+     "(distance 0.012 < 0.3)"),
+    (edit('behavior = "spin"', 'behavior = "spin"\nmarker_color = [0.0, 0.0, 1.0]',
+          text=edit('behavior = "waypoints"', 'behavior = "waypoints"\nmarker_color = [0.0, 0.01234, 0.98765]')),
+     "f.toml:40: robots[1].marker_color: marker_color [0.0, 0.0, 1.0] is too close to robots[0]'s marker "
+     "[0.0, 0.012, 0.988] (distance 0.012 < 0.15)"),
+]
+
+
+@pytest.mark.parametrize("text,message", MESSAGES, ids=[f"{i}" for i in range(len(MESSAGES))])
+def test_each_rule_says_exactly_what_is_wrong(text, message):
+    with pytest.raises(ConfigError) as ei:
+        config.loads(text, "f.toml")
+    assert message in str(ei.value).splitlines() or message in str(ei.value), str(ei.value)
+    if message.startswith("f.toml:"):
+        assert str(ei.value).splitlines()[0] == message
