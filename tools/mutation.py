@@ -39,7 +39,8 @@ MODULES: dict[str, list[str]] = {
     "merger/exchange.py": ["tests/unit/test_merge_consensus.py", "tests/unit/test_settle.py"],
     "fleetlib/config/checks.py": ["tests/unit/test_config.py"],
     "merger/align.py": ["tests/unit/test_align.py"],
-    "robot_agent/detect.py": ["tests/unit/test_detect.py", "tests/unit/test_detect_fast_paths.py"],
+    "robot_agent/detect.py": ["tests/unit/test_detect.py", "tests/unit/test_detect_fast_paths.py",
+                              "tests/unit/test_detect_rules.py"],
     "robot_agent/seif.py": ["tests/unit/test_seif.py", "tests/unit/test_seif_fast_step.py"],
 }
 # every package is copied (so nothing is imported from an installed copy); one is mutated
