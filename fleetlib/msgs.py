@@ -253,6 +253,33 @@ def _finite(obj: Any, where: str) -> None:
             _finite(getattr(obj, f), f"{where}.{f}" if where else f)
 
 
+_PLAIN = (int, str, bytes, bool, type(None))
+
+
+def _all_finite(obj: Any) -> bool:
+    """True when every float in ``obj`` is finite: ``_finite``'s test without building the
+    path of every element (the path is built, by ``_finite``, only for a message that fails)."""
+    t = type(obj)
+    if t is float:
+        return obj - obj == 0.0              # inf - inf and nan - nan are nan
+    if t is list or t is tuple:
+        for v in obj:
+            tv = type(v)
+            if tv is float:
+                if v - v != 0.0:
+                    return False
+            elif tv not in _PLAIN and not _all_finite(v):
+                return False
+        return True
+    if t is dict:
+        return all(_all_finite(v) for v in obj.values())
+    if isinstance(obj, msgspec.Struct):
+        return all(_all_finite(getattr(obj, f)) for f in obj.__struct_fields__)
+    if isinstance(obj, float):
+        return math.isfinite(obj)
+    return True
+
+
 def _check_len(values: list | None, n: int, what: str) -> None:
     if values is not None and len(values) != n:
         raise MessageError(f"{what}: expected {n} numbers, got {len(values)}")
@@ -260,7 +287,8 @@ def _check_len(values: list | None, n: int, what: str) -> None:
 
 def validate(msg: Msg) -> Msg:
     """Semantic checks beyond types: finiteness, lengths, sizes. Raises MessageError."""
-    _finite(msg, "")
+    if not _all_finite(msg):
+        _finite(msg, "")                     # raises, naming the first non-finite number
     if isinstance(msg, Odom):
         _check_len(msg.pose, 3, "pose")
         _check_len(msg.twist, 2, "twist")
