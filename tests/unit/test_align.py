@@ -347,7 +347,7 @@ def test_align_posteriors_uses_the_common_landmarks_marginals_and_the_sightings(
     rng = np.random.default_rng(22)
     T, x_k, x_j = scene(rng)
     world_in_peer = {i: rng.uniform(-5, 5, 2) for i in range(10, 16)}
-    peer = _posterior_of("peer", world_in_peer, x_j)
+    peer = _posterior_of("p7", world_in_peer, x_j)
     mine = {i: transform_points(T, world_in_peer[i][None])[0] for i in (10, 11, 12, 13)}
     mine[40] = np.array([9.0, 9.0])                                          # not common
     me = _posterior_of("self", mine, x_k)
@@ -364,6 +364,19 @@ def test_align_posteriors_uses_the_common_landmarks_marginals_and_the_sightings(
     # one common landmark: a sighting between the two robots (named as the posteriors are) completes it
     one = _posterior_of("self", {10: mine[10]}, x_k)
     assert A.align_posteriors(one, peer) is None
-    al = A.align_posteriors(one, peer, [self_saw_peer(T, x_k, x_j)])
+    seen = _sighting("self", "p7", x_k, compose(T, x_j)[:2], x_k, x_j)     # named as the posteriors
+    assert A.align_posteriors(one, peer, [self_saw_peer(T, x_k, x_j)]) is None   # a sighting of "peer": not p7
+    al = A.align_posteriors(one, peer, [seen])
     assert al is not None and al.n_constraints == 2
     assert_T_close(al.T_self_peer, T, 1e-6)
+
+
+def test_pcm_keeps_exactly_the_consistent_pairs():
+    rng = np.random.default_rng(23)
+    T = np.array([2.0, -1.0, 1.1])
+    p = rng.uniform(-8, 8, (8, 2))
+    pairs = pairs_from(p, T, ids=list(range(20, 28)))
+    for k in (2, 5):                                                   # two wrong correspondences
+        pp = pairs[k]
+        pairs[k] = A.LandmarkPair(pp.id, pp.mean_self + rng.uniform(2.0, 4.0, 2), pp.cov_self, pp.mean_peer, pp.cov_peer)
+    assert A.pcm_consistent_set(pairs) == [20, 21, 23, 24, 26, 27]
