@@ -163,6 +163,26 @@ def run_module(module: str, out: Path, sample: int | None, seed: int, jobs: int,
     return report
 
 
+def report(out: Path) -> int:
+    """A markdown table of OUT/<stem>.json, in the order of MODULES."""
+    rows = []
+    for m in MODULES:
+        f = out / f"{Path(m).stem}.json"
+        if f.exists():
+            r = json.loads(f.read_text())
+            c = r["counts"]
+            ran = f"{r['ran']}" + (f" of {r['mutants_total']} (sample, seed {r['seed']})" if r["sample"] else "")
+            rows.append(f"| `{m}` | {r['mutants_total']} | {ran} | {r['killed']} | {c.get('survived', 0)} | "
+                        f"{c.get('no tests', 0)} | {r['score_percent']} % | {r['wall_s']:.0f} s |")
+    if not rows:
+        print(f"tools/mutation.py: no results in {out}", file=sys.stderr)
+        return 1
+    print("| module | mutants | run | killed (incl. timeouts) | survived | no tests | score | time |")
+    print("|---|---|---|---|---|---|---|---|")
+    print("\n".join(rows))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="tools/mutation.py", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -173,7 +193,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=str(ROOT / "runs" / "mutation"), help="where results go (default runs/mutation)")
     ap.add_argument("--resume", action="store_true",
                     help="continue an interrupted run in OUT/work/<stem> (mutants already run keep their result)")
+    ap.add_argument("--report", action="store_true",
+                    help="print a markdown table of the results already in OUT and exit (runs nothing)")
     args = ap.parse_args(argv)
+    if args.report:
+        return report(Path(args.out))
     if shutil.which("mutmut") is None:
         print("tools/mutation.py: mutmut is not installed (pip install -e .[dev])", file=sys.stderr)
         return 2
