@@ -473,6 +473,8 @@ MESSAGES = [
      'f.toml:12: world.bounds: must have xmin < xmax and ymin < ymax, got [[-4.0, -4.0], [-4.0, 4.0]]'),
     (edit('pose = [2.0, -1.0, 0.0]', 'pose = [-1.0, 0.2, 1.0]'),
      "f.toml:37: robots[1].pose: overlaps (centres 0.200 m apart, < 0.354 m) robots[0] ('turtlebot1')"),
+    (edit('pose = [2.0, -1.0, 0.0]', 'pose = [-1.0, 0.2, 1.0]', text=edit('pose = [-1.0, 0.0, 0.0]', 'pose = [-1.0, 0.0, 0.5]')),
+     "f.toml:37: robots[1].pose: overlaps (centres 0.200 m apart, < 0.354 m) robots[0] ('turtlebot1')"),  # headings apart
     (edit('pose = [2.0, -1.0, 0.0]', 'pose = [-1.0, 0.0, 1.0]'),
      "f.toml:37: robots[1].pose: same start position as robots[0] ('turtlebot1')"),
     (BASE + '\n[security]\nmode = "foo"\n', "f.toml:41: security.mode: must be one of 'none', 'mtls', got 'foo'"),
