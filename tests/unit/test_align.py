@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -380,3 +381,30 @@ def test_pcm_keeps_exactly_the_consistent_pairs():
         pp = pairs[k]
         pairs[k] = A.LandmarkPair(pp.id, pp.mean_self + rng.uniform(2.0, 4.0, 2), pp.cov_self, pp.mean_peer, pp.cov_peer)
     assert A.pcm_consistent_set(pairs) == [20, 21, 23, 24, 26, 27]
+
+
+def _consistent(pa, pb, chi2_1=A.CHI2_1_99):
+    """The rigid distance invariant of two landmark pairs (PCM), written out independently."""
+    dp, dq = pa.mean_peer - pb.mean_peer, pa.mean_self - pb.mean_self
+    lp, lq = math.hypot(*dp), math.hypot(*dq)
+    u, v = dp / lp, dq / lq
+    s2 = u @ (pa.cov_peer + pb.cov_peer) @ u + v @ (pa.cov_self + pb.cov_self) @ v
+    return (lp - lq) ** 2 / s2 < chi2_1
+
+
+def test_pcm_finds_a_maximum_clique_by_brute_force():
+
+    rng = np.random.default_rng(24)
+    for _ in range(150):
+        n = int(rng.integers(4, 11))
+        T = np.array([*rng.uniform(-3, 3, 2), rng.uniform(-3, 3)])
+        pairs = pairs_from(rng.uniform(-8, 8, (n, 2)), T)
+        for k in rng.choice(n, size=int(rng.integers(1, n // 2 + 1)), replace=False):
+            pp = pairs[k]
+            pairs[k] = A.LandmarkPair(pp.id, pp.mean_self + rng.uniform(1, 4, 2), pp.cov_self, pp.mean_peer, pp.cov_peer)
+        ok = {(a, b): _consistent(pairs[a], pairs[b]) for a in range(n) for b in range(a + 1, n)}
+        best = max(len(c) for r in range(1, n + 1) for c in itertools.combinations(range(n), r)
+                   if all(ok[a, b] for a, b in itertools.combinations(c, 2)))
+        got = A.pcm_consistent_set(pairs)
+        idx = [[p.id for p in pairs].index(i) for i in got]
+        assert len(got) == best and all(ok[a, b] for a, b in itertools.combinations(sorted(idx), 2))

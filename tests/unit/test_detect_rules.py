@@ -66,7 +66,8 @@ def test_duplicate_targets_are_named():
 def test_a_pale_target_s_tolerance_is_half_its_distance_to_grey():
     pale = Target.landmark(1, (1.0, 0.6, 0.6))                    # saturation 0.4, hue 0
     vivid = Target.landmark(2, (0.0, 0.0, 1.0))
-    pts, tols = detect._target_table((pale, vivid), DetectorConfig())
+    pts = detect._target_table((pale, vivid), DetectorConfig())[0]
+    tols = detect._chroma_tolerances(pts, DetectorConfig())           # (uncached)
     assert tols[0] == pytest.approx(0.5 * math.hypot(*pts[0]), rel=1e-6) == pytest.approx(0.2, rel=1e-3)
     assert tols[1] == DetectorConfig().chroma_tol
 
