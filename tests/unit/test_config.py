@@ -462,6 +462,8 @@ MESSAGES = [
      'f.toml:7: slam.max_active: must be >= 1, got 0'),
     (edit('listen = ["tcp/127.0.0.1:7447"]', 'listen = ["127.0.0.1:7447"]'),
      "f.toml:9: network.listen[0]: must be a Zenoh endpoint like 'tcp/127.0.0.1:7447', got '127.0.0.1:7447'"),
+    (edit('listen = ["tcp/127.0.0.1:7447"]', 'listen = ["tcp/127.0.0.1:7447"]\nconnect = ["localhost:7447"]'),
+     "f.toml:10: network.connect[0]: must be a Zenoh endpoint like 'tcp/127.0.0.1:7447', got 'localhost:7447'"),
     (edit('waypoints = [[0.0, 1.5], [-2.0, 1.5]]', 'waypoints = [[0.0, 1.5], [-20.0, 1.5]]'),
      'f.toml:33: robots[0].waypoints[1]: waypoint [-20.0, 1.5] is outside the world bounds [-5, 5] x [-5, 5] '
      '(robot radius 0.177 m)'),
