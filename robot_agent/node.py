@@ -54,7 +54,7 @@ from fleetlib import config as fconfig
 from fleetlib import keys, msgs
 from fleetlib.bus import (REMIND_S, DropCounter, NetConfig, answering, connect_endpoints, net_from_args, open_session,
                           payload_bytes, sender_of)
-from fleetlib.constants import IDLE_WALL_S, NOTICE_S
+from fleetlib.constants import IDLE_WALL_S, LOOP_WAIT_S, NOTICE_S
 from fleetlib.errors import BusError, ConfigError, MergeError, MessageError
 from fleetlib.security import secure_net
 
@@ -586,7 +586,7 @@ class Agent:
                 break
             self._drain_odom()
             if self.camera_on:
-                if self.camera_event.wait(0.02):
+                if self.camera_event.wait(LOOP_WAIT_S):
                     self.camera_event.clear()
                     cam, self.camera_slot = self.camera_slot, None
                     if cam is not None:
@@ -599,7 +599,7 @@ class Agent:
                 # camera every frame is a step, so steps (and commands) happen at frame
                 # instants only, as lockstep reproducibility needs.
                 try:
-                    m = self.det_q.get(timeout=0.02)
+                    m = self.det_q.get(timeout=LOOP_WAIT_S)
                 except queue.Empty:
                     m = None
                 if isinstance(m, msgs.Odom):
