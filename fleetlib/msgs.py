@@ -238,46 +238,31 @@ def encode(msg: Msg) -> bytes:
     return _ENCODER.encode(msg)
 
 
-def _finite(obj: Any, where: str) -> None:
-    if isinstance(obj, float):
-        if not math.isfinite(obj):
-            raise MessageError(f"{where}: non-finite number {obj!r}")
-    elif isinstance(obj, (list, tuple)):
-        for i, v in enumerate(obj):
-            _finite(v, f"{where}[{i}]")
-    elif isinstance(obj, dict):
-        for k, v in obj.items():
-            _finite(v, f"{where}.{k}")
-    elif isinstance(obj, msgspec.Struct):
-        for f in obj.__struct_fields__:
-            _finite(getattr(obj, f), f"{where}.{f}" if where else f)
-
-
 _PLAIN = (int, str, bytes, bool, type(None))
 
 
-def _all_finite(obj: Any) -> bool:
-    """True when every float in ``obj`` is finite: ``_finite``'s test without building the
-    path of every element (the path is built, by ``_finite``, only for a message that fails)."""
-    t = type(obj)
-    if t is float:
-        return obj - obj == 0.0              # inf - inf and nan - nan are nan
-    if t is list or t is tuple:
-        for v in obj:
+def _non_finite(obj: Any) -> tuple[str, float] | None:
+    """(path, value) of the first non-finite number in ``obj``, None when all are finite. The
+    path is built only on the way back from a failure, not for every element checked."""
+    if isinstance(obj, float):
+        return None if math.isfinite(obj) else ("", obj)
+    if isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
             tv = type(v)
             if tv is float:
-                if v - v != 0.0:
-                    return False
-            elif tv not in _PLAIN and not _all_finite(v):
-                return False
-        return True
-    if t is dict:
-        return all(_all_finite(v) for v in obj.values())
-    if isinstance(obj, msgspec.Struct):
-        return all(_all_finite(getattr(obj, f)) for f in obj.__struct_fields__)
-    if isinstance(obj, float):
-        return math.isfinite(obj)
-    return True
+                if not math.isfinite(v):
+                    return f"[{i}]", v
+            elif tv not in _PLAIN and (bad := _non_finite(v)) is not None:
+                return f"[{i}]{bad[0]}", bad[1]
+    elif isinstance(obj, dict):
+        for k, v in obj.items():
+            if (bad := _non_finite(v)) is not None:
+                return f".{k}{bad[0]}", bad[1]
+    elif isinstance(obj, msgspec.Struct):
+        for f in obj.__struct_fields__:
+            if (bad := _non_finite(getattr(obj, f))) is not None:
+                return f".{f}{bad[0]}", bad[1]
+    return None
 
 
 def _check_len(values: list | None, n: int, what: str) -> None:
@@ -287,8 +272,9 @@ def _check_len(values: list | None, n: int, what: str) -> None:
 
 def validate(msg: Msg) -> Msg:
     """Semantic checks beyond types: finiteness, lengths, sizes. Raises MessageError."""
-    if not _all_finite(msg):
-        _finite(msg, "")                     # raises, naming the first non-finite number
+    bad = _non_finite(msg)
+    if bad is not None:
+        raise MessageError(f"{bad[0].lstrip('.')}: non-finite number {bad[1]!r}")
     if isinstance(msg, Odom):
         _check_len(msg.pose, 3, "pose")
         _check_len(msg.twist, 2, "twist")
