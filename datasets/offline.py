@@ -224,9 +224,7 @@ def _cross_covs(f, kind: str, ids) -> dict[int, np.ndarray]:
 
 def _set_Q(f, kind: str, Q: np.ndarray) -> None:
     """Measurement noise of the next update (a range-dependent Q: one measurement per update)."""
-    f.Q = Q
-    if kind == "seif":
-        f._Qinv = np.linalg.inv(Q)
+    f.Q = Q      # the SEIF's setter refreshes its cached inverse
 
 
 def _posterior(f, kind: str, robot: str, frame: str, stamp: float) -> posterior.LocalPosterior:

@@ -135,9 +135,7 @@ class SEIF:
         if pose0.shape != (3,) or not np.all(np.isfinite(pose0)):
             raise ValueError(f"pose0 must be three finite numbers, got {pose0!r}")
         P0 = np.diag([1e-6, 1e-6, 1e-6]) if pose_cov0 is None else models.check_noise(pose_cov0, 3, "pose_cov0")
-        self.Q = models.check_noise(np.diag([0.05**2, 0.02**2]) if Q is None else Q, 2, "Q")
-        self._Qinv = np.linalg.inv(self.Q)
-        self._QinvT = np.ascontiguousarray(self._Qinv.T)
+        self.Q = np.diag([0.05**2, 0.02**2]) if Q is None else Q
         self.R_fixed = None if R is None else models.check_noise(R, 3, "R")
         mu_x = pose0.copy()
         mu_x[2] = wrap_angle(mu_x[2])
@@ -175,6 +173,19 @@ class SEIF:
 
     # ------------------------------------------------------------- persistence
     _ARRAYS = ("_ids", "_diag", "_xi_m", "_mu_m", "_seen", "_pool", "_adj", "_adjb", "_deg")
+
+    @property
+    def Q(self) -> np.ndarray:
+        """The 2x2 range-bearing measurement noise of the next update."""
+        return self._Q
+
+    @Q.setter
+    def Q(self, Q) -> None:
+        # Q^-1 and its transpose are cached for the update: setting Q refreshes both, so a
+        # range-dependent Q (datasets/offline.py) cannot leave a stale copy behind
+        self._Q = models.check_noise(Q, 2, "Q")
+        self._Qinv = np.linalg.inv(self._Q)
+        self._QinvT = np.ascontiguousarray(self._Qinv.T)
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """Everything needed to rebuild this filter exactly (for checkpoints)."""

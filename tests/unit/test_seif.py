@@ -381,3 +381,32 @@ def test_odometry_motion_noise_uses_the_step_length_and_the_odometry_rate():
     V = models.motion(np.array([0.0, 0.0, 0.3]), (0.4, 0.2), 0.25)[2]
     np.testing.assert_array_equal(f._R(V, (0.4, 0.2), 0.25),
                                   models.motion_noise(V, (0.4, 0.2), ALPHAS, FLOOR, "odometry", 0.25, 40.0))
+
+
+def test_a_changed_measurement_noise_is_used_whole_and_checked():
+    """Setting ``Q`` between steps (a range-dependent Q, datasets/offline.py) updates the
+    information and the information vector with the same Q^-1: the SEIF then matches the EIF
+    given the same Q, to 1e-9 (a stale cached inverse in one of the two diverged the filter
+    by metres on MR.CLAM)."""
+    rng = np.random.default_rng(5)
+    world = LandmarkWorld(rng.uniform(-6, 6, (12, 2)), range_max_m=5.0, fov_rad=2.5,
+                          range_sigma_m=0.1, bearing_sigma_rad=0.03, motion_alphas=ALPHAS, motion_floor=FLOOR)
+    kw = dict(pose0=(0.0, 0.0, 0.0), pose_cov0=np.diag([1e-2] * 3), Q=world.Q)
+    seif = SEIF(**kw, config=SEIFConfig(max_active=None, recovery="exact", motion_alphas=ALPHAS, motion_floor=FLOOR))
+    eif = EIF(**kw, motion_alphas=ALPHAS, motion_floor=FLOOR)
+    x = np.zeros(3)
+    for k in range(60):
+        u = (0.4, 0.5)
+        x = world.move(x, u, 0.5, rng)
+        Q = np.diag([(0.05 + 0.02 * (k % 5)) ** 2, (0.01 + 0.004 * (k % 3)) ** 2])
+        z = world.measure(x, rng)
+        for f in (seif, eif):
+            f.Q = Q
+            f.step(u, 0.5, z)
+    assert seif.n_landmarks >= 6
+    assert np.abs(angle_diff(seif.mean(), eif.mean())).max() < 1e-9
+    assert np.abs(seif.covariance() - eif.covariance()).max() < 1e-9
+    assert np.array_equal(seif.Q, Q)
+    with pytest.raises(ValueError):
+        seif.Q = np.diag([1.0, -1.0])
+    assert np.array_equal(seif.Q, Q)
