@@ -16,7 +16,8 @@ ch. 11, GraphSLAM, eq. 11.3; Dellaert & Kaess, Factor Graphs for Robot Perceptio
 - odometry: ``BetweenFactorPose2(x_{k-1}, x_k, d_k)`` with the odometry increment
   d_k = o_{k-1}^-1 (+) o_k and, as its covariance in node k-1's frame, the run's motion noise
   ``Noise.motion_cov(u_k, dt_k)``, where u_k = (v, w) is the constant command whose arc gives
-  d_k (``datasets.mrclam.increment_to_control``); the callers pass R = V M V^T (Probabilistic
+  d_k (``datasets.mrclam.increment_to_control``), both scaled first by ``Noise.odometry_scale``
+  (the odometry's calibration, as the agents apply it); the callers pass R = V M V^T (Probabilistic
   Robotics, Table 5.3 / Table 10.1 line 3) evaluated at heading 0, i.e. in the local frame;
 - measurements: ``BearingRangeFactor2D(x_k, l_j, bearing, range)`` with
   Q = diag(bearing_sigma^2, range_sigma^2) (GTSAM orders bearing first);
@@ -111,6 +112,9 @@ class Noise:
     gate_chi2: float = gating.CHI2_2_999
     source: str = ""
     motion: dict = field(default_factory=dict)   # the motion model's parameters, for the report
+    # the odometry's calibration (forward, turn), as the agents apply it (slam.odometry_scale):
+    # each increment's arc control is scaled before it becomes an odometry factor
+    odometry_scale: tuple[float, float] = (1.0, 1.0)
 
     def describe(self) -> dict:
         return {"source": self.source, "range_sigma_m": float(self.range_sigma_m),
@@ -133,6 +137,10 @@ def odometry_edges(track: Track, noise: Noise) -> list[tuple[np.ndarray, np.ndar
         d = between(track.odom[k - 1], track.odom[k])
         dt = float(track.stamps[k] - track.stamps[k - 1])
         u = increment_to_control(d, dt) if dt > 0 else (0.0, 0.0)
+        sv, sw = noise.odometry_scale
+        if dt > 0 and (sv != 1.0 or sw != 1.0):
+            u = (u[0] * sv, u[1] * sw)
+            d = models.motion(np.zeros(3), u, dt)[0]
         R = np.asarray(noise.motion_cov(u, max(dt, MIN_DT_S)), dtype=float)
         out.append((d, 0.5 * (R + R.T)))
     return out

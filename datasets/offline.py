@@ -67,7 +67,10 @@ class NoiseModel:
     gate_joint: bool = False           # gate with the robot-landmark cross covariance too
     range_rel: float = 0.0             # range sigma grows by this fraction of the range
     cmd_delay_s: float = 0.0           # the robot moves as commanded this long after the stamp
-    v_gain: float = 1.0                # the robot's speed / the commanded speed (calibration)
+    # the robot's speed / the commanded speed: an odometry calibration, the live agent's
+    # slam.odometry_scale[0], applied to the batch's odometry too. 1: docs/mrclam.md, "Odometry
+    # calibration" (0.97 puts every own map of Dataset 1 below the plain EKF but the merged maps worse)
+    v_gain: float = 1.0
     w_gain: float = 1.0                # the robot's turn rate / the commanded turn rate
     # a new landmark is initialised only while the robot's heading sigma is below this (rad;
     # inf: always): after a long stretch of dead reckoning the robot first re-localises on
@@ -401,9 +404,10 @@ def batch_noise(noise: NoiseModel | None = None) -> _batch.Noise:
     noise = noise or NoiseModel()
     return _batch.Noise(range_sigma_m=noise.range_sigma_m, bearing_sigma_rad=noise.bearing_sigma_rad,
                         motion_cov=lambda u, dt: noise.R(np.zeros(3), u, dt), gate_chi2=noise.gate_chi2,
+                        odometry_scale=(noise.v_gain, noise.w_gain),
                         source="datasets.offline.NoiseModel (MR.CLAM: correlated command-tracking error)",
                         motion={k: getattr(noise, k) for k in ("v_rel", "v_abs_mps", "w_rel", "w_abs_rps", "tau_s",
-                                                               "floor_var_per_s")})
+                                                               "floor_var_per_s", "v_gain", "w_gain")})
 
 
 def batch_tracks(ds: Dataset, names: list[str], known: bool, max_step_s: float = 1.0) -> list[_batch.Track]:

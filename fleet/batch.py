@@ -112,6 +112,7 @@ def noise_from_fleet(cfg) -> core.Noise:
 
     return core.Noise(range_sigma_m=cfg.slam.range_sigma_m, bearing_sigma_rad=cfg.slam.bearing_sigma_rad,
                       motion_cov=motion_cov, gate_chi2=GATE_CHI2, source="the run's fleet file (the agents' noise)",
+                      odometry_scale=tuple(float(x) for x in cfg.slam.odometry_scale),
                       motion={"model": sc.motion_noise, "alphas": list(sc.motion_alphas), "floor": list(sc.motion_floor),
                               "odom_rate_hz": sc.odom_rate_hz})
 

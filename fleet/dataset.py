@@ -74,6 +74,7 @@ def fleet_toml(ds: mrclam.Dataset, initial_pose: str, listen: list[str], connect
         f"max_active = {SEIFConfig().max_active}",
         'motion_noise = "odometry"',
         "motion_density = [" + ", ".join(f"{x:.6g}" for x in dens) + "]",
+        f"odometry_scale = [{noise.v_gain:.6g}, {noise.w_gain:.6g}]",
         f"gate_chi2 = {noise.gate_chi2}",
         f"relocalise_after = {int(noise.relocalise_after)}",
         "relocalise_sigma = [" + ", ".join(f"{x:.6g}" for x in noise.relocalise_sigma) + "]",

@@ -32,10 +32,11 @@ from . import evaluate as ev
 # The plain EKF of issue 11: constant noise densities, 99 % joint gate, steps at every
 # odometry stamp (see docs/mrclam.md, "Filter study").
 PLAIN = dict(v_rel=0.0, v_abs_mps=0.02, w_rel=0.0, w_abs_rps=0.05, tau_s=1.0, range_sigma_m=0.13,
-             bearing_sigma_rad=0.012, gate_chi2=9.21, gate_joint=True)
+             bearing_sigma_rad=0.012, gate_chi2=9.21, gate_joint=True, v_gain=1.0)
 # The noise model of the project before this study (NoiseModel's former defaults).
 PROJECT = dict(v_rel=0.15, v_abs_mps=0.01, w_rel=0.2, w_abs_rps=0.05, tau_s=1.0, range_sigma_m=0.13,
-               bearing_sigma_rad=0.011, gate_chi2=13.82, gate_joint=False, range_rel=0.0, cmd_delay_s=0.0)
+               bearing_sigma_rad=0.011, gate_chi2=13.82, gate_joint=False, range_rel=0.0, cmd_delay_s=0.0,
+               v_gain=1.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +63,8 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in [
     _v("plain-seif", "seif", "the plain model in the SEIF, stepping at scans", **PLAIN),
     _v("default-ekf", "ekf", "NoiseModel() defaults, EKF"),
     _v("default-seif", "seif", "NoiseModel() defaults, SEIF (the dataset path)"),
+    _v("calibrated-seif", "seif", "NoiseModel() defaults with the forward odometry calibration 0.97 (docs/mrclam.md)",
+       v_gain=0.97),
 ]}
 
 _INT = {"max_active", "relocalise_after"}

@@ -137,13 +137,16 @@ def relocalisation_R(sigma_xy_m: float, sigma_theta_rad: float) -> np.ndarray:
 class AgentCore:
     def __init__(self, name: str, frame: str, pose0, Q: np.ndarray, config: SEIFConfig,
                  gate_chi2: float = GATE_CHI2, relocalise_after: int = 0,
-                 relocalise_sigma: tuple[float, float] = (0.3, 0.02)) -> None:
+                 relocalise_sigma: tuple[float, float] = (0.3, 0.02),
+                 odometry_scale: tuple[float, float] = (1.0, 1.0)) -> None:
         """``relocalise_after``: after this many consecutive steps in which every measurement
         of a known landmark failed the gate (0: never), the robot's pose is assumed lost (a
         push the odometry did not see: robots in a crowd shove each other sideways) and its
         covariance is inflated by ``relocalise_R(*relocalise_sigma)`` before the step's
         measurements are gated again, so that the map re-localises the robot instead of the
-        gate locking it out while new landmarks are mapped at the wrong offset."""
+        gate locking it out while new landmarks are mapped at the wrong offset.
+        ``odometry_scale`` (forward, turn): the odometry's calibration, the true motion over
+        what the odometry reports; each step's control (v, w) is multiplied by it."""
         self.name = name
         self.frame = frame
         self.pose0 = np.asarray(pose0, dtype=float)
@@ -151,6 +154,9 @@ class AgentCore:
         self.gate_chi2 = gate_chi2
         self.relocalise_after = int(relocalise_after)
         self.relocalise_sigma = tuple(float(x) for x in relocalise_sigma)
+        self.odometry_scale = tuple(float(x) for x in odometry_scale)
+        if len(self.odometry_scale) != 2 or not all(math.isfinite(x) and x > 0.0 for x in self.odometry_scale):
+            raise ValueError(f"odometry_scale must be two positive numbers, got {odometry_scale!r}")
         self._lockout = 0
         self.last_odom: np.ndarray | None = None   # odometry pose at the last filter step
         self.last_stamp: float | None = None
@@ -181,7 +187,7 @@ class AgentCore:
             return 0.0, 0.0, 0.0
         v, w = odom_to_control(self.last_odom, odom_pose, dt)
         self.last_odom, self.last_stamp = odom_pose, stamp
-        return v, w, dt
+        return v * self.odometry_scale[0], w * self.odometry_scale[1], dt
 
     def reset_odometry(self) -> None:
         """The odometry source restarted (a new simulator): the next step re-anchors, the map stays."""

@@ -102,7 +102,8 @@ class Agent:
         seif_cfg = seif_config(cfg)
         self.core = AgentCore(name, self.frame, start if self.known else np.zeros(3), Q, seif_cfg,
                               gate_chi2=slam.gate_chi2, relocalise_after=slam.relocalise_after,
-                              relocalise_sigma=tuple(slam.relocalise_sigma))
+                              relocalise_sigma=tuple(slam.relocalise_sigma),
+                              odometry_scale=tuple(slam.odometry_scale))
         self.camera_on = cfg.sensors.camera.enabled
         self.targets = detect.targets_from_fleet(cfg, name)
         if self.camera_on:

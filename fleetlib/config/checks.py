@@ -78,6 +78,7 @@ _VECTOR_RULES: dict[tuple[type, str], tuple[int, Any, str]] = {
     (OdometryCfg, "alphas"): (4, _nonneg, "4 noise alphas"), (SlamCfg, "motion_alphas"): (4, _nonneg, "4 noise alphas"),
     (SlamCfg, "motion_density"): (3, _nonneg, "3 noise densities [m/sqrt(s), rad/sqrt(s), m/sqrt(s)]"),
     (SlamCfg, "relocalise_sigma"): (2, _pos, "[sigma_xy m, sigma_theta rad]"),
+    (SlamCfg, "odometry_scale"): (2, _pos, "[forward, turn] odometry scale factors"),
 }
 _COLOR_FIELDS = {(WallCfg, "color"), (ObstacleCfg, "color"), (LandmarkCfg, "color"), (RobotCfg, "marker_color")}
 

@@ -112,6 +112,10 @@ class SlamCfg(_Cfg):
     # error (MR.CLAM), and the sideways slip wheel encoders cannot see (robots pushed by each
     # other or along walls in a crowd: fleet/crowd_study.py measured 0.004-0.009 in contact)
     motion_density: list[float] = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.005])
+    # odometry calibration [forward, turn]: the robot's true motion over what its odometry
+    # reports (the agent scales each step's odometry control by it before the motion update;
+    # docs/mrclam.md, "Odometry calibration", measures it on MR.CLAM)
+    odometry_scale: list[float] = msgspec.field(default_factory=lambda: [1.0, 1.0])
     gate_chi2: float = 13.82            # Mahalanobis gate of known-landmark measurements (chi-square, 2 dof)
     # after this many consecutive steps with every known-landmark measurement gated, the pose is
     # taken as lost (an unseen push) and its covariance inflated by relocalise_sigma [m, rad;
