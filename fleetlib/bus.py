@@ -337,3 +337,25 @@ def sender_of(sample) -> str:
 def payload_bytes(sample) -> bytes:
     return sample.payload.to_bytes()
 
+
+
+def query_all(session, key_exprs: Sequence[str], timeout_s: float) -> list[tuple[str, list | Exception]]:
+    """Query every key at once, then collect: ``[(key, replies or the error)]`` in the given
+    order. All queries are in flight together, so the whole takes about as long as the slowest
+    answer instead of the sum of them (a merge round pulling a hundred peers' posteriors)."""
+    pending: list[tuple[str, object]] = []
+    for k in key_exprs:
+        try:
+            pending.append((k, session.get(k, timeout=timeout_s)))
+        except Exception as e:  # noqa: BLE001 - a Zenoh error is the caller's to report
+            pending.append((k, e))
+    out: list[tuple[str, list | Exception]] = []
+    for k, h in pending:
+        if isinstance(h, Exception):
+            out.append((k, h))
+            continue
+        try:
+            out.append((k, list(h)))
+        except Exception as e:  # noqa: BLE001
+            out.append((k, e))
+    return out

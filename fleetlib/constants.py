@@ -28,6 +28,10 @@ INSPECT_WAIT_S = 5.0
 # posterior, instead of one per slam.merge_period_s of simulated time.
 IDLE_WALL_S = 1.0
 
+# A merge round (robot_agent.node) queries every peer it pulls at once, each query answered
+# within this long or counted as failed (the peer is retried after a back-off).
+QUERY_TIMEOUT_S = 2.0
+
 # The agent's main loop (robot_agent.node) waits this long for a camera frame or a queued
 # message before its periodic work (map at slam.map_rate_hz, stats, checkpoints); an input wakes
 # it at once. 0.02 s cost an idle agent 1 % of a core (measured: 29 -> 13 CPU ticks in 30 s

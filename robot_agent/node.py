@@ -51,10 +51,10 @@ from pathlib import Path
 import numpy as np
 
 from fleetlib import config as fconfig
-from fleetlib import keys, msgs
+from fleetlib import bus, keys, msgs
 from fleetlib.bus import (REMIND_S, DropCounter, NetConfig, answering, connect_endpoints, net_from_args, open_session,
                           payload_bytes, sender_of)
-from fleetlib.constants import IDLE_WALL_S, LOOP_WAIT_S, NOTICE_S
+from fleetlib.constants import IDLE_WALL_S, LOOP_WAIT_S, NOTICE_S, QUERY_TIMEOUT_S
 from fleetlib.errors import BusError, ConfigError, MergeError, MessageError
 from fleetlib.security import secure_net
 
@@ -467,11 +467,13 @@ class Agent:
                 own = self._served_posterior()[0]
                 todo = (self.peers.peers_to_pull(self.core.seif.ids, now, self.frame, refresh=refresh)
                         if own is not None else [])
-            for peer in todo:
-                try:
-                    replies = list(self.session.get(keys.posterior(peer), timeout=2.0))
-                except Exception as e:  # noqa: BLE001 - a Zenoh error must not stop the agent
-                    log.warning("query of %s failed: %s", peer, e)
+            # every query is sent before any reply is awaited (fleetlib.bus.query_all): a round
+            # waits for the slowest peer, not for the sum of them (a hundred peers on a loaded
+            # machine, each up to QUERY_TIMEOUT_S, made a round last minutes)
+            answers = bus.query_all(self.session, [keys.posterior(p) for p in todo], QUERY_TIMEOUT_S)
+            for peer, replies in zip(todo, (a for _, a in answers)):
+                if isinstance(replies, Exception):
+                    log.warning("query of %s failed: %s", peer, replies)
                     with self.lock:
                         self.peers.on_failed(peer, now)
                     continue
