@@ -509,7 +509,12 @@ class Agent:
             # on the snapshot taken under it; it is recomputed only when the set of posterior
             # versions held has changed
             fused, changed = self.peers.merge(own, held)
-            last_pub = self._publish_merged(fused, changed, stamp, nbytes, now, last_pub)
+            try:
+                last_pub = self._publish_merged(fused, changed, stamp, nbytes, now, last_pub)
+            except Exception as e:  # noqa: BLE001 - a Zenoh error must not stop the merge thread
+                if self.stop_event.is_set():
+                    return           # the session closed under a last round: the agent is stopping
+                log.warning("publishing the merged map failed: %s", e)
             self._end_round(own, held, seen, due)    # after the merged map it produced
 
     def _publish_merged(self, fused, changed: bool, stamp: float, nbytes: int, now: float, last_pub: float) -> float:
