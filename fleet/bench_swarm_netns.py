@@ -410,7 +410,8 @@ def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | No
                     ok, k = _consensus(ln, names)
                     if ok and consensus_s is None:
                         consensus_s, union_n = ln["clock"], k
-                    if ok and state == "healed" and reconsensus_s is None:
+                    # a report stamped before the heal (the observer's last line) does not count
+                    if ok and state == "healed" and reconsensus_s is None and ln["clock"] >= heal:
                         reconsensus_s = ln["clock"] - heal
                         _progress(f"consensus again {reconsensus_s:.1f} s after the heal ({k} landmarks)")
                 if time.monotonic() >= next_note:
