@@ -19,7 +19,11 @@ from fleetlib import config
 
 PY = sys.executable
 EXIT3 = [PY, "-c", "import sys; sys.exit(3)"]
-SLEEPER = [PY, "-c", "import time, sys\nprint('up', flush=True)\ntime.sleep(60)"]
+# SIGINT handled explicitly, as every fleet process does (robot_agent.node, sim_server.node, ...):
+# a child inherits an ignored SIGINT from a parent started in the background of a script
+# (`cmd &` without job control), and Python then installs no KeyboardInterrupt handler of its own
+SLEEPER = [PY, "-c", "import signal, time, sys\nsignal.signal(signal.SIGINT, signal.default_int_handler)\n"
+                     "print('up', flush=True)\ntime.sleep(60)"]
 STUBBORN = [PY, "-c", "import signal, time\nsignal.signal(signal.SIGINT, signal.SIG_IGN)\n"
                       "signal.signal(signal.SIGTERM, signal.SIG_IGN)\nprint('up', flush=True)\ntime.sleep(60)"]
 
