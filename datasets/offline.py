@@ -37,7 +37,7 @@ import numpy as np
 import scipy.sparse.linalg as spla
 
 from fleetlib.se2 import between, inverse
-from merger import consensus, fusion, posterior
+from merger import consensus, fusion, packed, posterior
 from robot_agent import gating, models
 from robot_agent.core import relocalisation_R
 from robot_agent.eif import EIF
@@ -231,15 +231,19 @@ def _set_Q(f, kind: str, Q: np.ndarray) -> None:
 
 
 def _posterior(f, kind: str, robot: str, frame: str, stamp: float) -> posterior.LocalPosterior:
+    """The final posterior as a live agent's peers receive it: the exact mean Omega^-1 xi (the
+    agent serves ``exact_mean``), through the packed wire form (merger.packed.roundtrip)."""
     if kind == "seif":
         Omega, xi = f.information()
-        return posterior.make(robot, frame, f.ids, Omega, xi, mu=f.mean(), stamp=stamp)
-    if kind == "eif":
-        return posterior.make(robot, frame, f.ids, f.Omega, f.xi, mu=f.mean(), stamp=stamp)
-    Sigma = f.covariance()
-    Omega = np.linalg.inv(Sigma)
-    Omega = 0.5 * (Omega + Omega.T)
-    return posterior.make(robot, frame, f.ids, Omega, Omega @ f.mean(), mu=f.mean(), stamp=stamp)
+        post = posterior.make(robot, frame, f.ids, Omega, xi, stamp=stamp)
+    elif kind == "eif":
+        post = posterior.make(robot, frame, f.ids, f.Omega, f.xi, stamp=stamp)
+    else:
+        Sigma = f.covariance()
+        Omega = np.linalg.inv(Sigma)
+        Omega = 0.5 * (Omega + Omega.T)
+        post = posterior.make(robot, frame, f.ids, Omega, Omega @ f.mean(), stamp=stamp)
+    return packed.roundtrip(post)
 
 
 def run_filter(rec: RobotRecord, kind: str = "seif", noise: NoiseModel | None = None, initial_pose: str = "known",

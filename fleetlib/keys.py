@@ -66,6 +66,17 @@ def posterior(name: str) -> str:
     return _robot(name, "posterior")
 
 
+# The query parameter that asks a posterior in the packed form agents exchange
+# (``PackedPosterior/1``, merger.packed); without it the reply is the contract's ``Posterior/1``.
+POSTERIOR_FORM_PARAM = "form"
+POSTERIOR_PACKED = "packed"
+
+
+def posterior_packed(name: str) -> str:
+    """Selector of ``name``'s posterior in the packed form (same key, so the same access rules)."""
+    return f"{posterior(name)}?{POSTERIOR_FORM_PARAM}={POSTERIOR_PACKED}"
+
+
 def alive(name: str) -> str:
     return _robot(name, "alive")
 

@@ -169,6 +169,26 @@ class Posterior(Msg, kw_only=True):
     version: int = 0
 
 
+class PackedPosterior(Msg, kw_only=True):
+    """The posterior as agents exchange it (``robot/<name>/posterior?form=packed``, a contract
+    extension; merger.packed has the layout): Omega's upper triangle as 2x2 / 3x2 blocks,
+    values in ``dtype`` ("f4" or "f8"), the exact mean ``mu`` in float64; xi is Omega mu.
+    Every array is little-endian, byte-shuffled and zlib-compressed."""
+
+    SCHEMA = "PackedPosterior/1"
+    frame: str
+    robot: str = ""
+    version: int = 0
+    landmarks: int                     # N: the state is 3 + 2N
+    links: int                         # off-diagonal blocks of the upper triangle
+    dtype: str = "f4"
+    ids: bytes                         # int64 x N
+    mu: bytes                          # float64 x (3 + 2N)
+    counts: bytes                      # uint32 x (N + 1): links of each block row
+    cols: bytes                        # uint32 x links: block column of each link, rising per row
+    vals: bytes                        # dtype x (6 + 3N + 6 (pose links) + 4 (landmark links))
+
+
 class FrameAck(Msg, kw_only=True):
     """Lockstep: an agent has consumed camera frame ``frame`` of its robot."""
 
@@ -325,6 +345,21 @@ def decode(data: bytes, cls: type[Msg]) -> Msg:
     if msg.schema != cls.SCHEMA:
         raise MessageError(f"schema {msg.schema!r} where {cls.SCHEMA!r} was expected")
     return validate(msg)
+
+
+class _SchemaOnly(msgspec.Struct):
+    schema: str = ""
+
+
+_SCHEMA_DECODER = msgspec.msgpack.Decoder(_SchemaOnly)
+
+
+def schema_of(data: bytes) -> str:
+    """The ``schema`` field of a payload ("" when it has none or is not a msgpack map)."""
+    try:
+        return _SCHEMA_DECODER.decode(data).schema
+    except (msgspec.DecodeError, msgspec.ValidationError, TypeError, ValueError):
+        return ""
 
 
 def decode_any(data: bytes) -> dict:

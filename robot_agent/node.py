@@ -58,6 +58,11 @@ from fleetlib.constants import IDLE_WALL_S, LOOP_WAIT_S, NOTICE_S, QUERY_TIMEOUT
 from fleetlib.errors import BusError, ConfigError, MergeError, MessageError
 from fleetlib.security import secure_net
 
+from merger import packed
+from merger.packed import decode_posterior
+from merger.posterior import LocalPosterior
+from merger.posterior import to_msg as posterior_msg
+
 from . import behaviour, checkpoint, detect, safety
 from .core import IDLE_STEP_S, AgentCore, seif_config
 
@@ -136,7 +141,9 @@ class Agent:
         self.last_input_at = -math.inf               # and of the latest
         self.last_step_stamp = -math.inf
         self.stamp = 0.0
-        self.posterior_cache: bytes | None = None
+        self.posterior_cache: bytes | None = None     # PackedPosterior/1 of the revision built
+        self._contract_cache: bytes | None = None     # Posterior/1 of it, encoded when asked for
+        self._full_post = None                        # the SEIF's posterior, before packing
         self.published_version = -1
         from merger.exchange import PeerBook
 
@@ -261,8 +268,9 @@ class Agent:
         on_peer_detections = from_peer(dec_det, sightings_of_self)
 
         def on_query(query):
+            packed_form = query.parameters.get(keys.POSTERIOR_FORM_PARAM) == keys.POSTERIOR_PACKED
             with self.lock:
-                data = self._served_posterior()[1]
+                data = self._served_posterior(packed_form)[1]
             if data is None:
                 query.reply_err(b"no posterior yet")
                 return
@@ -406,25 +414,31 @@ class Agent:
             self.published_version = key
             self._lm_at = time.monotonic()
 
-    def _served_posterior(self):
-        """(LocalPosterior, its encoded message) of the current revision, built on first
-        demand (call under the lock); (None, None) before the first map publish."""
+    def _served_posterior(self, packed_form: bool = True):
+        """(the posterior as peers decode it, its encoded message) of the current revision,
+        built on first demand (call under the lock); (None, None) before the first map
+        publish. ``packed_form``: the ``PackedPosterior/1`` agents exchange (merger.packed),
+        else the contract's full ``Posterior/1``."""
         if self.post_revision == 0:
             return None, None
         if self._built_revision != self.post_revision:
-            self.posterior_cache = msgs.encode(self._posterior(self.stamp))
+            self._full_post = self._posterior(self.stamp)
+            # the agent merges with the decoded packed form of its own posterior, as its peers
+            # do: every robot fuses the same numbers for every origin
+            self.posterior_cache, self._own_post = packed.pack(self._full_post)
+            self._contract_cache = None
             self._built_revision = self.post_revision
-        return self._own_post, self.posterior_cache
+        if packed_form:
+            return self._own_post, self.posterior_cache
+        if self._contract_cache is None:
+            self._contract_cache = msgs.encode(posterior_msg(self._full_post))
+        return self._own_post, self._contract_cache
 
-    def _posterior(self, stamp: float) -> msgs.Posterior:
-        from merger.posterior import LocalPosterior, to_msg
-
+    def _posterior(self, stamp: float):
         Omega, xi = self.core.seif.information()
         mu = self.core.seif.exact_mean()
-        post = LocalPosterior(robot=self.name, frame=self.frame, ids=np.asarray(self.core.seif.ids, dtype=np.int64),
+        return LocalPosterior(robot=self.name, frame=self.frame, ids=np.asarray(self.core.seif.ids, dtype=np.int64),
                               Omega=Omega, xi=xi, mu=mu, version=self.post_revision, stamp=stamp)
-        self._own_post = post
-        return to_msg(post)
 
     def _publish_stats(self) -> None:
         with self.lock:
@@ -445,8 +459,6 @@ class Agent:
 
     # ----------------------------------------------------------------- merge
     def _merge_loop(self) -> None:
-        from merger.posterior import from_msg
-
         last_pub = -1e9
         period, refresh_s = float(self.cfg.slam.merge_period_s), float(self.cfg.slam.merge_refresh_s)
         last_round = last_refresh = -math.inf
@@ -470,7 +482,7 @@ class Agent:
             # every query is sent before any reply is awaited (fleetlib.bus.query_all): a round
             # waits for the slowest peer, not for the sum of them (a hundred peers on a loaded
             # machine, each up to QUERY_TIMEOUT_S, made a round last minutes)
-            answers = bus.query_all(self.session, [keys.posterior(p) for p in todo], QUERY_TIMEOUT_S)
+            answers = bus.query_all(self.session, [keys.posterior_packed(p) for p in todo], QUERY_TIMEOUT_S)
             for peer, replies in zip(todo, (a for _, a in answers)):
                 if isinstance(replies, Exception):
                     log.warning("query of %s failed: %s", peer, replies)
@@ -484,7 +496,7 @@ class Agent:
                     data = r.ok.payload.to_bytes()
                     got = True
                     try:
-                        post = from_msg(msgs.decode(data, msgs.Posterior))
+                        post = decode_posterior(data)
                         if post.robot != peer:
                             raise MergeError(f"posterior from {peer!r} claims to be {post.robot!r}")
                     except (MessageError, MergeError) as e:

@@ -308,3 +308,15 @@ def test_without_a_camera_the_schedule_follows_the_stream_not_the_wall_clock(ben
     assert list(got.ids) == [int(j) for j in core.seif.ids]
     np.testing.assert_allclose(_dense(got.omega), Om.toarray(), rtol=0, atol=1e-9)
     np.testing.assert_allclose(got.xi, xi, rtol=0, atol=1e-9)
+    # the packed form the agents exchange (form=packed), asked of the same revision: the
+    # same ids and exact mean, Omega the contract's rounded to float32, xi = Omega mu
+    from merger.packed import decode_posterior
+    replies = [r.ok.payload.to_bytes() for r in bench.session.get(keys.posterior_packed("r1"), timeout=5.0)
+               if r.ok is not None]
+    assert len(replies) == 1
+    assert msgs.schema_of(replies[0]) == "PackedPosterior/1"
+    pk = decode_posterior(replies[0])
+    assert pk.stamp == got.stamp and list(pk.ids) == list(got.ids) and pk.robot == "r1"
+    np.testing.assert_array_equal(pk.mu, np.asarray(got.mu))
+    np.testing.assert_array_equal(pk.Omega.toarray(), _dense(got.omega).astype(np.float32).astype(float))
+    np.testing.assert_allclose(pk.xi, pk.Omega @ pk.mu, rtol=0, atol=1e-12)

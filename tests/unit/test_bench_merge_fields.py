@@ -30,8 +30,13 @@ def test_time_case_reports_every_figure_of_one_merge():
     for k in ("align_ms", "fuse_ms", "encode_ms", "decode_ms", "wire_bytes_per_landmark"):
         assert c[k] > 0.0, k
     assert c["landmarks"] == 40 and c["common"] == 20 and c["fused_landmarks"] == 60
-    assert c["wire_bytes"] == posterior.encoded_size(b)
+    # the wire figures are the packed form's, the form agents exchange; the contract's beside
+    from merger import packed
+    assert c["wire_bytes"] == len(packed.pack(b)[0]) and c["wire_dtype"] == "f4"
     assert c["wire_bytes_per_landmark"] == c["wire_bytes"] / 40
+    assert c["contract_wire_bytes_per_landmark"] == posterior.encoded_size(b) / 40
+    assert c["contract_wire_bytes_per_landmark"] > 2 * c["wire_bytes_per_landmark"]
+    assert 0.99 < c["packed_variance_ratio_min"] <= c["packed_variance_ratio_max"] < 1.01
     assert c["fuse_with_marginals_ms"] >= c["fuse_ms"] * 0.5
 
 
