@@ -24,7 +24,8 @@ COPY datasets ./datasets
 COPY ros2_bridge ./ros2_bridge
 COPY fleet.toml ./fleet.toml
 COPY examples ./examples
-RUN pip install . && fleet --help >/dev/null
+# The SEIF's compiled kernels (numba) into their on-disk cache now, not in every container.
+RUN pip install . && fleet --help >/dev/null && python -m robot_agent.seif_kernels
 
 # Fleet files are mounted at /fleet; agents keep their checkpoints in /state.
 WORKDIR /work

@@ -54,7 +54,7 @@ from fleetlib.errors import MessageError
 from . import new as fleet_new
 from .endpoints import free_port
 from .launcher import fleet_children
-from .supervisor import Supervisor
+from .supervisor import Supervisor, warm_seif_kernels
 
 AGENT_TOPICS = ("detections", "pose", "map", "merged", "landmarks", "stats", "cmd_vel", "frame_ack")
 CLOCK_TICK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
@@ -250,6 +250,7 @@ def run_case(n: int, *, duration_s: float, warmup_s: float, workdir: Path, locks
                                lockstep=lockstep, rtf=0.0 if lockstep else None, agent_args=agent_args):
         sup.add(spec)
     try:
+        warm_seif_kernels(_progress)
         t_start = time.monotonic()
         for nm in names:
             sup.start(f"agent-{nm}")

@@ -52,7 +52,7 @@ from fleetlib.errors import MessageError
 from . import new as fleet_new
 from . import worldgen
 from .bench_fleet import proc_cpu_s
-from .supervisor import ChildSpec, Supervisor
+from .supervisor import ChildSpec, Supervisor, warm_seif_kernels
 
 NS_PREFIX = "mrs-sw"
 PORT = 7447
@@ -339,6 +339,7 @@ def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | No
                                      env={**os.environ, **(env or {})}, start_new_session=True)
                 obs_procs.append(p)
                 observers.append(ObserverReader(p))
+            warm_seif_kernels(_progress)
             for i, group in enumerate(per_host):
                 for n in group:
                     sup.add(ChildSpec(f"agent-{n}", hosts.exec(i, [*py, "agent", str(fleet), "--robot", n,

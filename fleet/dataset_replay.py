@@ -32,7 +32,7 @@ from fleetlib.bus import NetConfig, open_session
 
 from . import settle
 from .dataset_files import write_truth
-from .supervisor import fleet_argv
+from .supervisor import fleet_argv, warm_seif_kernels
 
 log = logging.getLogger("fleet.dataset_replay")
 
@@ -129,6 +129,7 @@ def run_live(run_dir: str, ds: mrclam.Dataset, args, listen: list[str], connect:
     logs = []
     rc = 0
     try:
+        warm_seif_kernels(lambda m: print(f"fleet dataset: {m}", file=sys.stderr))
         for n in names:
             lf = open(os.path.join(run_dir, "logs", f"agent-{n}.log"), "w")
             logs.append(lf)

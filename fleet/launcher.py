@@ -43,7 +43,7 @@ from .endpoints import choose_listen, free_port
 from .progress import Progress
 from .recorder import DEFAULT_CAMERA_HZ, RunRecorder, fetch_posteriors
 from .rundir import write_json_atomic
-from .supervisor import GRACE_S, ChildSpec, Signals, Supervisor, fleet_argv
+from .supervisor import GRACE_S, ChildSpec, Signals, Supervisor, fleet_argv, warm_seif_kernels
 
 log = logging.getLogger("fleet.launcher")
 
@@ -241,6 +241,7 @@ class Run:
         every agent is alive (or after --agent-timeout)."""
         if ROS2_CHILD in self.sup.children:
             self.sup.start(ROS2_CHILD)
+        warm_seif_kernels(lambda m: print(f"fleet up: {m}", file=sys.stderr))
         for n in self.names:
             self.sup.start(f"agent-{n}")
         self.set_status("waiting for agents")

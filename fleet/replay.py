@@ -54,7 +54,7 @@ from .endpoints import free_port
 from .progress import Progress
 from .recorder import RunRecorder, fetch_posteriors, read_mcap
 from .rundir import write_json_atomic
-from .supervisor import ChildSpec, Signals, Supervisor, fleet_argv
+from .supervisor import ChildSpec, Signals, Supervisor, fleet_argv, warm_seif_kernels
 
 log = logging.getLogger("fleet.replay")
 
@@ -262,6 +262,7 @@ def main(argv: list[str] | None = None) -> int:
     progress = Progress(names, 0.0, enabled=not args.no_progress)
     status, reason, played, stalls = 0, "finished", 0, 0
     try:
+        warm_seif_kernels(lambda m: print(f"fleet replay: {m}", file=sys.stderr))
         for n in names:
             sup.add(ChildSpec(f"agent-{n}", fleet_argv("agent", str(rd / "fleet.toml"), "--robot", n, "--connect", hub_ep,
                                                  "--state-dir", str(rd / "state" / n), *args.agent_arg),

@@ -30,6 +30,34 @@ STABLE_S = 10.0
 GRACE_S = 10.0
 
 
+_KERNELS_WARM = False
+KERNELS_TIMEOUT_S = 300.0
+
+
+def warm_seif_kernels(say: Callable[[str], None] | None = None) -> bool:
+    """Compile (or load from numba's on-disk cache) the SEIF's kernels once, in a child
+    (``python -m robot_agent.seif_kernels``), before a launcher starts its agents: the first
+    run on a machine compiles for about 20 s, and agents started together would otherwise each
+    compile the same code at once. At most once per launcher process; True if it ran cleanly.
+    Nothing is lost if it fails: every agent compiles or falls back to the numpy code itself."""
+    global _KERNELS_WARM
+    if _KERNELS_WARM or os.environ.get("MRSLAM_NUMBA", "1") == "0":
+        return True
+    t0 = time.monotonic()
+    try:
+        r = subprocess.run([sys.executable, "-m", "robot_agent.seif_kernels"], capture_output=True, text=True,
+                           timeout=KERNELS_TIMEOUT_S)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        log.warning("the SEIF kernels could not be prepared: %s", e)
+        return False
+    _KERNELS_WARM = r.returncode == 0
+    if not _KERNELS_WARM:
+        log.warning("the SEIF kernels could not be prepared: %s", r.stderr.strip()[-500:])
+    elif say is not None and time.monotonic() - t0 > 5.0:
+        say(f"compiled the SEIF kernels once for this machine ({time.monotonic() - t0:.0f} s)")
+    return _KERNELS_WARM
+
+
 def fleet_argv(*args: str) -> list[str]:
     """The command line of a ``fleet`` child: this interpreter, ``-m fleet``, ``args``."""
     return [sys.executable, "-m", "fleet", *args]

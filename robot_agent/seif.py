@@ -41,8 +41,8 @@ rows (the links inside the block and the product Omega[B, outside] mu_outside to
 runs Tables 12.2 to 12.5 on it with few, whole-block numpy operations (Psi_x and lambda in
 closed form, the measurements stacked into one update, the block laid out [x, m0, m+] so
 that sparsification's sub-blocks are slices, LAPACK called directly), and writes it back
-with the new links created in one vectorised pass. With numba installed (the ``fast``
-extra) the same computations run as compiled loops (``robot_agent.seif_kernels``), and a
+with the new links created in one vectorised pass. With numba (a dependency of the
+package) the same computations run as compiled loops (``robot_agent.seif_kernels``), and a
 step costs tens of microseconds, less than an EKF step on ten landmarks.
 """
 
@@ -69,7 +69,7 @@ _K = None  # robot_agent.seif_kernels once loaded (compiled kernels), see kernel
 
 
 def kernels_available() -> bool:
-    """True if the compiled kernels (numba, the ``fast`` extra) are usable; loads them once.
+    """True if the compiled kernels (numba, a dependency) are usable; loads them once.
 
     ``MRSLAM_NUMBA=0`` in the environment disables them (the numpy code runs instead)."""
     global _K

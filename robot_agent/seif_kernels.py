@@ -1,4 +1,4 @@
-"""Compiled kernels for the SEIF's default step (optional: numba, the ``fast`` extra).
+"""Compiled kernels for the SEIF's default step (numba, a dependency of the package).
 
 The same computations as the numpy code in ``robot_agent.seif`` (gather of the local block,
 Tables 12.2 to 12.5 on it, write-back with new links, passive recovery), as loops compiled
@@ -8,8 +8,9 @@ of it the calls from Python. Equations, layout and storage are those documented 
 
 Without numba installed, or with ``MRSLAM_NUMBA=0`` in the environment, ``AVAILABLE`` is
 False and the SEIF uses its numpy code. Compiled code is cached on disk (``cache=True``):
-the first use on a machine compiles for a few seconds (``python -m robot_agent.seif_kernels``
-does it ahead of time).
+the first use on a machine compiles for about 20 s (``python -m robot_agent.seif_kernels``
+does it ahead of time, and the launchers run it before they start agents:
+``fleet.supervisor.warm_seif_kernels``).
 """
 
 from __future__ import annotations

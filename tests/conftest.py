@@ -39,3 +39,11 @@ def experiment(tmp_path: Path):
     yield start
     for exp in started:
         exp.stop()
+
+
+def pytest_sessionstart(session):
+    """Compile the SEIF's kernels once before any test starts agents (on a fresh clone, about
+    20 s; agents started together would otherwise each compile them at once)."""
+    from fleet.supervisor import warm_seif_kernels
+
+    warm_seif_kernels()
