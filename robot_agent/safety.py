@@ -111,6 +111,26 @@ def _to_odom(pose: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return np.column_stack([pose[0] + c * pts[:, 0] - s * pts[:, 1], pose[1] + s * pts[:, 0] + c * pts[:, 1]])
 
 
+# One point at a time (sightings, tracked peers): the same arithmetic in the same order as
+# _to_frame / _to_odom, in Python floats (IEEE doubles, as numpy's), so the same bits, without
+# numpy's per-call cost on 1x2 arrays (a 20-robot agent made thousands of such calls a second).
+
+def _pt_to_frame(pose, x: float, y: float) -> np.ndarray:
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    dx, dy = x - float(pose[0]), y - float(pose[1])
+    return np.array([c * dx + s * dy, -s * dx + c * dy])
+
+
+def _pt_to_odom(pose, x: float, y: float) -> np.ndarray:
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    return np.array([float(pose[0]) + c * x - s * y, float(pose[1]) + s * x + c * y])
+
+
+def _polar_to_odom(pose, r: float, b: float) -> np.ndarray:
+    """A sighting (range, bearing) from ``pose`` in the odometry frame."""
+    return _pt_to_odom(pose, r * math.cos(b), r * math.sin(b))
+
+
 def fit_se2(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, float]:
     """Least-squares rigid transform T (x, y, theta) with dst ~ T(src) (Arun/Umeyama, 2-D,
     no scale), and the RMS residual."""
@@ -123,10 +143,6 @@ def fit_se2(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, float]:
     t = md - R @ ms
     res = dst - (src @ R.T + t)
     return np.array([t[0], t[1], th]), float(np.sqrt(np.mean(np.sum(res**2, axis=1))))
-
-
-def _apply(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    return _to_odom(T, pts)
 
 
 class PeerTracker:
@@ -170,6 +186,7 @@ class PeerTracker:
 
     def _match(self, now: float) -> None:
         keep = []
+        fits: dict[str, float] = {}          # peer -> stamp of its last new pair
         for t, observer, observed, r, b in self._pending:
             peer = observed if observer == self.name else observer
             mine, theirs = self.own.get(t), self.peer_pose.get(peer, {}).get(t)
@@ -177,15 +194,18 @@ class PeerTracker:
                 if now - t < 2.0:
                     keep.append((t, observer, observed, r, b))
                 continue
-            z = np.array([[r * math.cos(b), r * math.sin(b)]])
             if observer == self.name:        # where we saw it (ours) <-> where it was (its frame)
-                pair = (t, _to_odom(mine, z)[0], theirs[:2].copy())
+                pair = (t, _polar_to_odom(mine, r, b), theirs[:2].copy())
             else:                            # where we were (ours) <-> where it saw us (its frame)
-                pair = (t, mine[:2].copy(), _to_odom(theirs, z)[0])
+                pair = (t, mine[:2].copy(), _polar_to_odom(theirs, r, b))
             lst = self.pairs.setdefault(peer, [])
             lst.append(pair)
             while lst and t - lst[0][0] > TRACK_WINDOW_S:
                 lst.pop(0)
+            fits[peer] = t
+        # one fit per peer over all its pairs, once every new pair of this call is in (it was
+        # one fit per new pair: the last of them saw the same pairs)
+        for peer, t in fits.items():
             self._fit(peer, t)
         self._pending = keep
 
@@ -213,7 +233,7 @@ class PeerTracker:
             if lt is None or stamp - lt[0] > TRACK_FRESH_S:
                 continue
             age = max(stamp - lt[0], 0.0)
-            out[peer] = (_apply(T, lt[1][None, :2])[0], TRACK_MARGIN_M + 3.0 * rms + OTHER_SPEED_MPS * age)
+            out[peer] = (_pt_to_odom(T, float(lt[1][0]), float(lt[1][1])), TRACK_MARGIN_M + 3.0 * rms + OTHER_SPEED_MPS * age)
         return out
 
 
@@ -252,10 +272,10 @@ class Safety:
         self._mem_pts = np.vstack([mem, _to_odom(self.pose, near)]) if len(near) else mem
         self._mem_t = np.concatenate([mem_t, np.full(len(near), self.stamp)])
         for name, r, b in sightings:
-            self.robots[name] = (self.stamp, _to_odom(self.pose, np.array([[r * math.cos(b), r * math.sin(b)]]))[0])
+            self.robots[name] = (self.stamp, _polar_to_odom(self.pose, r, b))
         self.robots = {n: v for n, v in self.robots.items() if self.stamp - v[0] <= MEMORY_S}
         for j, r, b in landmarks:
-            self.landmarks[j] = (self.stamp, _to_odom(self.pose, np.array([[r * math.cos(b), r * math.sin(b)]]))[0])
+            self.landmarks[j] = (self.stamp, _polar_to_odom(self.pose, r, b))
         self.landmarks = {j: v for j, v in self.landmarks.items() if self.stamp - v[0] <= LANDMARK_MEMORY_S}
         lm = np.array([c for _, c in self.landmarks.values()]).reshape(-1, 2)
         self._landmarks_here = _to_frame(self.pose, lm) if len(lm) else lm
@@ -273,7 +293,7 @@ class Safety:
     def robot_centres(self, pose=None) -> list[tuple[str, np.ndarray, float]]:
         """Sighted robots (name, centre in the robot frame, age s), fresh or remembered."""
         pose = self.pose if pose is None else np.asarray(pose, dtype=float)
-        return [(n, _to_frame(pose, c[None, :])[0], self.stamp - t) for n, (t, c) in self.robots.items()]
+        return [(n, _pt_to_frame(pose, float(c[0]), float(c[1])), self.stamp - t) for n, (t, c) in self.robots.items()]
 
     def tracked(self) -> list[tuple[str, np.ndarray, float]]:
         """Peers out of sight, tracked (``PeerTracker``): (name, centre in the robot frame, extra radius)."""
@@ -284,7 +304,7 @@ class Safety:
             seen = self.robots.get(n)
             if seen is not None and self.stamp - seen[0] <= SIGHTING_FRESH_S:
                 continue                                   # in sight: the sighting is better
-            out.append((n, _to_frame(self.pose, c[None, :])[0], unc))
+            out.append((n, _pt_to_frame(self.pose, float(c[0]), float(c[1])), unc))
         return out
 
     def blind_peer(self) -> str | None:
