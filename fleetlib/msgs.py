@@ -186,7 +186,7 @@ class PackedPosterior(Msg, kw_only=True):
     mu: bytes                          # float64 x (3 + 2N)
     counts: bytes                      # uint32 x (N + 1): links of each block row
     cols: bytes                        # uint32 x links: block column of each link, rising per row
-    vals: bytes                        # dtype x (6 + 3N + 6 (pose links) + 4 (landmark links))
+    vals: bytes                        # dtype x (6 + 3N + 6 per pose link + 4 per landmark link)
 
 
 class FrameAck(Msg, kw_only=True):
