@@ -43,6 +43,8 @@ def warm_seif_kernels(say: Callable[[str], None] | None = None) -> bool:
     global _KERNELS_WARM
     if _KERNELS_WARM or os.environ.get("MRSLAM_NUMBA", "1") == "0":
         return True
+    if say is not None and not _kernels_cached():
+        say("compiling the SEIF kernels once for this machine (about 20 s)")
     t0 = time.monotonic()
     try:
         r = subprocess.run([sys.executable, "-m", "robot_agent.seif_kernels"], capture_output=True, text=True,
@@ -54,8 +56,20 @@ def warm_seif_kernels(say: Callable[[str], None] | None = None) -> bool:
     if not _KERNELS_WARM:
         log.warning("the SEIF kernels could not be prepared: %s", r.stderr.strip()[-500:])
     elif say is not None and time.monotonic() - t0 > 5.0:
-        say(f"compiled the SEIF kernels once for this machine ({time.monotonic() - t0:.0f} s)")
+        say(f"SEIF kernels ready ({time.monotonic() - t0:.0f} s)")
     return _KERNELS_WARM
+
+
+def _kernels_cached() -> bool:
+    """Whether numba's cache next to robot_agent/seif_kernels.py holds compiled kernels (a
+    guess for the progress line only: numba decides, and may still recompile)."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("robot_agent")
+    for d in (spec.submodule_search_locations or []) if spec is not None else []:
+        if any((Path(d) / "__pycache__").glob("seif_kernels.*.nbi")):
+            return True
+    return False
 
 
 def fleet_argv(*args: str) -> list[str]:
