@@ -183,6 +183,7 @@ class Observer:
             return {"clock": self.clock, "bytes": dict(self.bytes), "alive": set(self.alive),
                     "exchanged": {n: s.bytes_exchanged for n, s in self.stats.items()},
                     "steps": {n: s.steps for n, s in self.stats.items()},
+                    "steps_stamp": {n: s.stamp for n, s in self.stats.items()},
                     "merges": {n: s.merges for n, s in self.stats.items()}}
 
     def close(self) -> None:
@@ -298,7 +299,12 @@ def run_case(n: int, *, duration_s: float, warmup_s: float, workdir: Path, locks
     pub = sum(s1["bytes"][nm] - s0["bytes"][nm] for nm in names)
     pulled = sum(s1["exchanged"].get(nm, 0) - s0["exchanged"].get(nm, 0) for nm in names) / 2.0
     rate = cfg.sensors.camera.rate_hz
-    frames = [(s1["steps"].get(nm, 0) - s0["steps"].get(nm, 0)) / (sim_s * rate) for nm in names]
+    # steps over the simulated time between the two stats messages counted (stats come once a
+    # second: against the observer's clock, the window ends could be off by up to 5 frames)
+    frames = []
+    for nm in names:
+        span = s1["steps_stamp"].get(nm, 0.0) - s0["steps_stamp"].get(nm, 0.0)
+        frames.append((s1["steps"].get(nm, 0) - s0["steps"].get(nm, 0)) / ((span if span > 0 else sim_s) * rate))
     st = obs.status
     coll = dict(st.collisions) if st is not None else {}
     consensus_s, consensus_n = obs.consensus()

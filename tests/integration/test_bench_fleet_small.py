@@ -34,7 +34,9 @@ def test_bench_fleet_three_robots(tmp_path):
     # computed over the window reported, wherever it opened
     assert 2.0 <= case["sim_window_s"][0] < 3.0 and case["sim_window_s"][1] >= 30.0
     # paced at 1x: under a loaded machine the factor and the frames processed fall; a broken pacing gives >> 1
-    assert 0.3 < case["real_time_factor"] < 1.1 and 0.3 < case["frames_processed_min"] <= 1.01
+    # (frames processed: steps per camera frame between two of the agent's stats messages; a
+    # motion-only step while a frame is late counts too, so a little over 1 is possible)
+    assert 0.3 < case["real_time_factor"] < 1.1 and 0.3 < case["frames_processed_min"] <= 1.05
     assert 0.005 < case["cpu_s_per_agent_per_sim_s"] < 1.0 and 0.01 < case["cpu_s_sim_per_sim_s"] < 1.0
     # each agent publishes at least its pose and detections at the 10 Hz camera rate
     assert 1000 < case["bus_bytes_per_agent_per_s"] < 200_000

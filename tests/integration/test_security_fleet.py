@@ -41,7 +41,10 @@ def test_seed_experiment_runs_and_merges_under_mtls(tmp_path):
     fleet = secure_fleet(tmp_path, _seed_text())
     port = free_port()
     rd = tmp_path / "run"
-    up = subprocess.Popen(fleet_cmd("up", str(fleet), "--duration", "25", "--listen", f"tls/127.0.0.1:{port}",
+    # 35 s: with unknown start poses a merge needs two landmarks in common, and the seed run's
+    # second one comes at about 25 s (turtlebot1 first sees landmark 6 at 24.9 s): a 25-s run
+    # merged or not by a tenth of a second
+    up = subprocess.Popen(fleet_cmd("up", str(fleet), "--duration", "35", "--listen", f"tls/127.0.0.1:{port}",
                                     "--no-progress", "--no-report", "--run-dir", str(rd)),
                           cwd=ROOT, stdout=open(tmp_path / "up.log", "w"), stderr=subprocess.STDOUT)
     session = None
