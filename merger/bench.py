@@ -2,8 +2,9 @@
 
 Calls only merger's public functions, so a change of their signatures is easy to follow:
 ``packed.to_packed``, ``packed.decode_posterior``, ``fleetlib.msgs.encode`` / ``decode``
-(the wire form agents exchange), ``posterior.to_msg`` (the contract form, for its size), ``align.align_posteriors`` (T_self_peer from the common landmarks) and
-``fusion.fuse`` (the fused map).
+(the wire form agents exchange), ``posterior.to_msg`` (the contract form, for its size),
+``align.align_posteriors`` (T_self_peer from the common landmarks) and ``fusion.fuse`` (the
+fused map).
 
 Every figure is the median over ``repeats`` calls, each after a ``gc.collect()`` and with the
 collector disabled during the call (as ``fleet bench seif`` times a step).

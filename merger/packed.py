@@ -197,14 +197,12 @@ def from_packed(msg: msgs.PackedPosterior) -> LocalPosterior:
 def pack(post: LocalPosterior) -> tuple[bytes, LocalPosterior]:
     """(wire bytes, the posterior a receiver decodes from them): float32 values when that
     form is a valid posterior (positive definite), float64 otherwise."""
-    for dtype in ("f4", "f8"):
-        data = msgs.encode(to_packed(post, dtype))
-        try:
-            return data, from_packed(msgs.decode(data, msgs.PackedPosterior))
-        except MergeError:
-            if dtype == "f8":
-                raise
-    raise AssertionError("unreachable")
+    data = msgs.encode(to_packed(post, "f4"))
+    try:
+        return data, from_packed(msgs.decode(data, msgs.PackedPosterior))
+    except MergeError:
+        data = msgs.encode(to_packed(post, "f8"))
+        return data, from_packed(msgs.decode(data, msgs.PackedPosterior))
 
 
 def decode_posterior(data: bytes) -> LocalPosterior:

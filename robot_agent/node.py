@@ -59,7 +59,6 @@ from fleetlib.errors import BusError, ConfigError, MergeError, MessageError
 from fleetlib.security import secure_net
 
 from merger import packed
-from merger.packed import decode_posterior
 from merger.posterior import LocalPosterior
 from merger.posterior import to_msg as posterior_msg
 
@@ -496,7 +495,7 @@ class Agent:
                     data = r.ok.payload.to_bytes()
                     got = True
                     try:
-                        post = decode_posterior(data)
+                        post = packed.decode_posterior(data)
                         if post.robot != peer:
                             raise MergeError(f"posterior from {peer!r} claims to be {post.robot!r}")
                     except (MessageError, MergeError) as e:
