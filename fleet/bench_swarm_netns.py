@@ -29,7 +29,8 @@ per agent and second), ``router_bytes_per_s`` (bytes through the routers: every 
 loopback, clients to router, plus the inter-host links), ``merged_rmse_m_max``,
 ``agent_restarts``, ``lost_maps`` (agents whose own map ever shrank), and with a partition
 ``partition`` {``cut_s``, ``heal_s``, ``reconsensus_s`` (seconds after the heal until every
-agent's merged map again holds every landmark anyone mapped), ``merges_during_cut``}.
+agent's merged map again holds every landmark anyone mapped), ``relinked_s`` (seconds after
+the heal until host 0 sees every agent's liveliness token again), ``merges_during_cut``}.
 """
 
 from __future__ import annotations
@@ -175,6 +176,7 @@ def observe_main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="swarm observer")
     ap.add_argument("--connect", required=True)
     ap.add_argument("--mine", default="", help="agents on this host (their bytes are counted here)")
+    ap.add_argument("--all", action="store_true", help="also every other host's maps and stats (host 0)")
     args = ap.parse_args(argv)
     mine = set(filter(None, args.mine.split(",")))
     lock = threading.Lock()
@@ -226,8 +228,17 @@ def observe_main(argv: list[str]) -> int:
             (st["alive"].add if sample.kind == zenoh.SampleKind.PUT else st["alive"].discard)(n)
 
     s = open_session(NetConfig(mode="client", connect=(args.connect,)))
-    subs = [s.declare_subscriber(keys.all_robots(t), on_agent) for t in ("map", "merged", "stats", "detections",
-                                                                            "pose", "landmarks", "cmd_vel")]
+    # every robot's maps and stats with --all (host 0 judges consensus); otherwise, and for the
+    # topics only counted, this host's robots alone: an observer must not pull traffic across
+    # the inter-host links that no agent asked for
+    topics = {"map": keys.map_, "merged": keys.merged, "stats": keys.stats, "detections": keys.detections,
+              "pose": keys.pose, "landmarks": keys.landmarks, "cmd_vel": keys.cmd_vel}
+    subs = []
+    for t, key_of in topics.items():
+        if args.all and t in ("map", "merged", "stats"):
+            subs.append(s.declare_subscriber(keys.all_robots(t), on_agent))
+        else:
+            subs += [s.declare_subscriber(key_of(n), on_agent) for n in sorted(mine)]
     subs.append(s.declare_subscriber(keys.SIM_CLOCK, on_clock))
     subs.append(s.liveliness().declare_subscriber(keys.ALL_ROBOTS_ALIVE, on_alive, history=True))
     try:
@@ -334,7 +345,8 @@ def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | No
             time.sleep(0.5)       # the routers bind their ports (a client that comes first just retries)
             for i, group in enumerate(per_host):
                 p = subprocess.Popen(hosts.exec(i, [sys.executable, "-m", "fleet.bench_swarm_netns", "observe",
-                                                    "--connect", f"tcp/127.0.0.1:{PORT}", "--mine", ",".join(group)]),
+                                                    "--connect", f"tcp/127.0.0.1:{PORT}", "--mine", ",".join(group),
+                                                    *(["--all"] if i == 0 else [])]),
                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
                                      env={**os.environ, **(env or {})}, start_new_session=True)
                 obs_procs.append(p)
@@ -371,7 +383,7 @@ def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | No
             pids = {n: sup.children[f"agent-{n}"].pid for n in names}
             cpu0 = {n: proc_cpu_s(p) for n, p in pids.items()}
             b0, w0 = hosts.bytes(), time.monotonic()
-            consensus_s = reconsensus_s = None
+            consensus_s = reconsensus_s = relinked_s = None
             union_n = 0
             shrunk: set[str] = set()
             last_lm: dict[str, int] = {}
@@ -411,6 +423,10 @@ def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | No
                     ok, k = _consensus(ln, names)
                     if ok and consensus_s is None:
                         consensus_s, union_n = ln["clock"], k
+                    if (state == "healed" and relinked_s is None and ln["clock"] >= heal
+                            and set(names) <= set(ln["alive"])):
+                        relinked_s = ln["clock"] - heal
+                        _progress(f"host 0 sees every agent alive again {relinked_s:.1f} s after the heal")
                     # a report stamped before the heal (the observer's last line) does not count
                     if ok and state == "healed" and reconsensus_s is None and ln["clock"] >= heal:
                         reconsensus_s = ln["clock"] - heal
@@ -466,6 +482,7 @@ def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | No
     if cut is not None:
         out["partition"] = {"cut_s": cut, "heal_s": heal,
                             "reconsensus_s": None if reconsensus_s is None else round(reconsensus_s, 2),
+                            "relinked_s": None if relinked_s is None else round(relinked_s, 2),
                             "merges_during_cut": merges_during_cut}
     try:
         out["load_average_1min"] = round(os.getloadavg()[0], 2)

@@ -7,6 +7,8 @@ presents the ``router`` identity (``--identity``) and enforces the fleet's acces
 every client's link, so a client can send only what its identity allows. Runs until
 SIGINT/SIGTERM (status 130/143). With ``--connect``, another router that does not answer yet
 is retried in the background, and stderr says so after a few seconds (and when it answers).
+Zenoh's own log (links opened and closed, routing) goes to stderr at the level in ``RUST_LOG``
+(e.g. ``RUST_LOG=zenoh=info``); without it, nothing.
 """
 
 from __future__ import annotations
@@ -52,6 +54,9 @@ def main(argv: list[str] | None = None) -> int:
         got.append(signum)
         stop.set()
 
+    if os.environ.get("RUST_LOG"):
+        import zenoh
+        zenoh.try_init_log_from_env()
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         try:
