@@ -57,6 +57,7 @@ from .supervisor import ChildSpec, Supervisor, warm_seif_kernels
 
 NS_PREFIX = "mrs-sw"
 PORT = 7447
+MERGE_CORES = 0.4           # what all agents' merge rounds may take together (slam.merge_cpu_budget)
 
 
 def _progress(msg: str) -> None:
@@ -85,6 +86,11 @@ def swarm_fleet(n_agents: int, hosts: int, n_landmarks: int, *, seed: int = 7, d
                         f'connect = ["tcp/127.0.0.1:{PORT}"]')
     text += ("\n[sensors.camera]\nenabled = false                  # odometry and detections from the kinematic source\n"
              "rate_hz = 5.0\n\n[sensors.odometry]\nrate_hz = 10.0\n")
+    # merge rounds grow with the peers held (about 0.1 CPU-s for 100 maps): the agents share
+    # MERGE_CORES of this machine's cores for merging, the rest is theirs and the routers'
+    budget = min(0.1, MERGE_CORES / n_agents)
+    text = text.replace("[slam]\n", f"[slam]\nmerge_cpu_budget = {budget:.4g}        # {n_agents} agents share "
+                                    f"{MERGE_CORES:g} of a core for merging\n", 1)
     config.loads(text)
     return text, host_of
 
@@ -214,7 +220,7 @@ def observe_main(argv: list[str]) -> int:
             if m is not None:
                 with lock:
                     st["stats"][n] = {"merges": m.merges, "bytes_exchanged": m.bytes_exchanged,
-                                      "landmarks": m.landmarks, "steps": m.steps}
+                                      "landmarks": m.landmarks, "steps": m.steps, "merge_cpu_s": m.merge_cpu_s}
 
     def on_clock(sample):
         m = dec(sample.payload.to_bytes(), msgs.Clock)
@@ -382,6 +388,9 @@ def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | No
                 sup.start(f"source-{i}")
             pids = {n: sup.children[f"agent-{n}"].pid for n in names}
             cpu0 = {n: proc_cpu_s(p) for n, p in pids.items()}
+            others = {c: sup.children[c].pid for c in sup.children if c.startswith(("router", "source"))}
+            others.update({f"observer-{i}": p.pid for i, p in enumerate(obs_procs)})
+            ocpu0 = {c: proc_cpu_s(p) for c, p in others.items()}
             b0, w0 = hosts.bytes(), time.monotonic()
             consensus_s = reconsensus_s = relinked_s = None
             union_n = 0
@@ -440,6 +449,7 @@ def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | No
             wall = time.monotonic() - w0
             b1 = hosts.bytes()
             cpu1 = {n: proc_cpu_s(p) for n, p in pids.items()}
+            ocpu1 = {c: proc_cpu_s(p) for c, p in others.items()}
             final = observers[0].last or {"stats": {}, "merged": {}}
             restarts = sum(sup.children[f"agent-{n}"].restarts for n in names)
         finally:
@@ -476,6 +486,10 @@ def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | No
         "merged_maps": len(final["merged"]),
         "merges_per_agent": round(sum(s.get("merges", 0) for s in final["stats"].values()) / args.agents, 2),
         "cpu_s_per_agent_per_s": round(sum(cpu1[n] - cpu0[n] for n in names) / args.agents / wall, 4),
+        "merge_cpu_s_per_agent_per_s": round(sum(s.get("merge_cpu_s", 0.0) for s in final["stats"].values())
+                                             / max(1, len(final["stats"])) / sim_s, 4),
+        "cpu_s_per_s": {role: round(sum(ocpu1[c] - ocpu0[c] for c in others if c.startswith(role)) / wall, 3)
+                        for role in ("router", "source", "observer")},
         "agent_restarts": restarts,
         "lost_maps": len(shrunk),
     }

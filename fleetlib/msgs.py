@@ -128,6 +128,7 @@ class AgentStats(Msg, kw_only=True):
     merge_seen: dict[str, int] = {}     # last round: the revision each robot announced (own included)
     merge_held: dict[str, int] = {}     # last round: the revision of each posterior it merged (own included)
     merge_due: list[str] = []           # last round: linked peers whose announced revision it does not hold
+    merge_cpu_s: float = 0.0            # CPU seconds spent in merge rounds so far (slam.merge_cpu_budget)
 
 
 class PeerPose(msgspec.Struct, kw_only=True):

@@ -151,6 +151,7 @@ class Agent:
         self._post_steps = -1
         self.bytes_sent = 0
         self.merged_with: list[str] = []
+        self.merge_cpu_s = 0.0                        # CPU time of the merge rounds (slam.merge_cpu_budget)
         # the last merge round, for the run's end (fleet.settle): rounds, seen, held, due
         self.merge_round: tuple[int, dict, dict, list] = (0 if merge else -1, {}, {}, [])
         # the Zenoh side, set by start()
@@ -453,14 +454,17 @@ class Agent:
                 restored_from_checkpoint=self.restored, revision=self.post_revision,
                 posterior_current=self.post_revision > 0 and self._post_steps == st.steps,
                 merge_rounds=self.merge_round[0], merge_seen=dict(self.merge_round[1]),
-                merge_held=dict(self.merge_round[2]), merge_due=list(self.merge_round[3]))
+                merge_held=dict(self.merge_round[2]), merge_due=list(self.merge_round[3]),
+                merge_cpu_s=round(self.merge_cpu_s, 4))
         self.pub["stats"].put(msgs.encode(msg))
 
     # ----------------------------------------------------------------- merge
     def _merge_loop(self) -> None:
         last_pub = -1e9
         period, refresh_s = float(self.cfg.slam.merge_period_s), float(self.cfg.slam.merge_refresh_s)
+        budget = float(self.cfg.slam.merge_cpu_budget)
         last_round = last_refresh = -math.inf
+        not_before = -math.inf       # wall time: the CPU budget's wait after the last round
         while not self.stop_event.wait(0.5):
             # a round every merge_period_s of simulated time, pulling the peers whose maps grew;
             # every merge_refresh_s, and at every wait while the clock stands still, all news
@@ -469,64 +473,80 @@ class Agent:
             idle = time.monotonic() - self.last_input_at >= IDLE_WALL_S
             if not idle and stamp_now - last_round < period:
                 continue
+            if time.monotonic() < not_before:
+                continue
             last_round = stamp_now
             refresh = idle or stamp_now - last_refresh >= refresh_s
             if refresh:
                 last_refresh = stamp_now
-            now = time.monotonic()
-            with self.lock:
-                own = self._served_posterior()[0]
-                todo = (self.peers.peers_to_pull(self.core.seif.ids, now, self.frame, refresh=refresh)
-                        if own is not None else [])
-            # every query is sent before any reply is awaited (fleetlib.bus.query_all): a round
-            # waits for the slowest peer, not for the sum of them (a hundred peers on a loaded
-            # machine, each up to QUERY_TIMEOUT_S, made a round last minutes)
-            answers = bus.query_all(self.session, [keys.posterior_packed(p) for p in todo], QUERY_TIMEOUT_S)
-            for peer, replies in zip(todo, (a for _, a in answers)):
-                if isinstance(replies, Exception):
-                    log.warning("query of %s failed: %s", peer, replies)
-                    with self.lock:
-                        self.peers.on_failed(peer, now)
-                    continue
-                got = False
-                for r in replies:
-                    if r.ok is None:
-                        continue
-                    data = r.ok.payload.to_bytes()
-                    got = True
-                    try:
-                        post = packed.decode_posterior(data)
-                        if post.robot != peer:
-                            raise MergeError(f"posterior from {peer!r} claims to be {post.robot!r}")
-                    except (MessageError, MergeError) as e:
-                        with self.lock:
-                            self.peers.on_rejected(peer, str(e), now)
-                        self.drops.drop(keys.posterior(peer), peer, f"rejected: {e}")
-                        continue
-                    with self.lock:
-                        self.peers.on_posterior(peer, post, len(data), now)
-                if not got:
-                    with self.lock:
-                        self.peers.on_failed(peer, now)
-            with self.lock:
-                own = self._own_post
-                held = self.peers.posteriors()
-                stamp = self.stamp
-                nbytes = self.peers.bytes_received + self.bytes_sent
-            if own is None:
+            cpu0 = time.thread_time()
+            last_pub = self._merge_round(refresh, last_pub)
+            if last_pub is None:
+                return
+            cost = time.thread_time() - cpu0
+            self.merge_cpu_s += cost
+            if budget > 0:
+                # a round's cost grows with the peers held (decoding, the joint fit): the next
+                # waits long enough that merging takes at most `budget` of a core
+                not_before = time.monotonic() + cost / budget
+
+    def _merge_round(self, refresh: bool, last_pub: float) -> float | None:
+        """One merge round: pull what is due, fuse, publish; the new last_pub (None: stopping)."""
+        now = time.monotonic()
+        with self.lock:
+            own = self._served_posterior()[0]
+            todo = (self.peers.peers_to_pull(self.core.seif.ids, now, self.frame, refresh=refresh)
+                    if own is not None else [])
+        # every query is sent before any reply is awaited (fleetlib.bus.query_all): a round
+        # waits for the slowest peer, not for the sum of them (a hundred peers on a loaded
+        # machine, each up to QUERY_TIMEOUT_S, made a round last minutes)
+        answers = bus.query_all(self.session, [keys.posterior_packed(p) for p in todo], QUERY_TIMEOUT_S)
+        for peer, replies in zip(todo, (a for _, a in answers)):
+            if isinstance(replies, Exception):
+                log.warning("query of %s failed: %s", peer, replies)
+                with self.lock:
+                    self.peers.on_failed(peer, now)
                 continue
-            seen, due = self._round_inputs(own)
-            # the consensus is computed outside the lock (the filter keeps stepping meanwhile),
-            # on the snapshot taken under it; it is recomputed only when the set of posterior
-            # versions held has changed
-            fused, changed = self.peers.merge(own, held)
-            try:
-                last_pub = self._publish_merged(fused, changed, stamp, nbytes, now, last_pub)
-            except Exception as e:  # noqa: BLE001 - a Zenoh error must not stop the merge thread
-                if self.stop_event.is_set():
-                    return           # the session closed under a last round: the agent is stopping
-                log.warning("publishing the merged map failed: %s", e)
-            self._end_round(own, held, seen, due)    # after the merged map it produced
+            got = False
+            for r in replies:
+                if r.ok is None:
+                    continue
+                data = r.ok.payload.to_bytes()
+                got = True
+                try:
+                    post = packed.decode_posterior(data)
+                    if post.robot != peer:
+                        raise MergeError(f"posterior from {peer!r} claims to be {post.robot!r}")
+                except (MessageError, MergeError) as e:
+                    with self.lock:
+                        self.peers.on_rejected(peer, str(e), now)
+                    self.drops.drop(keys.posterior(peer), peer, f"rejected: {e}")
+                    continue
+                with self.lock:
+                    self.peers.on_posterior(peer, post, len(data), now)
+            if not got:
+                with self.lock:
+                    self.peers.on_failed(peer, now)
+        with self.lock:
+            own = self._own_post
+            held = self.peers.posteriors()
+            stamp = self.stamp
+            nbytes = self.peers.bytes_received + self.bytes_sent
+        if own is None:
+            return last_pub
+        seen, due = self._round_inputs(own)
+        # the consensus is computed outside the lock (the filter keeps stepping meanwhile),
+        # on the snapshot taken under it; it is recomputed only when the set of posterior
+        # versions held has changed
+        fused, changed = self.peers.merge(own, held)
+        try:
+            last_pub = self._publish_merged(fused, changed, stamp, nbytes, now, last_pub)
+        except Exception as e:  # noqa: BLE001 - a Zenoh error must not stop the merge thread
+            if self.stop_event.is_set():
+                return None          # the session closed under a last round: the agent is stopping
+            log.warning("publishing the merged map failed: %s", e)
+        self._end_round(own, held, seen, due)    # after the merged map it produced
+        return last_pub
 
     def _publish_merged(self, fused, changed: bool, stamp: float, nbytes: int, now: float, last_pub: float) -> float:
         """Publish the round's merged map (when it changed, and every 2 s); the new last_pub."""

@@ -52,6 +52,7 @@ def _pos(v): return v > 0, "must be > 0"
 def _nonneg(v): return v >= 0, "must be >= 0"
 def _fov(v): return 0 < v < 180, "must be in (0, 180) degrees"
 def _count(v): return v >= 1, "must be >= 1"
+def _budget(v): return 0 <= v <= 1, "must be in [0, 1] (a share of one core; 0: no limit)"
 
 
 _SCALAR_RULES: dict[tuple[type, str], Callable[[float], tuple[bool, str]]] = {
@@ -66,7 +67,7 @@ _SCALAR_RULES: dict[tuple[type, str], Callable[[float], tuple[bool, str]]] = {
     (LandmarkCfg, "radius_m"): _pos, (LandmarkCfg, "height_m"): _pos,
     (RobotCfg, "max_speed_mps"): _pos, (RobotCfg, "max_turn_rps"): _pos,
     (SlamCfg, "max_active"): _count, (SlamCfg, "range_sigma_m"): _pos, (SlamCfg, "bearing_sigma_rad"): _pos,
-    (SlamCfg, "map_rate_hz"): _pos, (SlamCfg, "merge_period_s"): _nonneg, (SlamCfg, "merge_refresh_s"): _nonneg, (SlamCfg, "gate_chi2"): _pos, (SlamCfg, "relocalise_after"): _nonneg,
+    (SlamCfg, "map_rate_hz"): _pos, (SlamCfg, "merge_period_s"): _nonneg, (SlamCfg, "merge_refresh_s"): _nonneg, (SlamCfg, "merge_cpu_budget"): _budget, (SlamCfg, "gate_chi2"): _pos, (SlamCfg, "relocalise_after"): _nonneg,
 }
 
 # (class, field) -> (length, element rule or None, what it is)

@@ -131,6 +131,11 @@ class SlamCfg(_Cfg):
     # between refreshes a round pulls only the peers whose landmark lists changed (new
     # landmarks); every merge_refresh_s simulated seconds it pulls every newer posterior
     merge_refresh_s: float = 10.0
+    # the share of one CPU core an agent's merge rounds may take (0: no limit): after a round
+    # that cost c CPU-seconds the next waits c / merge_cpu_budget wall seconds. Rounds grow with
+    # the number of peers (100 maps: ~0.1 s); a robot with its own computer never reaches the
+    # default, many agents sharing one machine (fleet bench swarm) set it lower
+    merge_cpu_budget: float = 0.1
 
 
 class NetworkCfg(_Cfg):
