@@ -339,14 +339,21 @@ def payload_bytes(sample) -> bytes:
 
 
 
-def query_all(session, key_exprs: Sequence[str], timeout_s: float) -> list[tuple[str, list | Exception]]:
+def query_all(session, key_exprs: Sequence[str], timeout_s: float, *,
+              droppable: bool = False) -> list[tuple[str, list | Exception]]:
     """Query every key at once, then collect: ``[(key, replies or the error)]`` in the given
     order. All queries are in flight together, so the whole takes about as long as the slowest
-    answer instead of the sum of them (a merge round pulling a hundred peers' posteriors)."""
+    answer instead of the sum of them (a merge round pulling a hundred peers' posteriors).
+    ``droppable``: the queries may be dropped on a congested link (they then time out), rather
+    than block it: a Zenoh router that cannot push a non-droppable message for a few seconds
+    closes the link (what a hundred agents pulling each other's posteriors across routers did)."""
+    import zenoh
+
+    extra = {"congestion_control": zenoh.CongestionControl.DROP} if droppable else {}
     pending: list[tuple[str, object]] = []
     for k in key_exprs:
         try:
-            pending.append((k, session.get(k, timeout=timeout_s)))
+            pending.append((k, session.get(k, timeout=timeout_s, **extra)))
         except Exception as e:  # noqa: BLE001 - a Zenoh error is the caller's to report
             pending.append((k, e))
     out: list[tuple[str, list | Exception]] = []

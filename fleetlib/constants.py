@@ -50,3 +50,9 @@ RECOVERY_STRATEGIES = ("block", "gauss_seidel", "cg", "exact")
 # security.mode, and the identities a secure fleet has besides its robots (fleetlib.security).
 SECURITY_MODES = ("none", "mtls")
 SERVICE_IDENTITIES = ("sim", "operator", "observer", "router")
+
+# An agent announces its landmark list (robot/<name>/landmarks) at once when the list changes,
+# and otherwise (a new posterior revision, the heartbeat) every LANDMARKS_ANNOUNCE_S wall
+# seconds. Every agent hears every peer's announcements, so their rate times the fleet size is
+# what each agent receives: at 2 Hz, 198 messages a second per agent in a swarm of 100.
+LANDMARKS_ANNOUNCE_S = 2.0

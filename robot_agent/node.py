@@ -54,7 +54,7 @@ from fleetlib import config as fconfig
 from fleetlib import bus, keys, msgs
 from fleetlib.bus import (REMIND_S, DropCounter, NetConfig, answering, connect_endpoints, net_from_args, open_session,
                           payload_bytes, sender_of)
-from fleetlib.constants import IDLE_WALL_S, LOOP_WAIT_S, NOTICE_S, QUERY_TIMEOUT_S
+from fleetlib.constants import IDLE_WALL_S, LANDMARKS_ANNOUNCE_S, LOOP_WAIT_S, NOTICE_S, QUERY_TIMEOUT_S
 from fleetlib.errors import BusError, ConfigError, MergeError, MessageError
 from fleetlib.security import secure_net
 
@@ -274,7 +274,8 @@ class Agent:
             if data is None:
                 query.reply_err(b"no posterior yet")
                 return
-            query.reply(keys.posterior(n), data)
+            # droppable, as the queries are: a lost reply is a failed pull, retried by the peer
+            query.reply(keys.posterior(n), data, congestion_control=zenoh.CongestionControl.DROP)
             with self.lock:
                 self.bytes_sent += len(data)
 
@@ -408,10 +409,13 @@ class Agent:
                 self.post_revision += 1
             lm_msg.revision = self.post_revision
         self.pub["map"].put(msgs.encode(map_msg))
-        key = (lm_msg.version, lm_msg.revision)
-        if key != self.published_version or time.monotonic() - self._lm_at > 2.0:
+        # a new landmark list is announced at once (peers pull on it); a new revision alone,
+        # and the heartbeat, every LANDMARKS_ANNOUNCE_S: peers re-pull a revision only at their
+        # refresh rounds (slam.merge_refresh_s), and every agent hears every peer's list, so in
+        # a swarm these messages are the traffic that grows with the fleet (N agents: N-1 each)
+        if lm_msg.version != self.published_version or time.monotonic() - self._lm_at >= LANDMARKS_ANNOUNCE_S:
             self.pub["landmarks"].put(msgs.encode(lm_msg))
-            self.published_version = key
+            self.published_version = lm_msg.version
             self._lm_at = time.monotonic()
 
     def _served_posterior(self, packed_form: bool = True):
@@ -500,7 +504,9 @@ class Agent:
         # every query is sent before any reply is awaited (fleetlib.bus.query_all): a round
         # waits for the slowest peer, not for the sum of them (a hundred peers on a loaded
         # machine, each up to QUERY_TIMEOUT_S, made a round last minutes)
-        answers = bus.query_all(self.session, [keys.posterior_packed(p) for p in todo], QUERY_TIMEOUT_S)
+        # (droppable: a pull lost to congestion is retried, it must not hold up a router's link)
+        answers = bus.query_all(self.session, [keys.posterior_packed(p) for p in todo], QUERY_TIMEOUT_S,
+                                droppable=True)
         for peer, replies in zip(todo, (a for _, a in answers)):
             if isinstance(replies, Exception):
                 log.warning("query of %s failed: %s", peer, replies)
