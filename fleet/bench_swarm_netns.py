@@ -27,6 +27,8 @@ at which every agent's merged map holds every landmark in anyone's own map, from
 observer), ``bus_bytes_per_agent_per_s`` (published by the agents and pulled between them,
 per agent and second), ``router_bytes_per_s`` (bytes through the routers: every host's
 loopback, clients to router, plus the inter-host links), ``merged_rmse_m_max``,
+``merge_cpu_s_per_agent_per_s`` (what the merge rounds took, ``slam.merge_cpu_budget``),
+``cpu_s_per_s`` {``router``, ``source``, ``observer``} (CPU of the bench's other processes),
 ``agent_restarts``, ``lost_maps`` (agents whose own map ever shrank), and with a partition
 ``partition`` {``cut_s``, ``heal_s``, ``reconsensus_s`` (seconds after the heal until every
 agent's merged map again holds every landmark anyone mapped), ``relinked_s`` (seconds after
@@ -37,7 +39,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import shutil
 import subprocess

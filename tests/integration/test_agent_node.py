@@ -320,3 +320,28 @@ def test_without_a_camera_the_schedule_follows_the_stream_not_the_wall_clock(ben
     np.testing.assert_array_equal(pk.mu, np.asarray(got.mu))
     np.testing.assert_array_equal(pk.Omega.toarray(), _dense(got.omega).astype(np.float32).astype(float))
     np.testing.assert_allclose(pk.xi, pk.Omega @ pk.mu, rtol=0, atol=1e-12)
+
+
+def test_a_landmark_list_is_announced_when_it_changes_and_a_new_revision_only_every_2_s(bench):
+    """Every agent hears every peer's robot/<name>/landmarks, so what one agent announces is
+    multiplied by the fleet size. A new list goes out at the next map publish; a posterior that
+    only sharpened (a new revision, same list) at most every LANDMARKS_ANNOUNCE_S. At the map
+    rate (2 Hz) it was 2 messages a second from every agent to every agent."""
+    from fleetlib.constants import LANDMARKS_ANNOUNCE_S
+
+    got: list[tuple[float, dict]] = []
+    sub = bench.session.declare_subscriber(keys.landmarks("r1"), lambda s: got.append(
+        (time.monotonic(), msgpack.unpackb(s.payload.to_bytes()))))
+    try:
+        bench.wait(lambda: bench.stats, 30, "first stats")
+        bench.drive_step(10)
+        bench.wait(lambda: any(len(m["ids"]) == 2 for _, m in got), 20, "the list of both landmarks announced")
+        t0, n0 = time.monotonic(), len(got)
+        while time.monotonic() - t0 < 6.0:          # steps go on: a new revision at every map publish
+            bench.drive_step(5)
+        window = [m for t, m in got[n0:] if t >= t0]
+        assert {m["version"] for m in window} == {got[n0 - 1][1]["version"]}       # the same list
+        assert len({m["revision"] for m in window}) >= 2                            # newer posteriors
+        assert len(window) <= 6.0 / LANDMARKS_ANNOUNCE_S + 1, [m["revision"] for m in window]
+    finally:
+        sub.undeclare()

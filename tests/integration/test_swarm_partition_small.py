@@ -39,6 +39,10 @@ def test_partition_heals_without_restart_or_lost_map(tmp_path):
     assert part["cut_s"] == 15.0 and part["heal_s"] == 25.0
     assert part["merges_during_cut"] >= 1                     # each side kept merging on its own
     assert part["reconsensus_s"] is not None and 0 < part["reconsensus_s"] <= 20.0   # consensus again after the heal
+    # the routers' link back within seconds: an observer that pulled every robot's BLOCK
+    # cmd_vel across the cut link stalled the routers ("Unable to push non droppable network
+    # message ... Closing transport"), and the heal took 13 s with 4 hosts
+    assert part["relinked_s"] is not None and part["relinked_s"] <= 5.0
     assert out["agent_restarts"] == 0 and out["lost_maps"] == 0
     assert out["consensus_time_s"] is not None and out["consensus_time_s"] < 15.0
     assert out["merged_rmse_m_max"] < 0.2

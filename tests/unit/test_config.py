@@ -509,3 +509,15 @@ def test_each_rule_says_exactly_what_is_wrong(text, message):
     assert message in str(ei.value).splitlines() or message in str(ei.value), str(ei.value)
     if message.startswith("f.toml:"):
         assert str(ei.value).splitlines()[0] == message
+
+
+def test_merge_cpu_budget_is_a_share_of_one_core():
+    def with_budget(v):
+        return edit('initial_pose = "unknown"', f'initial_pose = "unknown"\nmerge_cpu_budget = {v}')
+    assert config.loads(with_budget("0.004")).slam.merge_cpu_budget == 0.004
+    assert config.loads(BASE).slam.merge_cpu_budget == 0.1
+    for bad in ("1.5", "-0.1"):
+        with pytest.raises(ConfigError) as e:
+            config.loads(with_budget(bad))
+        (p,) = e.value.problems
+        assert p[2] == "slam.merge_cpu_budget" and "[0, 1]" in p[3] and p[1] is not None
