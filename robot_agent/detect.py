@@ -90,6 +90,8 @@ from fleetlib import msgs
 from fleetlib.constants import ROBOT_RADIUS_M
 from fleetlib.errors import AgentError
 
+from . import detect_kernels as _k
+
 ROBOT_BODY_RADIUS_M = ROBOT_RADIUS_M
 MIN_TARGET_SATURATION = 0.35
 MIN_CHROMA_SEPARATION = 0.1         # targets closer than this in the hue-saturation disk are ambiguous
@@ -299,9 +301,15 @@ def fit_center(points: np.ndarray, radius: float, c0: np.ndarray,
     """Centre c of a sphere/circle of known radius through surface points (Gauss-Newton).
 
     Minimises sum_i (|p_i - c| - radius)^2 over c (any dimension); returns (c, residuals).
+    Compiled (robot_agent.detect_kernels) in 2 and 3 dimensions when numba is available.
     """
     P = np.asarray(points, dtype=np.float64)
     c = np.asarray(c0, dtype=np.float64).copy()
+    if _k.AVAILABLE and P.ndim == 2 and P.shape[1] in (2, 3) and c.shape == (P.shape[1],):
+        c, res, ok = _k.fit_center(np.ascontiguousarray(P), float(radius), c, int(iterations))
+        if not ok:
+            raise np.linalg.LinAlgError(f"singular {len(c)}x{len(c)} system")
+        return c, res
     damp = 1e-9 * np.eye(len(c))
     for _ in range(iterations):
         d = P - c
@@ -325,6 +333,10 @@ def fit_distance_on_ray(points: np.ndarray, radius: float, a: np.ndarray, s0: fl
     P = np.asarray(points, dtype=np.float64)
     a = np.asarray(a, dtype=np.float64)
     s = float(s0)
+    if _k.AVAILABLE and P.ndim == 2 and a.shape == (P.shape[1],):
+        s, res = _k.fit_distance_on_ray(np.ascontiguousarray(P), float(radius), np.ascontiguousarray(a), s,
+                                        int(iterations))
+        return float(s), res
     for _ in range(iterations):
         d = P - s * a
         n = np.maximum(_row_norms(d), 1e-9)
@@ -366,6 +378,17 @@ def fit_center_with_silhouette(points: np.ndarray, sigma_d: np.ndarray, edge_ray
     E = np.asarray(edge_rays, dtype=np.float64).reshape(-1, 3)
     wd = 1.0 / np.asarray(sigma_d, dtype=np.float64)
     c = np.asarray(c0, dtype=np.float64).copy()
+    if _k.AVAILABLE and P.ndim == 2 and P.shape[1] == 3:
+        c, res, A, ok = _k.fit_center_with_silhouette(np.ascontiguousarray(P), np.ascontiguousarray(wd),
+                                                      np.ascontiguousarray(E), float(sigma_edge_rad),
+                                                      float(radius), c, int(iterations))
+        if not ok:
+            raise np.linalg.LinAlgError("singular 3x3 system")
+        try:
+            cov = np.linalg.inv(A)
+        except np.linalg.LinAlgError:
+            cov = np.full((3, 3), np.inf)
+        return c, res, cov
     A = np.eye(3)
     damp = 1e-12 * np.eye(3)
     for _ in range(iterations):
@@ -548,6 +571,10 @@ def segment(rgb: np.ndarray, targets: Sequence[Target], cfg: DetectorConfig) -> 
         return np.full(a.shape[:2], -1, dtype=np.int32)
     key = tuple(targets)
     table = _colour_table(key, cfg)
+    if _k.AVAILABLE and a.ndim == 3 and a.shape[2] == 3:
+        out = np.empty(a.shape[:2], dtype=np.int32)
+        if _k.lookup_labels(a, table, out):      # every colour known: one compiled pass
+            return out
     codes = ((a[..., 0].astype(np.uint32) << 16) | (a[..., 1].astype(np.uint32) << 8) | a[..., 2]).ravel()
     lab = table[codes]
     unknown = lab == 0

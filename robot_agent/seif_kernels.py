@@ -16,28 +16,14 @@ does it ahead of time, and the launchers run it before they start agents:
 from __future__ import annotations
 
 import math
-import os
 import sys
 
 import numpy as np
 
-try:  # pragma: no cover - depends on the installation
-    if os.environ.get("MRSLAM_NUMBA", "1") == "0":
-        raise ImportError("disabled by MRSLAM_NUMBA=0")
-    import numba
-
-    AVAILABLE = True
-except ImportError:  # pragma: no cover
-    numba = None
-    AVAILABLE = False
+from .jit import AVAILABLE, numba  # noqa: F401 - AVAILABLE is this module's API (robot_agent.seif)
+from .jit import jit as _jit
 
 TWO_PI = 2.0 * math.pi
-
-
-def _jit(fn):
-    if numba is None:
-        return fn
-    return numba.njit(cache=True, nogil=True)(fn)
 
 
 @_jit
@@ -387,12 +373,16 @@ def warm() -> None:
 
 
 def main(argv=None) -> int:
-    """``python -m robot_agent.seif_kernels``: compile and cache the kernels now."""
+    """``python -m robot_agent.seif_kernels``: compile and cache the kernels now (the SEIF's
+    and the detector's, robot_agent.detect_kernels)."""
     if not AVAILABLE:
         print("numba is not installed (or MRSLAM_NUMBA=0): the SEIF uses its numpy code", file=sys.stderr)
         return 0
     warm()
-    print("SEIF kernels compiled and cached", file=sys.stderr)
+    from . import detect_kernels     # the detector's fits and colour lookup, cached the same way
+
+    detect_kernels.warm()
+    print("SEIF and detector kernels compiled and cached", file=sys.stderr)
     return 0
 
 
