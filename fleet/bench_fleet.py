@@ -32,7 +32,9 @@ system time of each process and, for the simulator, of its render workers):
   own map by the end of the window); None when some robot's merged map never does;
 - ``merged_rmse_m_max``: the largest landmark RMSE of the robots' final merged maps against
   the truth, each map put in the world by its robot's true start pose (no fitting);
-- ``collisions``: the simulator's contact events (robot_robot, robot_world) over the run.
+- ``collisions``: the simulator's contact events (robot_robot, robot_world) over the run, and
+  ``events``: the first 20, each {t, kind, a, b, robots: {name: [x, y, theta, v, w]}} (the
+  true pose and driven twist of each robot in it as the contact began).
 """
 
 from __future__ import annotations
@@ -329,7 +331,8 @@ def run_case(n: int, *, duration_s: float, warmup_s: float, workdir: Path, locks
         "consensus_landmarks": consensus_n,
         "merged_rmse_m_max": _rmse_max(cfg, obs.merged),
         "merged_maps": len(obs.merged),
-        "collisions": {"robot_robot": int(coll.get("robot_robot", 0)), "robot_world": int(coll.get("robot_world", 0))},
+        "collisions": {"robot_robot": int(coll.get("robot_robot", 0)), "robot_world": int(coll.get("robot_world", 0)),
+                       "events": list(st.contact_events) if st is not None else []},
         "lockstep_stalls": st.stalls if st is not None else None,
         "agent_restarts": restarts,
     }
@@ -366,7 +369,7 @@ def run(argv: list[str] | None = None) -> dict:
                          landmarks=args.landmarks, seed=args.seed, agent_args=tuple(args.agent_arg),
                          camera_hz=args.camera_hz)
             _progress(f"{n} robots: rtf {c['real_time_factor']}, cpu/agent/sim-s {c['cpu_s_per_agent_per_sim_s']}, "
-                      f"collisions {c['collisions']}, consensus {c['consensus_time_s']} s")
+                      f"collisions {({k: v for k, v in c['collisions'].items() if k != 'events'})}, consensus {c['consensus_time_s']} s")
             cases.append(c)
     try:
         load = round(os.getloadavg()[0], 2)

@@ -56,3 +56,7 @@ SERVICE_IDENTITIES = ("sim", "operator", "observer", "router")
 # seconds. Every agent hears every peer's announcements, so their rate times the fleet size is
 # what each agent receives: at 2 Hz, 198 messages a second per agent in a swarm of 100.
 LANDMARKS_ANNOUNCE_S = 2.0
+
+# sim/status (SimStatus.contact_events) carries the first this many contact events of a run,
+# each with the true pose and driven twist of the robots in it (fleet bench fleet reports them).
+CONTACT_EVENTS_IN_STATUS = 20

@@ -223,6 +223,9 @@ class SimStatus(Msg, kw_only=True):
     # per robot; a robot pushed along a wall is one event
     collisions: dict[str, int] = {}
     collisions_per_robot: dict[str, int] = {}
+    # the first CONTACT_EVENTS_IN_STATUS contact events: {"t", "kind", "a", "b", "robots":
+    # {name: [x, y, theta, v, w]}} (true pose and driven twist of each robot as it began)
+    contact_events: list[dict] = []
 
 
 class Truth(Msg, kw_only=True):

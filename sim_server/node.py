@@ -39,6 +39,7 @@ from fleetlib import keys, msgs
 from fleetlib.bus import DropCounter, NetConfig, net_from_args, open_session, payload_bytes, sender_of
 from fleetlib.security import secure_net
 from fleetlib.config import FleetCfg, load
+from fleetlib.constants import CONTACT_EVENTS_IN_STATUS
 from fleetlib.errors import BusError, MessageError, SimError
 
 from .robot import KOBUKI, within_limits
@@ -215,6 +216,9 @@ class SimNode:
             stamp=self.sim.t, real_time_factor=self.measured_rtf, dropped=dropped,
             robots=list(self.sim.robots), lockstep=self.lockstep, stalls=self.stalls, alive=alive, step=self.sim.steps,
             collisions=dict(self.sim.contacts.counts), collisions_per_robot=dict(self.sim.contacts.per_robot),
+            contact_events=[{"t": ev[0], "kind": ev[1], "a": ev[2], "b": ev[3], "robots": st}
+                            for ev, st in zip(self.sim.contacts.events[:CONTACT_EVENTS_IN_STATUS],
+                                              self.sim.contacts.states)],
         )
 
     def publish_status(self) -> None:

@@ -11,6 +11,7 @@ paused by lockstep never times out its robots.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -93,10 +94,15 @@ class ContactCounter:
         self.counts = {"robot_robot": 0, "robot_world": 0}
         self.per_robot = {n: 0 for n in robot_names}
         self.events: list[tuple[float, str, str, str]] = []     # (stamp, kind, a, b), first 1000
+        # per event, the state of each robot in it as the contact began: {name: [x, y, theta,
+        # v, w]} (true pose, twist driven), what a user needs to see how it came about
+        self.states: list[dict[str, list[float]]] = []
         self._last_seen: dict[tuple[str, str], float] = {}
 
-    def update(self, t: float, pairs: set[tuple[str, str]], robots: set[str]) -> None:
-        """``pairs``: the (a, b) name pairs touching at time ``t`` (a world body is named by its id)."""
+    def update(self, t: float, pairs: set[tuple[str, str]], robots: set[str],
+               state: Callable[[str], list[float]] | None = None) -> None:
+        """``pairs``: the (a, b) name pairs touching at time ``t`` (a world body is named by its id);
+        ``state(name)``: a robot's [x, y, theta, v, w] now, kept with each new event."""
         for a, b in pairs:
             key = (a, b) if a <= b else (b, a)
             if key not in self._last_seen:
@@ -107,6 +113,8 @@ class ContactCounter:
                         self.per_robot[n] += 1
                 if len(self.events) < 1000:
                     self.events.append((round(t, 4), kind, key[0], key[1]))
+                    self.states.append({n: [round(float(q), 4) for q in state(n)] for n in key
+                                        if n in robots} if state is not None else {})
             self._last_seen[key] = t
         for key, seen in list(self._last_seen.items()):
             if t - seen > self.debounce_s + _EPS_S:
@@ -245,7 +253,11 @@ class Simulator:
                 continue
             pairs.add((a if a is not None else f"body{cp[1]}", b if b is not None else f"body{cp[2]}"))
         if pairs or self.contacts.touching:
-            self.contacts.update(self.t, pairs, set(self.robots))
+            self.contacts.update(self.t, pairs, set(self.robots), self._contact_state)
+
+    def _contact_state(self, name: str) -> list[float]:
+        st = self.robots[name]
+        return [*self.truth(name), st.v, st.w]
 
     def _odom_pose_now(self, st: RobotState, truth: np.ndarray) -> np.ndarray:
         """Odometry pose at this instant: last sample plus the (noise-free) motion since."""

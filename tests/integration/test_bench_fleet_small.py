@@ -45,4 +45,10 @@ def test_bench_fleet_three_robots(tmp_path):
     assert 2.0 < case["consensus_time_s"] <= 30.5
     assert case["merged_rmse_m_max"] < 0.2
     assert case["collisions"]["robot_robot"] == 0 and case["agent_restarts"] == 0
+    # every contact listed (up to 20), each with the state of its robots as it began
+    coll = case["collisions"]
+    assert len(coll["events"]) == min(20, coll["robot_robot"] + coll["robot_world"])
+    for ev in coll["events"]:
+        assert ev["kind"] in ("robot_robot", "robot_world") and ev["robots"]
+        assert all(len(state) == 5 for state in ev["robots"].values())
     assert (tmp_path / "field3.toml").exists() and (tmp_path / "run3" / "logs" / "sim.log").exists()

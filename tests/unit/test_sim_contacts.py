@@ -39,6 +39,16 @@ def test_head_on_robots_and_a_wall():
         # a and b 0.823 m each (2 m less two radii, halved), from t = 1 s
         assert t_wall == pytest.approx(1.0 + 0.4 + (0.773 - 0.08) / 0.4, abs=0.02)
         assert t_meet == pytest.approx(1.0 + 0.4 + (0.823 - 0.08) / 0.4, abs=0.02)
+        # with each event, the robots' true poses and driven twists as it began: a and b face
+        # each other 2 radii apart at 0.4 m/s, c at the wall; no state for the wall
+        s_wall, s_meet = sim.contacts.states
+        assert set(s_wall) == {"c"} and set(s_meet) == {"a", "b"}
+        xa, ya, tha, va, wa = s_meet["a"]
+        xb, yb, thb, vb, wb = s_meet["b"]
+        assert xb - xa == pytest.approx(2 * 0.177, abs=0.02) and abs(ya) < 1e-3 and abs(yb) < 1e-3
+        assert va == pytest.approx(0.4) and vb == pytest.approx(0.4) and wa == wb == 0.0
+        assert abs(tha) < 1e-3 and abs(abs(thb) - 3.14159265) < 1e-3
+        assert s_wall["c"][3] == pytest.approx(0.4) and s_wall["c"][1] > 2.0
     finally:
         sim.close()
 
