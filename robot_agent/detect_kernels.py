@@ -62,6 +62,16 @@ def _residuals(P, c, radius, out):
 
 
 @_jit
+def _step(c, step):
+    """c += step; the step's length (the fits stop below 1e-7 m)."""
+    s = 0.0
+    for k in range(c.shape[0]):
+        c[k] += step[k]
+        s += step[k] * step[k]
+    return math.sqrt(s)
+
+
+@_jit
 def fit_center(P, radius, c0, iterations):
     """(c, residuals, ok): sum_i (|p_i - c| - radius)^2 minimised over c, in 2 or 3 dimensions."""
     n, dim = P.shape
@@ -90,11 +100,7 @@ def fit_center(P, radius, c0, iterations):
             A[k, k] += 1e-9
         if not _solve_2_3(A, g, step):
             return c, np.zeros(n), False
-        s = 0.0
-        for k in range(dim):
-            c[k] += step[k]
-            s += step[k] * step[k]
-        if math.sqrt(s) < 1e-7:
+        if _step(c, step) < 1e-7:
             break
     res = np.empty(n)
     _residuals(P, c, radius, res)
@@ -182,11 +188,7 @@ def fit_center_with_silhouette(P, wd, E, sigma_edge_rad, radius, c0, iterations)
             A[k, k] += 1e-12
         if not _solve_2_3(A, g, step):
             return c, np.zeros(n), A, False
-        s = 0.0
-        for k in range(3):
-            c[k] += step[k]
-            s += step[k] * step[k]
-        if math.sqrt(s) < 1e-7:
+        if _step(c, step) < 1e-7:
             break
     res = np.empty(n)
     _residuals(P, c, radius, res)

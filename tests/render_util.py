@@ -142,3 +142,26 @@ def robot_frame(pose: tuple[float, float, float], xy: tuple[float, float]) -> tu
     dx, dy = xy[0] - pose[0], xy[1] - pose[1]
     bearing = math.atan2(dy, dx) - pose[2]
     return math.hypot(dx, dy), math.atan2(math.sin(bearing), math.cos(bearing))
+
+
+def field_frames(tmp_path, n_frames: int, robots: int = 20, landmarks: int = 40):
+    """(fleet config, camera frames, (fx, fy, cx, cy)): at least ``n_frames`` frames of a field
+    written by ``fleet new --world field``, rendered by the simulator while every robot arcs
+    (0.3 m/s, 0.8 rad/s); each frame has ``name``, ``rgb`` (bytes) and ``depth``."""
+    from fleet import cli
+    from fleetlib import config
+    from sim_server.sim import Simulator
+
+    out = tmp_path / "field.toml"
+    assert cli.main(["new", "-n", str(robots), "--world", "field", "--landmarks", str(landmarks), "-o", str(out)]) == 0
+    cfg = config.load(out)
+    sim = Simulator(cfg, cameras=True)
+    try:
+        for n in sim.robots:
+            sim.command(n, 0.3, 0.8)
+        frames = []
+        while len(frames) < n_frames:
+            frames += sim.step().frames
+    finally:
+        sim.close()
+    return cfg, frames, (sim.camera.fx, sim.camera.fy, sim.camera.cx, sim.camera.cy)

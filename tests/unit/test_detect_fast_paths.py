@@ -14,10 +14,8 @@ import math
 import cv2
 import numpy as np
 
-from fleet import cli
-from fleetlib import config
 from robot_agent import detect
-from render_util import Scene
+from render_util import Scene, field_frames
 
 
 def _reference(rgb, depth, fx, fy, cx, cy, targets, cfg) -> detect.DetectResult:
@@ -56,22 +54,8 @@ def _same(a: detect.DetectResult, b: detect.DetectResult) -> None:
 
 
 def test_field_frames_match_the_plain_computation(tmp_path, capsys):
-    from sim_server.sim import Simulator
-
-    out = tmp_path / "f.toml"
-    assert cli.main(["new", "-n", "20", "--world", "field", "--landmarks", "40", "-o", str(out)]) == 0
-    cfg = config.load(out)
-    sim = Simulator(cfg, cameras=True)
-    try:
-        for n in sim.robots:
-            sim.command(n, 0.3, 0.8)
-        frames = []
-        while len(frames) < 60:
-            frames += sim.step().frames
-    finally:
-        sim.close()
+    cfg, frames, (fx, fy, cx, cy) = field_frames(tmp_path, 60)
     dcfg = detect.DetectorConfig.from_camera(cfg.sensors.camera)
-    fx, fy, cx, cy = sim.camera.fx, sim.camera.fy, sim.camera.cx, sim.camera.cy
     seen = 0
     for f in frames:
         targets = detect.targets_from_fleet(cfg, f.name)

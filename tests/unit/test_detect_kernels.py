@@ -13,10 +13,9 @@ import math
 import numpy as np
 import pytest
 
-from fleet import cli
-from fleetlib import config
 from robot_agent import detect
 from robot_agent import detect_kernels as K
+from render_util import field_frames
 
 pytestmark = pytest.mark.skipif(not K.AVAILABLE, reason="numba not installed (or MRSLAM_NUMBA=0)")
 
@@ -111,22 +110,8 @@ def test_unsolvable_systems_raise_as_the_numpy_code_does(numpy_only):
 
 
 def test_rendered_field_frames_detect_the_same(tmp_path, numpy_only):
-    from sim_server.sim import Simulator
-
-    out = tmp_path / "f.toml"
-    assert cli.main(["new", "-n", "20", "--world", "field", "--landmarks", "40", "-o", str(out)]) == 0
-    cfg = config.load(out)
-    sim = Simulator(cfg, cameras=True)
-    try:
-        for n in sim.robots:
-            sim.command(n, 0.3, 0.8)
-        frames = []
-        while len(frames) < 80:
-            frames += sim.step().frames
-    finally:
-        sim.close()
+    cfg, frames, (fx, fy, cx, cy) = field_frames(tmp_path, 80)
     dcfg = detect.DetectorConfig.from_camera(cfg.sensors.camera)
-    fx, fy, cx, cy = sim.camera.fx, sim.camera.fy, sim.camera.cx, sim.camera.cy
     seen = occluded = 0
     for f in frames:
         targets = detect.targets_from_fleet(cfg, f.name)
