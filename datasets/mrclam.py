@@ -314,3 +314,46 @@ def crop(ds: Dataset, duration_s: float) -> Dataset:
                                 gt_t=r.gt_t, gt_pose=r.gt_pose)
     return Dataset(path=ds.path, t0_unix=ds.t0_unix, robots=out, landmarks=ds.landmarks,
                    landmark_file=ds.landmark_file, barcodes=ds.barcodes, stats={**ds.stats, "cropped_s": duration_s})
+
+
+def window(ds: Dataset, start_s: float, duration_s: float | None = None) -> Dataset:
+    """The part of a recording from ``start_s`` seconds after t0 on (``duration_s`` long, or to
+    the end), as a recording of its own: t0 moves to ``start_s`` (every stamp, the groundtruth
+    included, is shifted by it), each robot's odometry is re-integrated from its first command
+    in the window, so its start pose is the groundtruth there: an independent SLAM problem with
+    the same robots, landmarks and sensors. ``window(ds, 0, D)`` is ``crop(ds, D)``."""
+    start_s = float(start_s)
+    if start_s == 0.0:
+        return ds if duration_s is None else crop(ds, float(duration_s))
+    if not (start_s > 0.0 and math.isfinite(start_s)):
+        raise DatasetError(f"a window's start must be a number of seconds >= 0, got {start_s}")
+    end_s = math.inf if duration_s is None else start_s + float(duration_s)
+    out = {}
+    for name, r in ds.robots.items():
+        k = (r.odom_t >= start_s) & (r.odom_t <= end_s)
+        if int(k.sum()) < 2:
+            raise DatasetError(f"{name} has fewer than 2 odometry stamps from {start_s:.1f} s on "
+                               f"(its recording ends at {r.t_end:.1f} s)")
+        t = r.odom_t[k] - start_s
+        u = r.odom_u[k]
+        scans = [Scan(t=s.t - start_s, landmarks=s.landmarks, robots=s.robots) for s in r.scans
+                 if t[0] + start_s <= s.t <= end_s]
+        out[name] = RobotRecord(name=r.name, subject=r.subject, odom_t=t, odom_u=u, odom_pose=integrate(t, u),
+                                scans=scans, gt_t=r.gt_t - start_s, gt_pose=r.gt_pose)
+    stats = {**ds.stats, "window_start_s": start_s}
+    if duration_s is not None:
+        stats["window_duration_s"] = float(duration_s)
+    return Dataset(path=ds.path, t0_unix=ds.t0_unix + start_s, robots=out, landmarks=ds.landmarks,
+                   landmark_file=ds.landmark_file, barcodes=ds.barcodes, stats=stats)
+
+
+def window_of(ds: Dataset, stats: dict) -> Dataset:
+    """``ds`` cut as a run's recorded preprocessing says (``window_start_s``, ``window_duration_s``,
+    or the older ``cropped_s``): how a tool re-loads the data a run used."""
+    stats = stats or {}
+    if stats.get("window_start_s") is not None:
+        d = stats.get("window_duration_s")
+        return window(ds, float(stats["window_start_s"]), None if d is None else float(d))
+    if stats.get("cropped_s") is not None:
+        return crop(ds, float(stats["cropped_s"]))
+    return ds

@@ -178,9 +178,7 @@ def run_batch(run_dir: str, names: list[str], truth_dir: str | None = None) -> t
             raise Unavailable("an offline dataset run: its dataset directory (run.json 'dataset' or --truth) is missing")
         subjects = [int(n[5:]) for n in names if n.startswith("robot") and n[5:].isdigit()]
         ds = mrclam.load(ddir, robots=subjects or None)
-        cropped = (run.get("preprocessing") or {}).get("cropped_s")
-        if cropped is not None:
-            ds = mrclam.crop(ds, float(cropped))
+        ds = mrclam.window_of(ds, run.get("preprocessing") or {})
         order = [n for n in names if n in ds.robots]
         tracks = offline.batch_tracks(ds, order, known, MAX_STEP_S)
         noise = offline.batch_noise()

@@ -107,7 +107,10 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--robots", default=None, help="robot numbers, e.g. 1,2 (default: all)")
     ap.add_argument("--initial-pose", choices=["known", "unknown"], default="unknown")
     ap.add_argument("--run-dir", default=None, help="default: runs/mrclam-<time>")
-    ap.add_argument("--duration", type=float, default=None, help="replay only the first S seconds")
+    ap.add_argument("--duration", type=float, default=None, help="replay only the first S seconds (of the window)")
+    ap.add_argument("--start", type=float, default=0.0, metavar="S",
+                    help="begin S seconds into the recording: a recording of its own, with t0 there and every "
+                         "robot's start pose the groundtruth at its first command from then on (default 0)")
     ap.add_argument("--listen", action="append", default=None, help="where the replayer listens (agents connect)")
     ap.add_argument("--connect", action="append", default=None)
     ap.add_argument("--offline", action="store_true", help="run the filters in this process (no Zenoh, no agents)")
@@ -134,8 +137,15 @@ def main(argv: list[str] | None = None) -> int:
     except mrclam.DatasetError as e:
         print(f"fleet dataset: {e}", file=sys.stderr)
         return 2
-    if args.duration is not None:
-        ds = mrclam.crop(ds, float(args.duration))
+    if not (math.isfinite(args.start) and args.start >= 0):
+        raise ConfigError([("<command line>", 0, "--start", f"must be seconds >= 0, got {args.start}")])
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise ConfigError([("<command line>", 0, "--duration", f"must be seconds > 0, got {args.duration}")])
+    try:
+        ds = mrclam.window(ds, float(args.start), args.duration)
+    except mrclam.DatasetError as e:
+        print(f"fleet dataset: {e}", file=sys.stderr)
+        return 2
     duration_s = ds.duration_s
     run_dir = args.run_dir or os.path.join("runs", time.strftime("mrclam-%Y%m%d-%H%M%S"))
     os.makedirs(os.path.join(run_dir, "logs"), exist_ok=True)

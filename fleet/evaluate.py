@@ -219,13 +219,14 @@ def map_landmarks(payload: dict) -> dict[int, tuple[np.ndarray, np.ndarray]]:
             for lm in payload.get("landmarks", [])}
 
 
-def _truth_from_dataset(path: str, names: list[str], t0_unix: float | None = None):
+def _truth_from_dataset(path: str, names: list[str], t0_unix: float | None = None, preprocessing: dict | None = None):
     """Landmark truth, groundtruth tracks and true start poses from a MR.CLAM directory, on the
-    run's time base (``t0_unix`` from run.json when given, else the dataset's own t0)."""
+    run's time base (``t0_unix`` from run.json when given, else the dataset's own t0), cut as the
+    run's ``preprocessing`` says (a window of the recording has its own t0 and start poses)."""
     from datasets import mrclam
 
     subjects = [int(n[5:]) for n in names if n.startswith("robot") and n[5:].isdigit()]
-    ds = mrclam.load(path, robots=subjects or None)
+    ds = mrclam.window_of(mrclam.load(path, robots=subjects or None), preprocessing or {})
     shift = 0.0 if t0_unix is None else ds.t0_unix - float(t0_unix)
     lms = {int(j): np.asarray(p, dtype=float) for j, p in ds.landmarks.items()}
     tracks = {n: (r.gt_t + shift, r.gt_pose) for n, r in ds.robots.items()}
@@ -244,11 +245,14 @@ def load_truth(run_dir: str, truth_dir: str | None, names: list[str]):
     tracks: dict = {}
     starts: dict = {}
     if truth_dir and os.path.isfile(os.path.join(truth_dir, "Barcodes.dat")):
-        t0 = None
+        pre: dict = {}
         rj = os.path.join(run_dir, "run.json")
         if os.path.exists(rj):
-            t0 = (read_json(rj).get("preprocessing") or {}).get("t0_unix")
-        lms_truth, tracks, starts = _truth_from_dataset(truth_dir, names, t0)
+            pre = read_json(rj).get("preprocessing") or {}
+        t0 = pre.get("t0_unix")
+        if t0 is not None and pre.get("window_start_s") is not None:
+            t0 = float(t0) + float(pre["window_start_s"])
+        lms_truth, tracks, starts = _truth_from_dataset(truth_dir, names, t0, pre)
     else:
         tdir = truth_dir or os.path.join(run_dir, "truth")
         p = os.path.join(tdir, "landmarks.json")

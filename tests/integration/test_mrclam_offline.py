@@ -147,6 +147,33 @@ def test_cli_offline_then_eval_json_contract(tmp_path):
     assert (run / "eval.json").exists()
 
 
+def test_cli_window_of_a_recording_scores_on_its_own_time_base(tmp_path):
+    """``--start``: a window of the recording is a run of its own. Scored against the run
+    directory's truth and against the dataset directory (``--truth``), the trajectory errors
+    are the same and small: a time base off by the window's start would put the groundtruth
+    600 s away and the ATE metres off."""
+    run = tmp_path / "win"
+    p = subprocess.run(fleet_cmd("dataset", "mrclam", DATASET1, "--offline", "--robots", "1,2", "--start", "600",
+                                 "--duration", "60", "--filters", "seif", "--no-batch", "--initial-pose", "known",
+                                 "--run-dir", str(run)), capture_output=True, text=True, timeout=scaled(300))
+    assert p.returncode == 0, p.stderr
+    pre = json.loads((run / "run.json").read_text())["preprocessing"]
+    assert pre["window_start_s"] == 600.0 and pre["window_duration_s"] == 60.0
+    outs = []
+    for extra in ([], ["--truth", DATASET1]):
+        q = subprocess.run(fleet_cmd("eval", str(run), "--json", "--no-plots", *extra),
+                           capture_output=True, text=True, timeout=scaled(300))
+        assert q.returncode == 0, q.stderr
+        outs.append(json.loads(q.stdout))
+    for name in ("robot1", "robot2"):
+        a, b = outs[0]["robots"][name]["ate_m"], outs[1]["robots"][name]["ate_m"]
+        assert a == pytest.approx(b, abs=0.01) and a < 0.5, (name, a, b)
+    bad = subprocess.run(fleet_cmd("dataset", "mrclam", DATASET1, "--offline", "--start", "9000", "--no-batch",
+                                   "--run-dir", str(tmp_path / "bad")), capture_output=True, text=True,
+                         timeout=scaled(300))
+    assert bad.returncode == 2 and "fewer than 2 odometry stamps" in bad.stderr
+
+
 @pytest.mark.skipif(not offline.gtsam_available(),
                     reason="gtsam is not installed: the batch reference is optional (pip install 'mrslam[batch]')")
 def test_gtsam_batch_reference_is_the_better_estimate(ds300, known):

@@ -171,3 +171,32 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
     for bad, needle in ((["--robots", "9"], "robot"), (["--speed", "0"], "speed"), (["--robots", "a,b"], "robots")):
         assert cli.main(["dataset", "mrclam", str(d), "--offline", *bad, "--run-dir", str(tmp_path / "r")]) == 2, bad
         assert needle in capsys.readouterr().err.lower(), bad
+
+
+@need_data
+def test_window_is_a_recording_of_its_own(ds1):
+    """mrclam.window: t0 moves to the window's start, the odometry is re-integrated from the
+    window's first command, the start pose is the groundtruth there, and every stamp (scans,
+    groundtruth) moves with t0, so truth and measurements stay aligned."""
+    w = mrclam.window(ds1, 600.0, 60.0)
+    assert w.t0_unix == pytest.approx(ds1.t0_unix + 600.0)
+    assert w.stats["window_start_s"] == 600.0 and w.stats["window_duration_s"] == 60.0
+    for name, r in w.robots.items():
+        o = ds1.robots[name]
+        assert 0.0 <= r.t_start < 1.5 and r.odom_t[-1] <= 60.0 and np.allclose(r.odom_pose[0], 0.0)
+        assert np.allclose(r.start_pose, o.truth_at([600.0 + r.t_start])[0])
+        assert np.allclose(r.truth_at([10.0, 30.0]), o.truth_at([610.0, 630.0]))
+        src = [s for s in o.scans if 600.0 + r.t_start <= s.t <= 660.0]
+        assert [s.t + 600.0 for s in r.scans] == pytest.approx([s.t for s in src])
+        assert [s.landmarks for s in r.scans] == [s.landmarks for s in src]
+        # the re-integrated odometry is the original's increments from the window's first stamp
+        k0 = int(np.searchsorted(o.odom_t, 600.0 + r.t_start))
+        k1 = k0 + len(r.odom_t) - 1
+        assert np.allclose(r.odom_pose[-1], between(o.odom_pose[k0], o.odom_pose[k1]), atol=1e-9)
+    again = mrclam.window_of(ds1, w.stats)
+    assert again.t0_unix == w.t0_unix and [len(r.scans) for r in again.robots.values()] == \
+        [len(r.scans) for r in w.robots.values()]
+    c = mrclam.window(ds1, 0.0, 60.0)
+    assert c.stats["cropped_s"] == 60.0 and c.t0_unix == ds1.t0_unix
+    with pytest.raises(mrclam.DatasetError, match="fewer than 2 odometry stamps"):
+        mrclam.window(ds1, 5000.0)
