@@ -80,6 +80,9 @@ class NoiseModel:
     # robot_agent.core.AgentCore, the same rule as the live agent (fleet file slam.relocalise_*)
     relocalise_after: int = 0
     relocalise_sigma: tuple[float, float] = (0.3, 0.02)
+    # where the EKF evaluates its Jacobians (robot_agent.ekf.JACOBIANS: standard, fej, oc); a
+    # study of consistency (docs/mrclam.md, "Windows of Dataset 1"), EKF only
+    jacobians: str = "standard"
 
     @property
     def Q(self) -> np.ndarray:
@@ -190,12 +193,14 @@ def step_times(rec: RobotRecord, max_step_s: float, every_odometry: bool = False
 def _make_filter(kind: str, pose0, noise: NoiseModel, seif_config: SEIFConfig | None):
     P0 = np.diag([1e-6, 1e-6, 1e-8])
     R0 = np.eye(3) * 1e-6
+    if noise.jacobians != "standard" and kind != "ekf":
+        raise ValueError(f"jacobians={noise.jacobians!r} is implemented by the EKF only, not the {kind}")
     if kind == "seif":
         return SEIF(pose0=pose0, pose_cov0=P0, Q=noise.Q, config=seif_config or SEIFConfig(), R=R0)
     if kind == "eif":
         return EIF(pose0=pose0, pose_cov0=P0, Q=noise.Q, R=R0)
     if kind == "ekf":
-        return EKF(pose0=pose0, pose_cov0=P0, Q=noise.Q, R=R0)
+        return EKF(pose0=pose0, pose_cov0=P0, Q=noise.Q, R=R0, jacobians=noise.jacobians)
     raise ValueError(f"unknown filter kind {kind!r} (one of {KINDS})")
 
 

@@ -63,6 +63,9 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in [
     _v("plain-seif", "seif", "the plain model in the SEIF, stepping at scans", **PLAIN),
     _v("default-ekf", "ekf", "NoiseModel() defaults, EKF"),
     _v("default-seif", "seif", "NoiseModel() defaults, SEIF (the dataset path)"),
+    _v("fej-ekf", "ekf", "NoiseModel() defaults, EKF with first-estimates Jacobians (Huang et al. 2008)",
+       jacobians="fej"),
+    _v("oc-ekf", "ekf", "NoiseModel() defaults, observability-constrained EKF (Huang et al. 2010)", jacobians="oc"),
     _v("calibrated-seif", "seif", "NoiseModel() defaults with the forward odometry calibration 0.97 (docs/mrclam.md)",
        v_gain=0.97),
 ]}
@@ -78,6 +81,12 @@ def _parse_value(key: str, text: str):
         return text.lower() in ("true", "1")
     if key in _INT:
         return None if text.lower() == "none" else int(float(text))
+    if key == "jacobians":
+        from robot_agent.ekf import JACOBIANS
+
+        if text not in JACOBIANS:
+            raise ValueError(f"jacobians: one of {JACOBIANS}, got {text!r}")
+        return text
     if key == "kind":
         if text not in offline.KINDS:
             raise ValueError(f"kind: one of {offline.KINDS}, got {text!r}")

@@ -13,6 +13,19 @@ that make it comparable to the SEIF on the same linearisation points:
 
 Prediction costs O(N) (only the robot rows change), the update O(N^2): the quadratic
 cost that SEIF avoids. Notation: **R is motion noise, Q is measurement noise**.
+
+``jacobians`` chooses where the Jacobians are evaluated (a study of EKF-SLAM consistency,
+docs/mrclam.md "Windows of Dataset 1"): ``"standard"`` at the latest estimates (Table 10.1);
+``"fej"``, first-estimates Jacobians (Huang, Mourikis & Roumeliotis, "A First-Estimates
+Jacobian EKF for Improving SLAM Consistency", ISER 2008): the propagation Jacobian from the
+robot's predicted positions, ``G = [[1, 0, -(y_{k+1|k} - y_{k|k-1})], [0, 1, x_{k+1|k} -
+x_{k|k-1}], [0, 0, 1]]``, and the measurement Jacobian at the robot's predicted pose and the
+landmark's first estimate; ``"oc"``, observability-constrained (Huang, Mourikis & Roumeliotis,
+"Observability-based Rules for Designing Consistent EKF SLAM Estimators", IJRR 29(5), 2010):
+the same propagation Jacobian, and the measurement Jacobian at the latest estimates projected
+to the nearest H with H N = 0, N = [[I2, J p_x], [0, 1], [I2, J p_m,first]] the directions
+(translation, rotation) that stay unobservable with these propagation Jacobians. The innovation
+is always z - h(latest estimate).
 """
 
 from __future__ import annotations
@@ -26,10 +39,17 @@ from fleetlib.se2 import wrap_angle
 
 from . import models
 
+JACOBIANS = ("standard", "fej", "oc")
+_J2 = np.array([[0.0, -1.0], [1.0, 0.0]])
+
 
 class EKF:
     def __init__(self, pose0=(0.0, 0.0, 0.0), pose_cov0=None, Q=None, R=None,
-                 motion_alphas=(0.1, 0.02, 0.05, 0.1), motion_floor=(1e-3, 1e-3), capacity: int = 16) -> None:
+                 motion_alphas=(0.1, 0.02, 0.05, 0.1), motion_floor=(1e-3, 1e-3), capacity: int = 16,
+                 jacobians: str = "standard") -> None:
+        if jacobians not in JACOBIANS:
+            raise ValueError(f"jacobians must be one of {JACOBIANS}, got {jacobians!r}")
+        self.jacobians = jacobians
         P0 = np.diag([1e-6] * 3) if pose_cov0 is None else models.check_noise(pose_cov0, 3, "pose_cov0")
         self.Q = models.check_noise(np.diag([0.05**2, 0.02**2]) if Q is None else Q, 2, "Q")
         self.R_fixed = None if R is None else models.check_noise(R, 3, "R")
@@ -43,6 +63,8 @@ class EKF:
         self._Sigma[:3, :3] = P0
         self.ids: list[int] = []
         self._index: dict[int, int] = {}
+        self._pred = self._mu[:3].copy()        # x_{k|k-1}: the robot pose as last predicted
+        self._first: dict[int, np.ndarray] = {}  # a landmark's first estimate (fej, oc)
 
     @property
     def n_landmarks(self) -> int:
@@ -75,9 +97,14 @@ class EKF:
         mu, S = self._mu, self._Sigma
         delta, G_x, V = models.motion(mu[:3], (v, w), dt)
         R = self.R_fixed if self.R_fixed is not None else models.motion_noise(V, (v, w), self.motion_alphas, self.motion_floor)
+        if self.jacobians != "standard":
+            # first estimates: the displacement between the predicted positions of x_k and x_{k+1}
+            d = mu[:2] + delta[:2] - self._pred[:2]
+            G_x = np.array([[1.0, 0.0, -d[1]], [0.0, 1.0, d[0]], [0.0, 0.0, 1.0]])
         # Table 10.1 lines 3-5: mu_bar = mu + F_x^T delta; Sigma_bar = G Sigma G^T + F_x^T R F_x
         mu[:3] += delta
         mu[2] = wrap_angle(mu[2])
+        self._pred = mu[:3].copy()
         S[:3, 3:n] = G_x @ S[:3, 3:n]
         S[3:n, :3] = S[:3, 3:n].T
         S[:3, :3] = G_x @ S[:3, :3] @ G_x.T + R
@@ -112,7 +139,24 @@ class EKF:
         S[n : n + 2, n : n + 2] = 0.5 * (Smm + Smm.T)
         self._index[j] = n
         self.ids.append(j)
+        self._first[j] = mu[n : n + 2].copy()
         self._n = n + 2
+
+    def _jacobian(self, j: int, H_x: np.ndarray, H_m: np.ndarray) -> np.ndarray:
+        """The 2x5 measurement Jacobian of landmark j on (x, m_j), per ``jacobians``."""
+        if self.jacobians == "fej":
+            _z, H_x, H_m = models.observe(self._pred, self._first[j])
+            return np.hstack([H_x, H_m])
+        H = np.hstack([H_x, H_m])
+        if self.jacobians == "oc":
+            N = np.zeros((5, 3))
+            N[0:2, 0:2] = np.eye(2)
+            N[3:5, 0:2] = np.eye(2)
+            N[0:2, 2] = _J2 @ self._pred[:2]
+            N[2, 2] = 1.0
+            N[3:5, 2] = _J2 @ self._first[j]
+            H = H - (H @ N) @ np.linalg.solve(N.T @ N, N.T)
+        return H
 
     def measurement_update(self, z: Sequence[tuple[int, float, float]]) -> None:
         z = models.check_measurements(z)
@@ -139,7 +183,7 @@ class EKF:
             z_hat, H_x, H_m = models.observe(mu[:3], mu[a : a + 2])
             nu[2 * k : 2 * k + 2] = (r - z_hat[0], wrap_angle(phi - z_hat[1]))
             idx = np.r_[0:3, a : a + 2]
-            Hk = np.hstack([H_x, H_m])
+            Hk = self._jacobian(j, H_x, H_m)
             Hs.append((idx, Hk))
             SHt[:, 2 * k : 2 * k + 2] = S[:, idx] @ Hk.T
         for k, (idx, Hk) in enumerate(Hs):

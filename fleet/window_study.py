@@ -1,0 +1,179 @@
+"""Merged maps on windows of a MR.CLAM recording, against the joint batch of each window.
+
+``python -m fleet.window_study DIR [--length 500] [--step 250] [--variants default-seif,default-ekf]``
+
+Only one recording of the release may be at hand, and a merge tuned on it must also hold on
+the others. Every window ``[start, start + length)`` of the recording is a recording of its
+own (``datasets.mrclam.window``: t0 there, odometry re-integrated, known start poses from the
+groundtruth at each robot's first command): different trajectories, different stretches
+without landmarks, different heading drift before the first landmarks. For each window and
+each filter variant (``fleet.filter_study`` names, ``--set KEY=VALUE`` as there), every robot
+runs its filter, the final posteriors are merged by the consensus merge (``datasets.offline
+.merge_all``, the agents' code), and the merged map is scored against the groundtruth with no
+fit and after an SE(2) fit, next to the joint GTSAM batch of the same window (``--no-batch`` to
+skip it; it needs the optional ``[batch]`` extra). The table also gives, per variant, each
+map's frame check: how many standard deviations of its own claimed frame uncertainty (the
+merge's prior, ``merger.consensus.frame_covariance``) its true heading offset is.
+
+Pure study code: the only I/O is reading the dataset and printing (markdown, or ``--json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+from datasets import mrclam, offline
+from merger import consensus
+from robot_agent.seif import SEIFConfig
+
+from . import evaluate as ev
+from . import filter_study as fs
+
+
+def windows(duration_s: float, length_s: float, step_s: float) -> list[float]:
+    """Window starts: every ``step_s`` while a window still holds at least half its length."""
+    out, s = [], 0.0
+    while duration_s - s >= 0.5 * length_s:
+        out.append(s)
+        s += step_s
+    return out
+
+
+def frame_z(post, landmarks: dict) -> float | None:
+    """The map's true heading offset over the heading sd its posterior claims (None: too few)."""
+    prep = consensus.prepare(post)
+    mi = prep.map_input
+    if mi.prior_cov is None or len(mi.ids) < 2:
+        return None
+    truth = np.array([landmarks[int(j)] for j in mi.ids])
+    T = ev.umeyama_se2(mi.means, truth)
+    return float(T[2] / np.sqrt(mi.prior_cov[2, 2]))
+
+
+def run_window(ds: mrclam.Dataset, variants: list[fs.Variant], batch: bool) -> dict:
+    """{variant name: {merged_rmse_m, merged_rmse_aligned_m, landmarks, excluded, frame_z}, batch: ...}."""
+    out: dict = {"variants": {}}
+    names = sorted(ds.robots, key=lambda n: ds.robots[n].subject)
+    ids = set(ds.landmarks)
+    ekf_runs = None
+    for v in variants:
+        noise = offline.NoiseModel(**v.noise)
+        cfg = SEIFConfig(max_active=v.max_active)
+        runs = {n: offline.run_filter(ds.robots[n], v.kind, noise, "known", cfg, v.max_step_s, ids,
+                                      every_odometry=v.every_odometry) for n in names}
+        if v.kind == "ekf" and v.max_step_s == 1.0 and not v.every_odometry and ekf_runs is None:
+            ekf_runs = runs
+        merged = offline.merge_all(runs)
+        worst = None
+        for n, m in merged.items():
+            e = ev.landmark_errors(m.fused.landmarks, ds.landmarks)
+            if e["landmark_rmse_m"] is not None and (worst is None or e["landmark_rmse_m"] > worst["landmark_rmse_m"]):
+                worst = e
+        excluded = sorted({x for m in merged.values() for x in m.excluded})
+        own = {n: ev.landmark_errors(r.landmarks, ds.landmarks)["landmark_rmse_m"] for n, r in runs.items()}
+        out["variants"][v.name] = {
+            "merged_rmse_m": None if worst is None else worst["landmark_rmse_m"],
+            "merged_rmse_aligned_m": None if worst is None else worst["landmark_rmse_aligned_m"],
+            "landmarks": None if worst is None else worst["landmarks"],
+            "excluded": excluded, "own_rmse_m": own,
+            "frame_z": {n: frame_z(r.post, ds.landmarks) for n, r in runs.items()}}
+    if batch and offline.gtsam_available() and len(names) > 1:
+        if ekf_runs is None:
+            ekf_runs = {n: offline.run_filter(ds.robots[n], "ekf", offline.NoiseModel(), "known", None, 1.0, ids)
+                        for n in names}
+        b = offline.run_gtsam(ds, names, ekf_runs, initial_pose="known")
+        e = ev.landmark_errors(b.landmarks, ds.landmarks)
+        out["batch"] = {"merged_rmse_m": e["landmark_rmse_m"], "merged_rmse_aligned_m": e["landmark_rmse_aligned_m"],
+                        "landmarks": e["landmarks"]}
+    return out
+
+
+def markdown(rows: list[tuple[float, float, dict]], variants: list[fs.Variant]) -> str:
+    has_batch = any("batch" in r for _, _, r in rows)
+    head = ["window s"] + [f"{v.name} merged (fit)" for v in variants]
+    if has_batch:
+        head += ["joint batch (fit)"] + [f"{v.name} / batch" for v in variants]
+    head += [f"{v.name} excluded; max abs frame z" for v in variants]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for a, b, r in rows:
+        cells = [f"{a:.0f}-{b:.0f}"]
+        vs = r["variants"]
+        for v in variants:
+            x = vs[v.name]
+            cells.append("-" if x["merged_rmse_m"] is None else f"{x['merged_rmse_m']:.3f} ({x['merged_rmse_aligned_m']:.3f})")
+        if has_batch:
+            bt = r.get("batch")
+            cells.append("-" if not bt else f"{bt['merged_rmse_m']:.3f} ({bt['merged_rmse_aligned_m']:.3f})")
+            for v in variants:
+                x = vs[v.name]
+                ok = bt and x["merged_rmse_m"] is not None and bt["merged_rmse_m"]
+                cells.append(f"{x['merged_rmse_m'] / bt['merged_rmse_m']:.2f}" if ok else "-")
+        for v in variants:
+            x = vs[v.name]
+            z = [abs(q) for n, q in x["frame_z"].items() if q is not None and n not in x["excluded"]]
+            cells.append(f"{','.join(n.replace('robot', 'r') for n in x['excluded']) or 'none'}; "
+                         f"{max(z):.1f}" if z else "-")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m fleet.window_study", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("dir", help="a MR.CLAM Dataset directory")
+    ap.add_argument("--length", type=float, default=500.0, help="window length, s (default 500)")
+    ap.add_argument("--step", type=float, default=250.0, help="between window starts, s (default 250)")
+    ap.add_argument("--variants", default="default-seif,default-ekf",
+                    help=f"comma-separated fleet.filter_study names ({', '.join(fs.VARIANTS)})")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="modify every variant (as in fleet.filter_study)")
+    ap.add_argument("--robots", default=None, help="robot numbers, e.g. 1,2 (default: all)")
+    ap.add_argument("--no-batch", action="store_true", help="skip the joint GTSAM batch of each window")
+    ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        if not (args.length > 0 and args.step > 0):
+            raise ValueError("--length and --step must be > 0")
+        sets = {k: vals[0] for k, vals in fs._kv(args.set, multi=False)}
+        variants = [fs.VARIANTS[n.strip()] for n in args.variants.split(",") if n.strip()]
+        variants = [fs.modify(v, **sets) if sets else v for v in variants]
+        robots = [int(s) for s in args.robots.split(",")] if args.robots else None
+    except (ValueError, KeyError) as e:
+        print(f"window_study: bad argument: {e}", file=sys.stderr)
+        return 2
+    try:
+        ds = mrclam.load(args.dir, robots)
+    except mrclam.DatasetError as e:
+        print(f"window_study: {e}", file=sys.stderr)
+        return 2
+    rows = []
+    for a in windows(ds.duration_s, args.length, args.step):
+        t0 = time.monotonic()
+        w = mrclam.window(ds, a, args.length)
+        r = run_window(w, variants, not args.no_batch)
+        b = a + w.duration_s
+        rows.append((a, b, r))
+        summary = " ".join(f"{n} {x['merged_rmse_m']:.3f}" for n, x in r["variants"].items() if x["merged_rmse_m"] is not None)
+        if "batch" in r:
+            summary += f" batch {r['batch']['merged_rmse_m']:.3f}"
+        print(f"# {a:.0f}-{b:.0f} s: {summary} ({time.monotonic() - t0:.0f} s)", file=sys.stderr, flush=True)
+    if args.json:
+        print(json.dumps({"dataset": args.dir, "length_s": args.length, "step_s": args.step,
+                          "variants": [{"name": v.name, "kind": v.kind, "noise": v.noise} for v in variants],
+                          "windows": [{"start_s": a, "end_s": b, **r} for a, b, r in rows]}, default=float))
+    else:
+        print(markdown(rows, variants))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

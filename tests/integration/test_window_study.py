@@ -1,0 +1,33 @@
+"""fleet.window_study on Dataset 1: windows of the recording, merged maps and the frame check."""
+
+import json
+import subprocess
+import sys
+
+from testkit import DATASET1, ROOT, need_data, scaled
+
+from fleet import window_study
+
+
+def test_window_starts():
+    assert window_study.windows(1490.0, 500.0, 250.0) == [0.0, 250.0, 500.0, 750.0, 1000.0]
+    assert window_study.windows(100.0, 500.0, 250.0) == []
+
+
+@need_data
+def test_window_study_json_on_two_windows():
+    p = subprocess.run([sys.executable, "-m", "fleet.window_study", DATASET1, "--robots", "1,2,3", "--length", "150",
+                        "--step", "600", "--variants", "default-seif,oc-ekf", "--no-batch", "--json"],
+                       capture_output=True, text=True, timeout=scaled(600), cwd=ROOT)
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert [w["start_s"] for w in out["windows"]] == [0.0, 600.0, 1200.0]
+    for w in out["windows"]:
+        assert 100.0 < w["end_s"] - w["start_s"] <= 150.0
+        for name in ("default-seif", "oc-ekf"):
+            v = w["variants"][name]
+            assert v["landmarks"] >= 3 and 0.0 < v["merged_rmse_m"] < 1.5, (w["start_s"], name, v)
+            assert set(v["frame_z"]) == {"robot1", "robot2", "robot3"}
+    bad = subprocess.run([sys.executable, "-m", "fleet.window_study", DATASET1, "--variants", "nope"],
+                         capture_output=True, text=True, timeout=scaled(60), cwd=ROOT)
+    assert bad.returncode == 2 and "bad argument" in bad.stderr
