@@ -69,6 +69,10 @@ class Detections(Msg, kw_only=True):
     SCHEMA = "Detections/1"
     detections: list[Detection]
     odom_pose: list[float] | None = None  # odometry pose at the instant of the detections
+    # extension: the robot's SLAM frame and map-from-odometry transform (its SLAM pose composed
+    # with its odometry pose's inverse, at its last filter step), so that peers can place it
+    map_frame: str | None = None
+    map_from_odom: list[float] | None = None
 
 
 class Landmarks(Msg, kw_only=True):

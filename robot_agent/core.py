@@ -300,6 +300,13 @@ class AgentCore:
                                  pose_cov=self.pose_cov.tolist(),
                                  odom_pose=None if self.last_odom is None else self.last_odom.tolist())
 
+    def map_from_odom(self) -> list[float] | None:
+        """T_map_odom at the last filter step: the SLAM pose composed with the odometry pose's
+        inverse (where the odometry frame sits in the map), None before the first step."""
+        if self.last_odom is None:
+            return None
+        return [float(v) for v in compose(self.seif.pose, inverse(self.last_odom))]
+
     def landmarks_msg(self, stamp: float) -> msgs.Landmarks:
         return msgs.Landmarks(stamp=stamp, ids=self.seif.ids, version=self.version, frame=self.frame)
 

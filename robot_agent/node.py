@@ -261,7 +261,8 @@ class Agent:
                 if d.robot == n and self.safety is not None:
                     self.safety.on_peer_sighting(m.stamp, peer, d.range)
             self.tracker.on_peer(m.stamp, peer, m.odom_pose,
-                                 [(d.robot, d.range, d.bearing) for d in m.detections if d.robot is not None])
+                                 [(d.robot, d.range, d.bearing) for d in m.detections if d.robot is not None],
+                                 m.map_from_odom, m.map_frame)
 
         on_peer_landmarks = from_peer(dec_lm, lambda peer, m: self.peers.on_landmarks(peer, m.ids, m.version, m.frame,
                                                                                      m.revision))
@@ -357,9 +358,12 @@ class Agent:
                     tracker=self.tracker)
             self.safety.on_frame(cam.stamp, odom_pose, depth, sights,
                                  [(d.id, d.range_m, d.bearing_rad) for d in dets if d.id is not None])
+            map_from_odom = self.core.map_from_odom()
+            self.tracker.set_map(self.core.frame, map_from_odom)
             self.tracker.on_own(cam.stamp, odom_pose, sights)
             self.clearance, self.robot_ahead_m = self.safety.clearance()
-        det_msg = msgs.Detections(stamp=cam.stamp, detections=[d.to_msg() for d in dets], odom_pose=list(odom_pose))
+        det_msg = msgs.Detections(stamp=cam.stamp, detections=[d.to_msg() for d in dets], odom_pose=list(odom_pose),
+                                  map_frame=self.core.frame, map_from_odom=map_from_odom)
         self.pub["det"].put(msgs.encode(det_msg))
         cmd = self._process_detections(det_msg)
         # the command travels with the ack too: in lockstep the simulator applies it before
@@ -571,6 +575,8 @@ class Agent:
             self._last_excluded = set(fused.excluded)
         if changed or now - last_pub >= 2.0:
             self.merged_with = list(fused.merged_with)
+            with self.lock:
+                self.tracker.set_links(fused.T_self_peer)
             self.pub["merged"].put(msgs.encode(to_merged_msg(fused, stamp=stamp, bytes_exchanged=nbytes)))
             return now
         return last_pub

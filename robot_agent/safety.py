@@ -23,6 +23,13 @@ The camera sees 57 deg; a robot's path is 0.354 m wide, so the front corners of 
   of the recent ones (``TRACK_WINDOW_S``) gives the transform between the two frames, and
   with it the peer's position now, from the odometry pose it publishes with every frame.
   Two robots side by side, converging, see nothing of each other: this is what stops them.
+- peers placed from the SLAM estimates (``PeerTracker.set_map``, ``set_links``), for peers
+  never sighted either way: every detections message carries its robot's map-from-odometry
+  transform (its SLAM pose composed with the inverse of its odometry pose), and the merge
+  gives the transform between the two robots' map frames (identity when both map in the world
+  frame); with our own map-from-odometry transform that places the peer in our odometry frame,
+  its disc grown by ``MAP_TRACK_MARGIN_M`` for the estimates' errors. Two robots converging
+  side-on that never saw each other are stopped by this.
 
 ``clearance()`` gives the behaviours' inputs (nearest obstacle in the left side, in the
 robot's straight path, in the right side, and the nearest robot in the path); ``veto(v, w)``
@@ -52,6 +59,7 @@ TRACK_WINDOW_S = 30.0          # correspondences kept for a peer's frame transfo
 TRACK_MIN_SPREAD_M = 0.3       # ... which needs points this far apart (else no transform)
 TRACK_MARGIN_M = 0.10          # a tracked peer's disc is grown by this (plus the fit residual)
 TRACK_FRESH_S = 1.5            # a tracked peer's odometry pose counts this long (grown as sightings are)
+MAP_TRACK_MARGIN_M = 0.15     # a peer placed from the SLAM estimates and the merge's frame link: its disc grown by this
 FLOOR_TOL_M = 0.05             # a return this much nearer than the floor (plus 3 sigma of noise) is an obstacle
 
 
@@ -163,6 +171,19 @@ class PeerTracker:
         self._pending: list[tuple[float, str, str, float, float]] = []   # (stamp, observer, observed, r, b)
         self.pairs: dict[str, list[tuple[float, np.ndarray, np.ndarray]]] = {}   # peer -> [(stamp, ours, theirs)]
         self.T: dict[str, tuple[np.ndarray, float, float]] = {}     # peer -> (T_ours_theirs, rms, stamp)
+        self.map_frame: str | None = None                           # our SLAM frame
+        self.own_map: np.ndarray | None = None                      # our T_map_odom (SLAM pose (+) odometry pose^-1)
+        self.peer_map: dict[str, tuple[np.ndarray, str]] = {}       # peer -> (its T_map_odom, its map frame)
+        self.links: dict[str, np.ndarray] = {}                      # peer -> T_ourmap_theirmap (the merge's)
+
+    def set_map(self, frame: str, map_from_odom) -> None:
+        """Our SLAM frame and map-from-odometry transform (after a filter step)."""
+        self.map_frame = str(frame)
+        self.own_map = None if map_from_odom is None else np.asarray(map_from_odom, dtype=float)
+
+    def set_links(self, links: dict) -> None:
+        """The merge's transforms from each peer's map frame into ours (``T_self_peer``)."""
+        self.links = {str(k): np.asarray(v, dtype=float) for k, v in links.items()}
 
     def on_own(self, stamp: float, odom_pose, sightings=()) -> None:
         self.own[float(stamp)] = np.asarray(odom_pose, dtype=float)
@@ -171,10 +192,13 @@ class PeerTracker:
         self._match(float(stamp))
         self._prune(float(stamp))
 
-    def on_peer(self, stamp: float, peer: str, odom_pose, sightings=()) -> None:
+    def on_peer(self, stamp: float, peer: str, odom_pose, sightings=(), map_from_odom=None,
+                map_frame: str | None = None) -> None:
         if peer == self.name or odom_pose is None:
             return
         pose = np.asarray(odom_pose, dtype=float)
+        if map_from_odom is not None and map_frame:
+            self.peer_map[peer] = (np.asarray(map_from_odom, dtype=float), str(map_frame))
         self.peer_pose.setdefault(peer, {})[float(stamp)] = pose
         if peer not in self.latest or stamp >= self.latest[peer][0]:
             self.latest[peer] = (float(stamp), pose)
@@ -234,6 +258,22 @@ class PeerTracker:
                 continue
             age = max(stamp - lt[0], 0.0)
             out[peer] = (_pt_to_odom(T, float(lt[1][0]), float(lt[1][1])), TRACK_MARGIN_M + 3.0 * rms + OTHER_SPEED_MPS * age)
+        if self.own_map is None:
+            return out
+        for peer, (t, pose) in self.latest.items():
+            if peer in out or stamp - t > TRACK_FRESH_S or peer not in self.peer_map:
+                continue
+            T_pm, frame = self.peer_map[peer]
+            link = self.links.get(peer)
+            if link is None and frame == self.map_frame == "world":
+                link = np.zeros(3)                  # both map in the world frame (known start poses)
+            if link is None:
+                continue
+            # its odometry frame -> its map -> our map -> our odometry frame
+            c = _pt_to_odom(T_pm, float(pose[0]), float(pose[1]))
+            c = _pt_to_odom(link, float(c[0]), float(c[1]))
+            c = _pt_to_frame(self.own_map, float(c[0]), float(c[1]))
+            out[peer] = (c, MAP_TRACK_MARGIN_M + OTHER_SPEED_MPS * max(stamp - t, 0.0))
         return out
 
 

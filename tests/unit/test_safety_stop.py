@@ -78,6 +78,42 @@ def test_tracker_follows_a_peer_seen_only_once_in_a_while():
     assert tr.positions(5.0 + safety.TRACK_FRESH_S + 0.01) == {}     # its pose is stale: no longer placed
 
 
+def test_a_peer_never_sighted_is_placed_from_the_slam_estimates():
+    """The contact seen in a 20-robot bench run: two robots converging side-on, each outside
+    the other's field of view, that never sighted each other. From the map-from-odometry
+    transforms both publish and the merge's frame link, A places B beside it and stops."""
+    T_map_odom_a = np.array([0.3, -0.2, 0.4])       # where A's odometry frame sits in A's map
+    T_map_odom_b = np.array([-1.0, 2.0, -1.1])      # B's, in B's map
+    T_link = np.array([0.5, 0.7, 0.9])              # B's map frame in A's (the merge's T_self_peer)
+    from fleetlib.se2 import compose, inverse
+
+    b_true_a_odom = np.array([0.0, 0.5])           # B's centre, in A's odometry frame: 0.5 m to A's left
+    a_odom_pose = np.array([0.0, 0.0, 0.0])
+    # B's odometry pose that puts it there
+    T_aodom_bodom = compose(compose(inverse(T_map_odom_a), T_link), T_map_odom_b)
+    b_odom = safety._pt_to_frame(T_aodom_bodom, *b_true_a_odom)
+    for links, frames in (({"b": T_link}, ("a/start", "b/start")), ({}, ("world", "world"))):
+        link = T_link if links else np.zeros(3)
+        T_b = T_map_odom_b if links else compose(compose(inverse(link), T_map_odom_a), T_aodom_bodom)
+        tr = safety.PeerTracker("a")
+        tr.set_map(frames[0], T_map_odom_a)
+        tr.set_links(links)
+        tr.on_own(1.0, a_odom_pose, [])
+        assert tr.positions(1.0) == {}                                    # nothing heard of B yet
+        tr.on_peer(1.0, "b", [*b_odom, 0.0], [], T_b, frames[1])
+        (pos, unc), = tr.positions(1.0).values()
+        assert np.allclose(pos, b_true_a_odom, atol=1e-9) and unc == pytest.approx(safety.MAP_TRACK_MARGIN_M)
+        s = safety.Safety(CFG, tracker=tr)
+        s.on_frame(1.0, a_odom_pose, _floor_depth())
+        assert s.veto(0.3, 1.5)                                           # arcing left, into B
+        assert not s.veto(0.3, -1.5) and not s.veto(0.0, 1.0)              # away from it, or turning in place
+    tr = safety.PeerTracker("a")                                          # other frames and no link: not placed
+    tr.set_map("a/start", T_map_odom_a)
+    tr.on_own(1.0, a_odom_pose, [])
+    tr.on_peer(1.0, "b", [*b_odom, 0.0], [], T_map_odom_b, "b/start")
+    assert tr.positions(1.0) == {}
+
+
 def test_veto_arc_points_robots_and_blind_peers():
     s = safety.Safety(CFG)
     s.on_frame(0.0, [0, 0, 0], _floor_depth())
