@@ -39,6 +39,7 @@ import scipy.sparse.linalg as spla
 from fleetlib.se2 import between, inverse
 from merger import consensus, fusion, packed, posterior
 from robot_agent import gating, models
+from robot_agent.anchoring import HeadingAnchor
 from robot_agent.core import relocalisation_R
 from robot_agent.eif import EIF
 from robot_agent.ekf import EKF
@@ -83,6 +84,9 @@ class NoiseModel:
     # where the EKF evaluates its Jacobians (robot_agent.ekf.JACOBIANS: standard, fej, oc); a
     # study of consistency (docs/mrclam.md, "Windows of Dataset 1"), EKF only
     jacobians: str = "standard"
+    # known start poses: the posterior carries the heading variance with which the start pose
+    # pins the map (robot_agent.anchoring), which widens the merge's prior on the map's frame
+    anchor: bool = True
 
     @property
     def Q(self) -> np.ndarray:
@@ -235,19 +239,19 @@ def _set_Q(f, kind: str, Q: np.ndarray) -> None:
     f.Q = Q      # the SEIF's setter refreshes its cached inverse
 
 
-def _posterior(f, kind: str, robot: str, frame: str, stamp: float) -> posterior.LocalPosterior:
+def _posterior(f, kind: str, robot: str, frame: str, stamp: float, anchor=None) -> posterior.LocalPosterior:
     """The final posterior as a live agent's peers receive it: the exact mean Omega^-1 xi (the
     agent serves ``exact_mean``), through the packed wire form (merger.packed.roundtrip)."""
     if kind == "seif":
         Omega, xi = f.information()
-        post = posterior.make(robot, frame, f.ids, Omega, xi, stamp=stamp)
+        post = posterior.make(robot, frame, f.ids, Omega, xi, stamp=stamp, anchor=anchor)
     elif kind == "eif":
-        post = posterior.make(robot, frame, f.ids, f.Omega, f.xi, stamp=stamp)
+        post = posterior.make(robot, frame, f.ids, f.Omega, f.xi, stamp=stamp, anchor=anchor)
     else:
         Sigma = f.covariance()
         Omega = np.linalg.inv(Sigma)
         Omega = 0.5 * (Omega + Omega.T)
-        post = posterior.make(robot, frame, f.ids, Omega, Omega @ f.mean(), stamp=stamp)
+        post = posterior.make(robot, frame, f.ids, Omega, Omega @ f.mean(), stamp=stamp, anchor=anchor)
     return packed.roundtrip(post)
 
 
@@ -269,6 +273,7 @@ def run_filter(rec: RobotRecord, kind: str = "seif", noise: NoiseModel | None = 
     accepted = rejected = new = skipped_unknown = deferred = relocalised = lockout = 0
     d2_all: list[float] = []
     rejected_at: list[tuple[float, int]] = []
+    anchor = HeadingAnchor(1e-8)
     for k, (t, sc) in enumerate(zip(ts, scans)):
         dt = float(t - t_prev)
         if dt > 0.0:
@@ -276,6 +281,7 @@ def run_filter(rec: RobotRecord, kind: str = "seif", noise: NoiseModel | None = 
             u = (u[0] * noise.v_gain, u[1] * noise.w_gain)
             f.R_fixed = noise.R(f.mean()[:3], u, dt)
             f.step(u, dt, [])
+            anchor.motion(float(f.R_fixed[2, 2]))
         t_prev, o_prev = t, odo[k]
         if sc is not None and sc.landmarks:
             z_all = [(j, r, b) for j, r, b in sc.landmarks if landmark_ids is None or j in landmark_ids]
@@ -314,6 +320,7 @@ def run_filter(rec: RobotRecord, kind: str = "seif", noise: NoiseModel | None = 
             if gated_here and noise.relocalise_after > 0 and lockout >= noise.relocalise_after:
                 f.R_fixed = relocalisation_R(*noise.relocalise_sigma)
                 f.step((0.0, 0.0), 1.0, [])
+                anchor.motion(float(f.R_fixed[2, 2]))
                 relocalised += 1
                 lockout = 0
                 mx, Pxx, lms = _marginals(f, kind, known)
@@ -326,18 +333,24 @@ def run_filter(rec: RobotRecord, kind: str = "seif", noise: NoiseModel | None = 
                         accepted += 1
                         rejected -= 1
                         rejected_at.remove((float(sc.t), int(j)))
+            before = set(f.ids)
+            anchor_known = [j for j, _, _ in z if j in before]
+            anchor_new = [j for j, _, _ in z if j not in before]
             if z and noise.range_rel > 0.0:
                 for zj in z:      # a range-dependent Q: one measurement per update
                     _set_Q(f, kind, noise.Q_at(zj[1]))
                     f.step((0.0, 0.0), 0.0, [zj])
             elif z:
                 f.step((0.0, 0.0), 0.0, z)
+            anchor.measured(anchor_known, anchor_new)
         stamps.append(float(t))
         poses.append(f.mean()[:3].copy())
         if progress is not None and k % 500 == 0:
             progress(k / max(len(ts), 1))
     _mx, Pxx, lms = _marginals(f, kind, f.ids)
-    post = _posterior(f, kind, rec.name, frame, float(ts[-1]) if len(ts) else 0.0)
+    v = anchor.map_var(f.ids) if (initial_pose == "known" and noise.anchor) else None
+    post = _posterior(f, kind, rec.name, frame, float(ts[-1]) if len(ts) else 0.0,
+                      None if v is None else (float(pose0[0]), float(pose0[1]), v))
     d2a = np.array(d2_all) if d2_all else np.zeros(0)
     stats = {"steps": len(ts), "accepted": accepted, "rejected": rejected, "initialised": new, "deferred": deferred,
              "relocalised": relocalised, "rejected_at": rejected_at,

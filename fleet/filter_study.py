@@ -63,6 +63,9 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in [
     _v("plain-seif", "seif", "the plain model in the SEIF, stepping at scans", **PLAIN),
     _v("default-ekf", "ekf", "NoiseModel() defaults, EKF"),
     _v("default-seif", "seif", "NoiseModel() defaults, SEIF (the dataset path)"),
+    _v("unanchored-seif", "seif", "NoiseModel() defaults, SEIF, posteriors without the start pose's heading "
+       "anchor (the merge trusts the filter's own frame covariance)", anchor=False),
+    _v("unanchored-ekf", "ekf", "the same, EKF", anchor=False),
     _v("fej-ekf", "ekf", "NoiseModel() defaults, EKF with first-estimates Jacobians (Huang et al. 2008)",
        jacobians="fej"),
     _v("oc-ekf", "ekf", "NoiseModel() defaults, observability-constrained EKF (Huang et al. 2010)", jacobians="oc"),
@@ -71,7 +74,7 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in [
 ]}
 
 _INT = {"max_active", "relocalise_after"}
-_BOOL = {"every_odometry", "gate_joint"}
+_BOOL = {"every_odometry", "gate_joint", "anchor"}
 
 
 def _parse_value(key: str, text: str):

@@ -172,6 +172,9 @@ class Posterior(Msg, kw_only=True):
     mu: list[float]
     robot: str = ""
     version: int = 0
+    # extension: world-frame maps, [start x, start y, heading variance]: how well the robot's
+    # start pose pins the map's heading (robot_agent.anchoring); null when not known
+    anchor: list[float] | None = None
 
 
 class PackedPosterior(Msg, kw_only=True):
@@ -192,6 +195,7 @@ class PackedPosterior(Msg, kw_only=True):
     counts: bytes                      # uint32 x (N + 1): links of each block row
     cols: bytes                        # uint32 x links: block column of each link, rising per row
     vals: bytes                        # dtype x (6 + 3N + 6 per pose link + 4 per landmark link)
+    anchor: list[float] | None = None  # as Posterior.anchor
 
 
 class FrameAck(Msg, kw_only=True):

@@ -100,9 +100,29 @@ def prepare(post: LocalPosterior, sources=None) -> Prepared:
     covs = np.array(blocks[1:]).reshape(N, 2, 2)
     fcov = frame_covariance(solver, mu, covs) if N >= 2 else None
     prior = fcov if post.frame == "world" else None
+    if prior is not None and post.anchor is not None:
+        prior = anchored_prior(prior, post.anchor)
     mi = joint.MapInput(post.robot, post.ids, mu[3:].reshape(-1, 2), covs, prior, fcov)
     src = frozenset(sources) if sources else frozenset([post.robot])
     return Prepared(post=post, mu=mu, pose_cov=blocks[0], map_input=mi, sources=src)
+
+
+def anchored_prior(P: np.ndarray, anchor) -> np.ndarray:
+    """A world map's offset prior P widened to the heading variance its start pose allows.
+
+    ``anchor`` = (c_x, c_y, v): the robot's start position and the variance with which its
+    start pose pins the map's heading (robot_agent.anchoring, a bound that the filter's own
+    covariance, linearised at the latest estimates, can undercut by orders of magnitude). The
+    map's frame error is then, beyond P, a rotation by alpha ~ N(0, v - P_aa) about c:
+    p -> R(alpha) (p - c) + c, i.e. T = (c - R(alpha) c, alpha) ~ alpha g with
+    g = (c_y, -c_x, 1) to first order, so P' = P + (v - P_aa) g g^T when v > P_aa.
+    """
+    cx, cy, v = (float(x) for x in anchor)
+    extra = v - float(P[2, 2])
+    if extra <= 0.0:
+        return P
+    g = np.array([cy, -cx, 1.0])
+    return P + extra * np.outer(g, g)
 
 
 def frame_covariance(solver: Solver, mu: np.ndarray, covs: np.ndarray) -> np.ndarray | None:

@@ -158,7 +158,7 @@ def to_packed(post: LocalPosterior, dtype: str = "f4") -> msgs.PackedPosterior:
         landmarks=len(post.ids), links=int(cols.size), dtype=dtype,
         ids=_pack_array(post.ids, np.dtype("<i8")), mu=_pack_array(post.mu, np.dtype("<f8")),
         counts=_pack_array(counts, np.dtype("<u4")), cols=_pack_array(cols, np.dtype("<u4")),
-        vals=_pack_array(vals, dt))
+        vals=_pack_array(vals, dt), anchor=None if post.anchor is None else [float(x) for x in post.anchor])
 
 
 def from_packed(msg: msgs.PackedPosterior) -> LocalPosterior:
@@ -190,7 +190,8 @@ def from_packed(msg: msgs.PackedPosterior) -> LocalPosterior:
     Omega = _omega(nb, counts, cols, vals)
     # xi = Omega mu: the decoded posterior has exactly the sender's mean
     post = LocalPosterior(robot=msg.robot, frame=msg.frame, ids=ids, Omega=Omega, xi=Omega @ mu, mu=mu,
-                          version=int(msg.version), stamp=float(msg.stamp))
+                          version=int(msg.version), stamp=float(msg.stamp),
+                          anchor=None if msg.anchor is None else tuple(float(x) for x in msg.anchor))
     return P.validate(post)
 
 

@@ -55,6 +55,9 @@ class LocalPosterior:
     mu: np.ndarray
     version: int = 0
     stamp: float = 0.0
+    # world-frame maps: (start x, start y, heading variance) with which the robot's start pose
+    # pins the map's heading (robot_agent.anchoring), or None
+    anchor: tuple | None = None
     _index: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -128,6 +131,13 @@ def validate(post: LocalPosterior) -> LocalPosterior:
         raise MergeError(f"{who}: non-finite number (NaN or inf) in Omega, xi or mu")
     if not math.isfinite(post.stamp):
         raise MergeError(f"{who}: non-finite stamp")
+    if post.anchor is not None:
+        a = post.anchor
+        if (len(a) != 3 or not all(math.isfinite(float(x)) for x in a) or float(a[2]) < 0.0
+                or max(abs(float(a[0])), abs(float(a[1]))) > MAX_ABS_MEAN_M):
+            raise MergeError(f"{who}: anchor must be (x, y, heading variance >= 0), finite, got {list(a)}")
+        if post.frame != "world":
+            raise MergeError(f"{who}: an anchor is for a world-frame map, this one is in {post.frame!r}")
     if np.max(np.abs(post.mu), initial=0.0) > MAX_ABS_MEAN_M:
         raise MergeError(f"{who}: absurd mean, |mu| = {np.max(np.abs(post.mu)):.3g} > {MAX_ABS_MEAN_M:g} m")
     scale = np.max(np.abs(post.Omega.data), initial=0.0)
@@ -144,7 +154,7 @@ def validate(post: LocalPosterior) -> LocalPosterior:
 
 
 def make(robot: str, frame: str, ids, Omega, xi, mu=None, version: int = 0,
-         stamp: float = 0.0, check: bool = True) -> LocalPosterior:
+         stamp: float = 0.0, check: bool = True, anchor=None) -> LocalPosterior:
     """Build (and by default validate) a posterior; ``mu`` defaults to the exact Omega^-1 xi."""
     Omega = sp.csr_matrix(Omega, dtype=float)
     Omega = sp.csr_matrix(0.5 * (Omega + Omega.T))  # symmetrize
@@ -152,7 +162,8 @@ def make(robot: str, frame: str, ids, Omega, xi, mu=None, version: int = 0,
     if mu is None:
         mu = spla.splu(sp.csc_matrix(Omega)).solve(xi)  # mu = Omega^-1 xi
     post = LocalPosterior(robot=robot, frame=frame, ids=np.asarray(ids, dtype=np.int64), Omega=Omega,
-                          xi=xi, mu=np.asarray(mu, dtype=float), version=int(version), stamp=float(stamp))
+                          xi=xi, mu=np.asarray(mu, dtype=float), version=int(version), stamp=float(stamp),
+                          anchor=None if anchor is None else tuple(float(x) for x in anchor))
     return validate(post) if check else post
 
 
@@ -165,7 +176,8 @@ def to_msg(post: LocalPosterior) -> msgs.Posterior:
                               vals=U.data[keep].tolist(), shape=[post.n, post.n])
     return msgs.Posterior(stamp=float(post.stamp), frame=post.frame, ids=[int(i) for i in post.ids],
                           omega=omega, xi=post.xi.tolist(), mu=post.mu.tolist(), robot=post.robot,
-                          version=int(post.version))
+                          version=int(post.version),
+                          anchor=None if post.anchor is None else [float(x) for x in post.anchor])
 
 
 def from_msg(msg: msgs.Posterior) -> LocalPosterior:
@@ -198,13 +210,14 @@ def from_msg(msg: msgs.Posterior) -> LocalPosterior:
                               shape=(n, n))
     post = LocalPosterior(robot=msg.robot, frame=msg.frame, ids=np.asarray(msg.ids, dtype=np.int64),
                           Omega=Omega, xi=np.asarray(msg.xi, dtype=float), mu=np.asarray(msg.mu, dtype=float),
-                          version=int(msg.version), stamp=float(msg.stamp))
+                          version=int(msg.version), stamp=float(msg.stamp),
+                          anchor=None if msg.anchor is None else tuple(float(x) for x in msg.anchor))
     validate(post)
     if np.any(rows > cols):
         # Symmetric within tolerance: store the exact symmetric part.
         post = LocalPosterior(robot=post.robot, frame=post.frame, ids=post.ids,
                               Omega=sp.csr_matrix(0.5 * (Omega + Omega.T)), xi=post.xi, mu=post.mu,
-                              version=post.version, stamp=post.stamp)
+                              version=post.version, stamp=post.stamp, anchor=post.anchor)
     return post
 
 

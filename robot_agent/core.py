@@ -30,6 +30,7 @@ from fleetlib import msgs
 from fleetlib.se2 import inverse, compose, wrap_angle
 
 from . import gating, models
+from .anchoring import HeadingAnchor
 from .seif import SEIF, SEIFConfig
 
 GATE_CHI2 = gating.CHI2_2_999  # chi-square 2 dof, 99.9 %
@@ -166,6 +167,7 @@ class AgentCore:
         self._marg_pose: np.ndarray | None = None
         self._marg_lm: dict[int, np.ndarray] = {}
         self.pose_cov = np.diag([1e-6, 1e-6, 1e-6])
+        self.anchor = HeadingAnchor(1e-6)           # how well the start pose pins the map's heading
 
     # ------------------------------------------------------------------ inputs
     def _control(self, stamp: float, odom_pose) -> tuple[float, float, float] | None:
@@ -198,7 +200,12 @@ class AgentCore:
         c = self._control(stamp, odom_pose)
         if c is not None and c[2] > 0:
             self.seif.step((c[0], c[1]), c[2], [])
+            self._motion_anchor(c[2])
             self.stats.steps += 1
+
+    def _motion_anchor(self, dt: float) -> None:
+        if dt > 0 and self.seif.last_R is not None:
+            self.anchor.motion(float(self.seif.last_R[2, 2]))
 
     def on_detections(self, stamp: float, odom_pose, detections: list[msgs.Detection]) -> list[int]:
         """One filter step at the detections' instant. Returns the landmark ids used."""
@@ -231,9 +238,11 @@ class AgentCore:
         if gated and self.relocalise_after > 0 and self._lockout >= self.relocalise_after:
             # locked out of the own map: move, inflate the pose covariance, gate again
             self.seif.step(u, dt, [])
+            self._motion_anchor(dt)
             self.seif.R_fixed = relocalisation_R(*self.relocalise_sigma)
             try:
                 self.seif.step((0.0, 0.0), 1.0, [])
+                self._motion_anchor(1.0)
             finally:
                 self.seif.R_fixed = None
             self.refresh_marginals()
@@ -246,6 +255,8 @@ class AgentCore:
             gated = [g for g in gated if g not in z]
         self.stats.gated += len(gated)
         self.seif.step(u, dt, z)
+        self._motion_anchor(dt)
+        self.anchor.measured([j for j, _, _ in z if j in ids_before], [j for j, _, _ in z if j not in ids_before])
         elapsed = time.perf_counter() - t0
         self.stats.steps += 1
         self.stats.detections += len(z)
@@ -307,6 +318,14 @@ class AgentCore:
             return None
         return [float(v) for v in compose(self.seif.pose, inverse(self.last_odom))]
 
+    def posterior_anchor(self) -> tuple[float, float, float] | None:
+        """(start x, start y, anchoring heading variance) of the map, world frame only (None
+        otherwise, or before any landmark is anchored): merger.consensus widens the map's prior."""
+        if self.frame != "world":
+            return None
+        v = self.anchor.map_var(self.seif.ids)
+        return None if v is None else (float(self.pose0[0]), float(self.pose0[1]), v)
+
     def landmarks_msg(self, stamp: float) -> msgs.Landmarks:
         return msgs.Landmarks(stamp=stamp, ids=self.seif.ids, version=self.version, frame=self.frame)
 
@@ -320,6 +339,7 @@ class AgentCore:
         d["core.last_stamp"] = np.array([np.nan if self.last_stamp is None else self.last_stamp])
         d["core.version"] = np.array([self.version], dtype=np.int64)
         d["core.frame"] = np.frombuffer(self.frame.encode(), dtype=np.uint8)
+        d.update({f"core.{k}": v for k, v in self.anchor.state().items()})
         return d
 
     def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
@@ -332,3 +352,7 @@ class AgentCore:
         ls = float(np.asarray(d["core.last_stamp"])[0])
         self.last_stamp = None if math.isnan(ls) else ls
         self.version = int(np.asarray(d["core.version"])[0]) + 1
+        if "core.anchor.var" in d:
+            self.anchor = HeadingAnchor.from_state({k[5:]: v for k, v in d.items() if k.startswith("core.anchor.")})
+        else:   # a checkpoint from before the anchor: no bound known, the filter's own claim stands
+            self.anchor = HeadingAnchor(1e-6)

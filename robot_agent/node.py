@@ -446,7 +446,8 @@ class Agent:
         Omega, xi = self.core.seif.information()
         mu = self.core.seif.exact_mean()
         return LocalPosterior(robot=self.name, frame=self.frame, ids=np.asarray(self.core.seif.ids, dtype=np.int64),
-                              Omega=Omega, xi=xi, mu=mu, version=self.post_revision, stamp=stamp)
+                              Omega=Omega, xi=xi, mu=mu, version=self.post_revision, stamp=stamp,
+                              anchor=self.core.posterior_anchor())
 
     def _publish_stats(self) -> None:
         with self.lock:

@@ -170,6 +170,7 @@ class SEIF:
         self.last_step_touched = (3, 0)
         self._rr = 0  # round-robin cursor over passive landmarks
         self.last_motion = (0.0, 0.0, 0.0)
+        self.last_R: np.ndarray | None = None   # the motion noise of the last motion update (not saved)
 
     # ------------------------------------------------------------- persistence
     _ARRAYS = ("_ids", "_diag", "_xi_m", "_mu_m", "_seen", "_pool", "_adj", "_adjb", "_deg")
@@ -523,9 +524,11 @@ class SEIF:
     def _R(self, V: np.ndarray, u, dt) -> np.ndarray:
         """Motion noise R = V M V^T (or the fixed R); ``V`` from models.motion at the current pose."""
         if self.R_fixed is not None:
+            self.last_R = self.R_fixed
             return self.R_fixed
         c = self.config
-        return models.motion_noise(V, u, c.motion_alphas, c.motion_floor, c.motion_noise, dt, c.odom_rate_hz)
+        self.last_R = models.motion_noise(V, u, c.motion_alphas, c.motion_floor, c.motion_noise, dt, c.odom_rate_hz)
+        return self.last_R
 
     def _choose_m0(self, active, keep) -> list[int]:
         """The landmarks to deactivate: the least recently observed beyond max_active."""

@@ -41,3 +41,22 @@ def test_every_merged_map_meets_the_issue_target_and_they_agree():
     assert worst < 1e-9
     # a robot is never left alone: everyone merged with at least three others
     assert all(len(m.fused.merged_with) >= 3 for m in merged.values())
+
+
+def test_start_pose_anchors_the_merge_where_the_filters_claim_too_much():
+    """The last 491 s of Dataset 1 as a recording of its own (mrclam.window): four of five
+    robots drift 0.15-0.5 rad in heading before they map, while their posteriors claim
+    0.01-0.03 rad for their frames. With the start pose's heading anchor
+    (robot_agent.anchoring) the merged map is 0.080 m against the window's joint batch of
+    0.060 m; merged on the filters' own claims it is 0.114 m (measured when written)."""
+    ds = mrclam.window(mrclam.load(DATASET1), 1000.0, 500.0)
+    worst = {}
+    for anchor in (True, False):
+        res = offline.run_dataset(ds, ("seif",), "known", offline.NoiseModel(anchor=anchor))["seif"]
+        errs = [ev.landmark_errors(m.fused.landmarks, ds.landmarks) for m in res["merged"].values()]
+        assert all(e["landmarks"] >= 14 for e in errs)
+        worst[anchor] = max(e["landmark_rmse_m"] for e in errs)
+        posts = [r.post for r in res["runs"].values()]
+        assert all((p.anchor is not None) == anchor for p in posts)
+    assert worst[True] <= 0.090, worst
+    assert worst[False] >= worst[True] + 0.02, worst

@@ -63,6 +63,12 @@ def test_a_checkpoint_restores_the_filter_exactly_and_it_continues_identically(t
     _assert_same({k: v for k, v in back.state_dict().items() if k != "core.version"},
                  {k: v for k, v in core.state_dict().items() if k != "core.version"})
     assert back.version == core.version + 1   # a restored map announces itself as new
+    # the start pose's heading anchor (robot_agent.anchoring) survives too
+    assert core.posterior_anchor() is not None and back.posterior_anchor() == core.posterior_anchor()
+    old = {k: v for k, v in d.items() if not k.startswith("core.anchor.")}
+    older = _core()
+    older.load_state_dict(old)        # a checkpoint from before the anchor: loads, no bound claimed
+    assert older.anchor.landmark == {}
     m0, m1 = core.map_msg(4.0), back.map_msg(4.0)
     assert [l.id for l in m1.landmarks] == [l.id for l in m0.landmarks]
     for a, b in zip(m0.landmarks, m1.landmarks):
