@@ -14,9 +14,12 @@ This tracker keeps, with no linearisation at all, the heading variance the odome
 - a new landmark is *anchored* at the robot's heading variance when it is first used;
 - a measurement of a landmark already in the map re-anchors the robot: its heading can be no
   worse known than that landmark's anchor (``var = min(var, anchor_j)``);
-- ``map_var(ids)``: the mean anchor of a map's landmarks, the variance of the map's rotation
-  as a rigid fit with equal landmark weights sees it (each landmark's anchoring error, taken
-  as fully shared by the map: a bound, not an estimate).
+- ``map_var(ids)``: the harmonic mean of the anchors of a map's landmarks, N / sum(1 / v_j):
+  the information-weighted average, so that a map whose robot met some landmarks early (and
+  re-observed them) is pinned mostly by those. It is a bound, not an estimate: each anchoring
+  error is taken as shared by the whole map, not averaged out over its landmarks. The
+  harmonic mean was chosen over the plain mean, the median and the geometric mean on windows
+  of MR.CLAM Dataset 1 (docs/mrclam.md): it was as good or better on every window.
 
 The merge takes the larger of this and the filter's claim as the width of a world-frame map's
 heading prior, as a rotation about the robot's start position (merger.consensus.prepare).
@@ -27,6 +30,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+VAR_MIN = 1e-12     # rad^2: an anchor at the start pose itself (the harmonic mean needs > 0)
 
 
 class HeadingAnchor:
@@ -51,9 +56,12 @@ class HeadingAnchor:
             self.landmark.setdefault(int(j), self.var)
 
     def map_var(self, ids) -> float | None:
-        """The anchoring heading variance of a map of landmarks ``ids`` (None: none anchored)."""
-        v = [self.landmark[int(j)] for j in ids if int(j) in self.landmark]
-        return float(np.mean(v)) if v else None
+        """The anchoring heading variance of a map of landmarks ``ids``: the harmonic mean of
+        their anchors (module docstring); None when none is anchored."""
+        v = np.array([self.landmark[int(j)] for j in ids if int(j) in self.landmark], dtype=float)
+        if not len(v):
+            return None
+        return float(len(v) / np.sum(1.0 / np.maximum(v, VAR_MIN)))
 
     # checkpoint
     def state(self) -> dict[str, np.ndarray]:

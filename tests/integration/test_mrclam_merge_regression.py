@@ -47,7 +47,7 @@ def test_start_pose_anchors_the_merge_where_the_filters_claim_too_much():
     """The last 491 s of Dataset 1 as a recording of its own (mrclam.window): four of five
     robots drift 0.15-0.5 rad in heading before they map, while their posteriors claim
     0.01-0.03 rad for their frames. With the start pose's heading anchor
-    (robot_agent.anchoring) the merged map is 0.080 m against the window's joint batch of
+    (robot_agent.anchoring) the merged map is 0.074 m against the window's joint batch of
     0.060 m; merged on the filters' own claims it is 0.114 m (measured when written)."""
     ds = mrclam.window(mrclam.load(DATASET1), 1000.0, 500.0)
     worst = {}

@@ -32,7 +32,11 @@ def test_motion_anchoring_and_reanchoring():
     assert a.var == 0.0 and a.landmark[10] == 0.0
     a.measured([8], [10])
     assert a.landmark[10] == 0.0                 # an anchor is set once
-    assert a.map_var([7, 8, 9, 10]) == pytest.approx(0.025) and a.map_var([99]) is None
+    assert a.map_var([9]) == pytest.approx(0.1) and a.map_var([99]) is None
+    assert a.map_var([7, 8, 9, 10]) < 1e-11          # landmarks anchored at the start pin the map
+    c = HeadingAnchor(0.0)
+    c.landmark = {1: 0.01, 2: 0.04}
+    assert c.map_var([1, 2]) == pytest.approx(2 / (1 / 0.01 + 1 / 0.04))   # the harmonic mean: 0.016
     a.motion(float("nan"))
     a.motion(-1.0)
     assert a.var == 0.0                          # no negative or non-finite noise
