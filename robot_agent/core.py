@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fleetlib import msgs
-from fleetlib.se2 import inverse, compose, wrap_angle
+from fleetlib.se2 import inverse, compose
 
 from . import gating, models
 from .anchoring import HeadingAnchor
