@@ -199,6 +199,15 @@ def _kv(items: list[str], multi: bool) -> list[tuple[str, list]]:
     return out
 
 
+def load_dataset(path: str, robots, prog: str) -> mrclam.Dataset | None:
+    """The recording, or None after printing why (the caller exits 2)."""
+    try:
+        return mrclam.load(path, robots)
+    except mrclam.DatasetError as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return None
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
@@ -209,10 +218,8 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, KeyError) as e:
         print(f"filter_study: bad argument: {e}", file=sys.stderr)
         return 2
-    try:
-        ds = mrclam.load(args.dir, robots)
-    except mrclam.DatasetError as e:
-        print(f"filter_study: {e}", file=sys.stderr)
+    ds = load_dataset(args.dir, robots, "filter_study")
+    if ds is None:
         return 2
     if args.duration:
         ds = mrclam.crop(ds, args.duration)

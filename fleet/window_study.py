@@ -150,10 +150,8 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, KeyError) as e:
         print(f"window_study: bad argument: {e}", file=sys.stderr)
         return 2
-    try:
-        ds = mrclam.load(args.dir, robots)
-    except mrclam.DatasetError as e:
-        print(f"window_study: {e}", file=sys.stderr)
+    ds = fs.load_dataset(args.dir, robots, "window_study")
+    if ds is None:
         return 2
     rows = []
     for a in windows(ds.duration_s, args.length, args.step):
