@@ -70,7 +70,7 @@ def _progress(msg: str) -> None:
 # ---------------------------------------------------------------------------------------------
 
 def swarm_fleet(n_agents: int, hosts: int, n_landmarks: int, *, seed: int = 7, duration_s: float = 120.0,
-                spacing_m: float = 1.2) -> tuple[str, dict[str, int]]:
+                spacing_m: float = 1.2, merge_cores: float = MERGE_CORES) -> tuple[str, dict[str, int]]:
     """A field for ``n_agents`` camera-less robots (Zenoh clients) and each robot's host."""
     poses = fleet_new.layout_poses(n_agents, "grid", spacing_m)
     half = worldgen.field_half_extent(n_agents, n_landmarks, poses)
@@ -88,10 +88,10 @@ def swarm_fleet(n_agents: int, hosts: int, n_landmarks: int, *, seed: int = 7, d
     text += ("\n[sensors.camera]\nenabled = false                  # odometry and detections from the kinematic source\n"
              "rate_hz = 5.0\n\n[sensors.odometry]\nrate_hz = 10.0\n")
     # merge rounds grow with the peers held (about 0.1 CPU-s for 100 maps): the agents share
-    # MERGE_CORES of this machine's cores for merging, the rest is theirs and the routers'
-    budget = min(0.1, MERGE_CORES / n_agents)
+    # merge_cores of this machine's cores for merging, the rest is theirs and the routers'
+    budget = min(0.1, merge_cores / n_agents)
     text = text.replace("[slam]\n", f"[slam]\nmerge_cpu_budget = {budget:.4g}        # {n_agents} agents share "
-                                    f"{MERGE_CORES:g} of a core for merging\n", 1)
+                                    f"{merge_cores:g} of a core for merging\n", 1)
     config.loads(text)
     return text, host_of
 
@@ -307,6 +307,9 @@ def run(argv: list[str] | None = None) -> dict:
     ap.add_argument("--duration", type=float, default=90.0, metavar="S", help="simulated seconds (default 90)")
     ap.add_argument("--partition", default=None, metavar="CUT_S:HEAL_S", help="links down at CUT_S, up at HEAL_S")
     ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--merge-cores", type=float, default=MERGE_CORES, metavar="C",
+                    help=f"cores all agents' merge rounds may take together (slam.merge_cpu_budget = C / agents, "
+                         f"at most 0.1 each; default {MERGE_CORES:g})")
     ap.add_argument("--keep", default=None, metavar="DIR", help="keep the fleet file and logs in DIR")
     ap.add_argument("--json", action="store_true", help="accepted for `fleet bench swarm --json`")
     args = ap.parse_args(argv)
@@ -330,7 +333,8 @@ def run(argv: list[str] | None = None) -> dict:
 
 
 def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | None) -> dict:
-    text, host_of = swarm_fleet(args.agents, args.hosts, n_landmarks, seed=args.seed, duration_s=args.duration)
+    text, host_of = swarm_fleet(args.agents, args.hosts, n_landmarks, seed=args.seed, duration_s=args.duration,
+                                  merge_cores=args.merge_cores)
     fleet = work / "swarm.toml"
     fleet.write_text(text)
     cfg = config.load(fleet)

@@ -29,8 +29,13 @@ INSPECT_WAIT_S = 5.0
 IDLE_WALL_S = 1.0
 
 # A merge round (robot_agent.node) queries every peer it pulls at once, each query answered
-# within this long or counted as failed (the peer is retried after a back-off).
+# within QUERY_TIMEOUT_S + QUERY_TIMEOUT_PER_PEER_S x (the queries in flight) or counted as
+# failed (the peer is retried after a back-off). The replies to N queries come from N peers
+# through the same router links, and the round waits for the slowest: in a hundred-agent swarm
+# on two cores, 74 of 98 pulls across routers missed a flat 2 s after the links healed, and
+# none missed 8 s (docs/swarms.md).
 QUERY_TIMEOUT_S = 2.0
+QUERY_TIMEOUT_PER_PEER_S = 0.06
 
 # The agent's main loop (robot_agent.node) waits this long for a camera frame or a queued
 # message before its periodic work (map at slam.map_rate_hz, stats, checkpoints); an input wakes

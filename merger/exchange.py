@@ -28,12 +28,20 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 
+from fleetlib.constants import QUERY_TIMEOUT_PER_PEER_S, QUERY_TIMEOUT_S
 from fleetlib.errors import GeometryError, MergeError
 
 from . import consensus, fusion
 from .posterior import LocalPosterior
 
 log = logging.getLogger(__name__)
+
+
+def pull_timeout_s(n_queries: int) -> float:
+    """How long a merge round waits for the replies to ``n_queries`` pulls sent at once: the
+    round waits for the slowest, and N replies come from N peers through the same router links
+    (fleetlib.constants.QUERY_TIMEOUT_S, QUERY_TIMEOUT_PER_PEER_S)."""
+    return QUERY_TIMEOUT_S + QUERY_TIMEOUT_PER_PEER_S * max(0, int(n_queries))
 
 
 @dataclass

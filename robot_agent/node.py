@@ -54,11 +54,12 @@ from fleetlib import config as fconfig
 from fleetlib import bus, keys, msgs
 from fleetlib.bus import (REMIND_S, DropCounter, NetConfig, answering, connect_endpoints, net_from_args, open_session,
                           payload_bytes, sender_of)
-from fleetlib.constants import IDLE_WALL_S, LANDMARKS_ANNOUNCE_S, LOOP_WAIT_S, NOTICE_S, QUERY_TIMEOUT_S
+from fleetlib.constants import IDLE_WALL_S, LANDMARKS_ANNOUNCE_S, LOOP_WAIT_S, NOTICE_S
 from fleetlib.errors import BusError, ConfigError, MergeError, MessageError
 from fleetlib.security import secure_net
 
 from merger import packed
+from merger.exchange import pull_timeout_s
 from merger.posterior import LocalPosterior
 from merger.posterior import to_msg as posterior_msg
 
@@ -508,13 +509,16 @@ class Agent:
                     if own is not None else [])
         # every query is sent before any reply is awaited (fleetlib.bus.query_all): a round
         # waits for the slowest peer, not for the sum of them (a hundred peers on a loaded
-        # machine, each up to QUERY_TIMEOUT_S, made a round last minutes)
+        # machine, each up to the timeout, made a round last minutes)
         # (droppable: a pull lost to congestion is retried, it must not hold up a router's link)
-        answers = bus.query_all(self.session, [keys.posterior_packed(p) for p in todo], QUERY_TIMEOUT_S,
+        answers = bus.query_all(self.session, [keys.posterior_packed(p) for p in todo], pull_timeout_s(len(todo)),
                                 droppable=True)
+        pulled_at = time.monotonic()
+        failed = 0
         for peer, replies in zip(todo, (a for _, a in answers)):
             if isinstance(replies, Exception):
                 log.warning("query of %s failed: %s", peer, replies)
+                failed += 1
                 with self.lock:
                     self.peers.on_failed(peer, now)
                 continue
@@ -536,6 +540,7 @@ class Agent:
                 with self.lock:
                     self.peers.on_posterior(peer, post, len(data), now)
             if not got:
+                failed += 1
                 with self.lock:
                     self.peers.on_failed(peer, now)
         with self.lock:
@@ -549,7 +554,13 @@ class Agent:
         # the consensus is computed outside the lock (the filter keeps stepping meanwhile),
         # on the snapshot taken under it; it is recomputed only when the set of posterior
         # versions held has changed
+        cpu0 = time.thread_time()
         fused, changed = self.peers.merge(own, held)
+        # what a round did and what it waited for (logging at DEBUG: how docs/swarms.md found
+        # a hundred agents' pulls across routers missing a flat 2 s timeout)
+        log.debug("merge round at %.1f s: %d pulls (%d failed, %.2f s), %d posteriors held, fused in %.3f CPU-s "
+                  "(%s), %.2f s in all", stamp, len(todo), failed, pulled_at - now, len(held),
+                  time.thread_time() - cpu0, "new" if changed else "unchanged", time.monotonic() - now)
         try:
             last_pub = self._publish_merged(fused, changed, stamp, nbytes, now, last_pub)
         except Exception as e:  # noqa: BLE001 - a Zenoh error must not stop the merge thread

@@ -414,6 +414,17 @@ def test_pulls_follow_revisions_and_are_rate_limited():
     assert old.peers_to_pull(ids, now=12.0) == ["p"]
 
 
+
+def test_a_round_waits_longer_for_more_pulls_in_flight():
+    # a round sends every pull at once and waits for the slowest reply; in a hundred-agent
+    # swarm on two cores, 74 of 98 pulls across routers missed a flat 2 s, none missed 8 s
+    from fleetlib.constants import QUERY_TIMEOUT_S
+    assert EX.pull_timeout_s(0) == QUERY_TIMEOUT_S and EX.pull_timeout_s(-3) == QUERY_TIMEOUT_S
+    assert QUERY_TIMEOUT_S < EX.pull_timeout_s(4) < 2.5           # a small fleet keeps its 2 s
+    assert 7.5 <= EX.pull_timeout_s(98) <= 10.0
+    steps = np.diff([EX.pull_timeout_s(n) for n in range(0, 120, 10)])
+    assert np.allclose(steps, steps[0]) and steps[0] > 0           # linear in the pulls
+
 def test_between_refreshes_only_grown_maps_are_pulled():
     rng = np.random.default_rng(3)
     truth = field_of(rng)
