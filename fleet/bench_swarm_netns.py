@@ -489,6 +489,9 @@ def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | No
         "inter_host_bytes_per_s": round((b1["links"] - b0["links"]) / wall, 1),
         "merged_rmse_m_max": _rmse_max(cfg, final["merged"]),
         "merged_maps": len(final["merged"]),
+        # the agents host 0 never received a merged map from, with what their stats said
+        "without_merged_map": {n: {k: final["stats"].get(n, {}).get(k) for k in ("merges", "landmarks")}
+                               for n in names if n not in final["merged"]},
         "merges_per_agent": round(sum(s.get("merges", 0) for s in final["stats"].values()) / args.agents, 2),
         "cpu_s_per_agent_per_s": round(sum(cpu1[n] - cpu0[n] for n in names) / args.agents / wall, 4),
         "merge_cpu_s_per_agent_per_s": round(sum(s.get("merge_cpu_s", 0.0) for s in final["stats"].values())

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib
 import logging
+import os
 import sys
 
 from fleetlib.errors import BusError, ConfigError
@@ -52,7 +53,12 @@ def _resolve(target: str):
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    # MRSLAM_LOG=DEBUG (or WARNING, ...): every process's log level, e.g. an agent's merge rounds
+    level = os.environ.get("MRSLAM_LOG", "INFO").upper()
+    if not isinstance(logging.getLevelName(level), int):
+        print(f"fleet: MRSLAM_LOG={level!r} is not a log level (DEBUG, INFO, WARNING, ERROR)", file=sys.stderr)
+        return 2
+    logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_usage())
         return 0 if argv else 2

@@ -55,6 +55,42 @@ def frame_z(post, landmarks: dict) -> float | None:
     return float(T[2] / np.sqrt(mi.prior_cov[2, 2]))
 
 
+def similarity_fit(P: np.ndarray, Q: np.ndarray) -> tuple[float, float]:
+    """(scale, RMSE after the best similarity s R P + t onto Q): Umeyama 1991 with scale."""
+    Pc, Qc = P - P.mean(0), Q - Q.mean(0)
+    U, S, Vt = np.linalg.svd(Pc.T @ Qc)
+    d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
+    R = Vt.T @ np.diag([1.0, d]) @ U.T
+    scale = float((S[0] + d * S[1]) / np.sum(Pc ** 2))
+    e = scale * (R @ Pc.T).T - Qc
+    return scale, float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))
+
+
+def map_diagnostics(runs: dict, landmarks: dict) -> dict:
+    """Per map, against the groundtruth: heading offset, shape after an SE(2) fit, scale and
+    shape after a similarity fit, overconfidence (chi2 per dof of the SE(2)-fitted residuals
+    in the map's own claimed covariances), and the merge's shape factor s^2 (None: not fused)."""
+    preps = {n: consensus.prepare(r.post) for n, r in runs.items()}
+    s2 = {}
+    for g in consensus.solve(preps):
+        s2.update(g.shape_scale)
+    out = {}
+    for n, p in preps.items():
+        mi = p.map_input
+        if len(mi.ids) < 3:
+            continue
+        Q = np.array([landmarks[int(j)] for j in mi.ids])
+        T = ev.umeyama_se2(mi.means, Q)
+        R = np.array([[np.cos(T[2]), -np.sin(T[2])], [np.sin(T[2]), np.cos(T[2])]])
+        e = (R @ mi.means.T).T + T[:2] - Q
+        q = sum(float(ei @ np.linalg.solve(R @ C @ R.T, ei)) for ei, C in zip(e, mi.covs))
+        scale, sim = similarity_fit(mi.means, Q)
+        out[n] = {"heading_offset_rad": float(T[2]), "shape_se2_m": float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))),
+                  "scale": scale, "shape_similarity_m": sim, "chi2_per_dof": q / max(1, 2 * len(Q) - 3),
+                  "merge_shape_scale": s2.get(n)}
+    return out
+
+
 def run_window(ds: mrclam.Dataset, variants: list[fs.Variant], batch: bool) -> dict:
     """{variant name: {merged_rmse_m, merged_rmse_aligned_m, landmarks, excluded, frame_z}, batch: ...}."""
     out: dict = {"variants": {}}
@@ -81,7 +117,8 @@ def run_window(ds: mrclam.Dataset, variants: list[fs.Variant], batch: bool) -> d
             "merged_rmse_aligned_m": None if worst is None else worst["landmark_rmse_aligned_m"],
             "landmarks": None if worst is None else worst["landmarks"],
             "excluded": excluded, "own_rmse_m": own,
-            "frame_z": {n: frame_z(r.post, ds.landmarks) for n, r in runs.items()}}
+            "frame_z": {n: frame_z(r.post, ds.landmarks) for n, r in runs.items()},
+            "maps": map_diagnostics(runs, ds.landmarks)}
     if batch and offline.gtsam_available() and len(names) > 1:
         if ekf_runs is None:
             ekf_runs = {n: offline.run_filter(ds.robots[n], "ekf", offline.NoiseModel(), "known", None, 1.0, ids)
@@ -122,6 +159,20 @@ def markdown(rows: list[tuple[float, float, dict]], variants: list[fs.Variant]) 
     return "\n".join(lines)
 
 
+def per_map_markdown(rows: list[tuple[float, float, dict]], variants: list[fs.Variant]) -> str:
+    head = ["window s", "variant", "map", "heading offset rad", "shape after SE(2) fit m", "scale",
+            "shape after similarity fit m", "chi2/dof against the truth", "merge's s^2"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for a, b, r in rows:
+        for v in variants:
+            for n, d in sorted(r["variants"][v.name]["maps"].items()):
+                s2 = d["merge_shape_scale"]
+                lines.append(f"| {a:.0f}-{b:.0f} | {v.name} | {n} | {d['heading_offset_rad']:+.3f} | "
+                             f"{d['shape_se2_m']:.3f} | {d['scale']:.3f} | {d['shape_similarity_m']:.3f} | "
+                             f"{d['chi2_per_dof']:.1f} | {'not fused' if s2 is None else f'{s2:.1f}'} |")
+    return "\n".join(lines)
+
+
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m fleet.window_study", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -134,6 +185,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="modify every variant (as in fleet.filter_study)")
     ap.add_argument("--robots", default=None, help="robot numbers, e.g. 1,2 (default: all)")
     ap.add_argument("--no-batch", action="store_true", help="skip the joint GTSAM batch of each window")
+    ap.add_argument("--per-map", action="store_true",
+                    help="also a table of every map against the truth: heading offset, shape, scale, "
+                         "overconfidence, and the merge's shape factor")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     return ap
 
@@ -170,6 +224,9 @@ def main(argv: list[str] | None = None) -> int:
                           "windows": [{"start_s": a, "end_s": b, **r} for a, b, r in rows]}, default=float))
     else:
         print(markdown(rows, variants))
+        if args.per_map:
+            print()
+            print(per_map_markdown(rows, variants))
     return 0
 
 

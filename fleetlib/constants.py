@@ -37,6 +37,12 @@ IDLE_WALL_S = 1.0
 QUERY_TIMEOUT_S = 2.0
 QUERY_TIMEOUT_PER_PEER_S = 0.06
 
+# An agent's merged map (robot/<name>/merged) is put when a merge round changes it and again
+# every MERGED_REPUBLISH_S wall seconds (the last one, as it was): a put may be dropped on a
+# congested link, and in a swarm rounds come a minute apart, so a lost map stayed lost (28 of
+# 100 agents' merged maps never reached an observer across routers, docs/swarms.md).
+MERGED_REPUBLISH_S = 5.0
+
 # The agent's main loop (robot_agent.node) waits this long for a camera frame or a queued
 # message before its periodic work (map at slam.map_rate_hz, stats, checkpoints); an input wakes
 # it at once. 0.02 s cost an idle agent 1 % of a core (measured: 29 -> 13 CPU ticks in 30 s

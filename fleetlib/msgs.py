@@ -154,6 +154,7 @@ class Merged(Msg, kw_only=True):
     excluded: dict[str, str] = {}      # robots whose posterior is held but not fused -> reason
     versions: dict[str, int] = {}      # posterior version of every fused origin (self included)
     links: list[list[str]] = []        # [a, b]: fused maps sharing >= 2 landmarks (a chain merges the rest)
+    links_complete: bool = True        # False: `links` is a spanning forest of those pairs (a large group)
 
 
 class SparseMatrix(msgspec.Struct, kw_only=True):

@@ -185,6 +185,7 @@ class Consensus:
     posts: dict[str, LocalPosterior] = field(default_factory=dict)
     ci_groups: list = field(default_factory=list)
     links: tuple = ()                        # pairs of fused maps sharing >= joint.MIN_COMMON landmarks
+    links_complete: bool = True              # False: `links` is a spanning forest of them (_links)
 
     def theta_cols(self, name: str) -> slice:
         i = self.included.index(name)
@@ -250,6 +251,7 @@ def _fuse(preps: list[Prepared], T: dict, s2: dict, Sigma_theta: np.ndarray, fra
         for i in g:
             # covariance intersection with equal weights inside a group of dependent posteriors
             weight[i] = 1.0 / len(g)
+    links, complete = _links(preps)
     dense = n <= DENSE_MAX
     rows, cols, vals = [], [], []
     Od = np.zeros((n, n)) if dense else None
@@ -303,15 +305,40 @@ def _fuse(preps: list[Prepared], T: dict, s2: dict, Sigma_theta: np.ndarray, fra
                      versions={p.post.robot: int(p.post.version) for p in preps}, fit=fit,
                      posts={p.post.robot: p.post for p in preps},
                      ci_groups=[[names[i] for i in g] for g in groups if len(g) > 1],
-                     links=_links(preps))
+                     links=links, links_complete=complete)
 
 
-def _links(preps: list[Prepared]) -> tuple[tuple[str, str], ...]:
-    """The pairs of maps (name order) that share at least joint.MIN_COMMON landmarks: the graph
-    through which every fused map's offset is tied to the others. A robot merged with one it
-    has no link to is merged through a chain of links."""
+LINKS_MAX = 256    # above this many linked pairs, a group's `links` is its strongest spanning forest
+
+
+def _links(preps: list[Prepared]) -> tuple[tuple[tuple[str, str], ...], bool]:
+    """(the pairs of maps (name order) that share at least joint.MIN_COMMON landmarks, whether
+    that is every such pair): the graph through which every fused map's offset is tied to the
+    others. A robot merged with one it has no link to is merged through a chain of links.
+
+    The pairs grow with the square of the group (3 151 of them, 75 % of a 46 KB merged
+    message, for 100 maps of a swarm): above LINKS_MAX pairs only a maximum spanning forest is
+    given (most common landmarks first, then names; Kruskal), which still shows every chain."""
     ids = [(p.post.robot, {int(j) for j in p.post.ids}) for p in preps]
-    return tuple((a, b) for k, (a, sa) in enumerate(ids) for b, sb in ids[k + 1:] if len(sa & sb) >= joint.MIN_COMMON)
+    pairs = [(len(sa & sb), a, b) for k, (a, sa) in enumerate(ids) for b, sb in ids[k + 1:]]
+    pairs = [(c, a, b) for c, a, b in pairs if c >= joint.MIN_COMMON]
+    if len(pairs) <= LINKS_MAX:
+        return tuple((a, b) for _c, a, b in pairs), True
+    parent = {nm: nm for nm, _ in ids}
+
+    def find(x):
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    tree = []
+    for _c, a, b in sorted(pairs, key=lambda t: (-t[0], t[1], t[2])):
+        ra, rb = find(a), find(b)
+        if ra != rb:
+            parent[max(ra, rb)] = min(ra, rb)
+            tree.append((a, b))
+    return tuple(sorted(tree)), False
 
 
 def rotation_apply(mu: np.ndarray, T) -> np.ndarray:
@@ -446,7 +473,7 @@ def view(cons: Consensus, self_name: str, own: Prepared | None = None) -> FusedM
                     landmarks=landmarks, merged_with=tuple(nm for nm in cons.included if nm != self_name),
                     T_self_peer=T_self_peer, Omega=sp.csr_matrix(Omega), xi=np.asarray(xi), mu=mu,
                     slices=dict(cons.slices), versions=dict(cons.versions), excluded=dict(cons.excluded),
-                    links=tuple(cons.links))
+                    links=tuple(cons.links), links_complete=cons.links_complete)
 
 
 def _express_landmarks(cons: Consensus, world: bool, Ra, ta, E_cols, Sa) -> dict:

@@ -171,6 +171,7 @@ class FusedMap:
     versions: dict[str, int] = field(default_factory=dict)    # version of each origin used
     excluded: dict[str, str] = field(default_factory=dict)    # origin held but not fused -> reason
     links: tuple = ()                                          # (a, b): fused maps sharing >= 2 landmarks
+    links_complete: bool = True                                # False: a spanning forest of them (large groups)
 
     @property
     def n(self) -> int:
@@ -285,4 +286,4 @@ def to_merged_msg(fused: FusedMap, stamp: float = 0.0, bytes_exchanged: int = 0)
         peer_poses={nm: [float(v) for v in p] for nm, (p, _C) in fused.peer_poses.items()},
         bytes_exchanged=int(bytes_exchanged), excluded=dict(fused.excluded),
         versions={nm: int(v) for nm, v in fused.versions.items()},
-        links=[[a, b] for a, b in fused.links])
+        links=[[a, b] for a, b in fused.links], links_complete=fused.links_complete)

@@ -304,6 +304,39 @@ def test_a_robot_merges_one_it_shares_no_landmark_with_through_a_chain(known):
     assert msg.links == [["r0", "r1"], ["r1", "r2"]]
 
 
+def test_a_large_group_lists_a_spanning_forest_of_its_links(monkeypatch):
+    """All linked pairs grow with the square of the group (75 % of a swarm's merged message):
+    above LINKS_MAX only the strongest spanning forest is listed, flagged as such, and it ties
+    together exactly the maps the full graph ties together."""
+    from types import SimpleNamespace as NS
+    rng = np.random.default_rng(5)
+    names = [f"r{k:02d}" for k in range(12)]
+    sets = {n: set(rng.choice(30, size=8, replace=False).tolist()) for n in names[:10]}
+    sets["r10"], sets["r11"] = {100, 101, 102}, {101, 102, 103}     # a component of their own
+    preps = [NS(post=NS(robot=n, ids=np.array(sorted(sets[n])))) for n in names]
+    full, complete = CS._links(preps)
+    assert complete and all(len(sets[a] & sets[b]) >= 2 for a, b in full)
+    assert len(full) == sum(len(sets[a] & sets[b]) >= 2 for i, a in enumerate(names) for b in names[i + 1:])
+    monkeypatch.setattr(CS, "LINKS_MAX", 5)
+    tree, complete = CS._links(preps)
+    assert not complete and set(tree) <= set(full) and len(tree) < len(full)
+
+    def components(edges):
+        parent = {n: n for n in names}
+        def find(x):
+            while parent[x] != x:
+                x = parent[x]
+            return x
+        for a, b in edges:
+            parent[find(a)] = find(b)
+        return sorted(sorted(n for n in names if find(n) == find(m)) for m in {find(x) for x in names})
+    assert components(tree) == components(full)
+    assert len(tree) == len(names) - len(components(full))       # a forest: no cycle
+    # the strongest first: every tree edge is at least as strong as any full edge it replaced
+    strength = {(a, b): len(sets[a] & sets[b]) for a, b in full}
+    assert max(strength[e] for e in full) == max(strength[e] for e in tree)
+
+
 def test_excluded_reason_travels_in_the_merged_message_and_old_decoders_still_work():
     rng = np.random.default_rng(7)
     _truth, posts = fleet(rng, {f"r{k}": (0, 0, 0) for k in range(5)}, frame_world=True, warp={"r3": 0.5})
