@@ -32,16 +32,10 @@ IDLE_WALL_S = 1.0
 # within QUERY_TIMEOUT_S + QUERY_TIMEOUT_PER_PEER_S x (the queries in flight) or counted as
 # failed (the peer is retried after a back-off). The replies to N queries come from N peers
 # through the same router links, and the round waits for the slowest: in a hundred-agent swarm
-# on two cores, 74 of 98 pulls across routers missed a flat 2 s after the links healed, and
-# none missed 8 s (docs/swarms.md).
+# on two cores, 69 % of the pulls after a partition healed missed a flat 2 s, 8-18 % missed
+# this (docs/swarms.md, sixth session).
 QUERY_TIMEOUT_S = 2.0
 QUERY_TIMEOUT_PER_PEER_S = 0.06
-
-# An agent's merged map (robot/<name>/merged) is put when a merge round changes it and again
-# every MERGED_REPUBLISH_S wall seconds (the last one, as it was): a put may be dropped on a
-# congested link, and in a swarm rounds come a minute apart, so a lost map stayed lost (28 of
-# 100 agents' merged maps never reached an observer across routers, docs/swarms.md).
-MERGED_REPUBLISH_S = 5.0
 
 # The agent's main loop (robot_agent.node) waits this long for a camera frame or a queued
 # message before its periodic work (map at slam.map_rate_hz, stats, checkpoints); an input wakes

@@ -54,7 +54,7 @@ from fleetlib import config as fconfig
 from fleetlib import bus, keys, msgs
 from fleetlib.bus import (REMIND_S, DropCounter, NetConfig, answering, connect_endpoints, net_from_args, open_session,
                           payload_bytes, sender_of)
-from fleetlib.constants import IDLE_WALL_S, LANDMARKS_ANNOUNCE_S, LOOP_WAIT_S, MERGED_REPUBLISH_S, NOTICE_S
+from fleetlib.constants import IDLE_WALL_S, LANDMARKS_ANNOUNCE_S, LOOP_WAIT_S, NOTICE_S
 from fleetlib.errors import BusError, ConfigError, MergeError, MessageError
 from fleetlib.security import secure_net
 
@@ -152,8 +152,6 @@ class Agent:
         self._post_steps = -1
         self.bytes_sent = 0
         self.merged_with: list[str] = []
-        self._merged_last: tuple[bytes, float] | None = None   # (encoded merged map, when put)
-        self._merged_lock = threading.Lock()
         self.merge_cpu_s = 0.0                        # CPU time of the merge rounds (slam.merge_cpu_budget)
         # the last merge round, for the run's end (fleet.settle): rounds, seen, held, due
         self.merge_round: tuple[int, dict, dict, list] = (0 if merge else -1, {}, {}, [])
@@ -591,23 +589,9 @@ class Agent:
             self.merged_with = list(fused.merged_with)
             with self.lock:
                 self.tracker.set_links(fused.T_self_peer)
-            data = msgs.encode(to_merged_msg(fused, stamp=stamp, bytes_exchanged=nbytes))
-            with self._merged_lock:       # (the main loop re-puts the last one: never an older after a newer)
-                self.pub["merged"].put(data)
-                self._merged_last = (data, time.monotonic())
+            self.pub["merged"].put(msgs.encode(to_merged_msg(fused, stamp=stamp, bytes_exchanged=nbytes)))
             return now
         return last_pub
-
-    def _republish_merged(self, now: float) -> bool:
-        """Put the last merged map again, unchanged, once MERGED_REPUBLISH_S passed since it was
-        last put (fleetlib.constants: a put lost on a congested link is not lost for good)."""
-        with self._merged_lock:
-            if self._merged_last is None or now - self._merged_last[1] < MERGED_REPUBLISH_S:
-                return False
-            data = self._merged_last[0]
-            self._merged_last = (data, now)
-            self.pub["merged"].put(data)
-            return True
 
     def _round_inputs(self, own) -> tuple[dict, list]:
         with self.lock:
@@ -693,7 +677,6 @@ class Agent:
             if now - t_stats >= 1.0:
                 self._publish_stats()
                 t_stats = now
-            self._republish_merged(now)
             # every checkpoint_s of wall time and of simulated time (a slow run writes no more
             # often than its state changes), and once when the inputs stop (a frozen state)
             if now - t_ckpt >= self.checkpoint_s and self.core.stats.steps != ckpt_steps and (

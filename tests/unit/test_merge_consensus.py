@@ -450,7 +450,7 @@ def test_pulls_follow_revisions_and_are_rate_limited():
 
 def test_a_round_waits_longer_for_more_pulls_in_flight():
     # a round sends every pull at once and waits for the slowest reply; in a hundred-agent
-    # swarm on two cores, 74 of 98 pulls across routers missed a flat 2 s, none missed 8 s
+    # swarm on two cores, 69 % of the pulls after a heal missed a flat 2 s, 8-18 % missed this
     from fleetlib.constants import QUERY_TIMEOUT_S
     assert EX.pull_timeout_s(0) == QUERY_TIMEOUT_S and EX.pull_timeout_s(-3) == QUERY_TIMEOUT_S
     assert QUERY_TIMEOUT_S < EX.pull_timeout_s(4) < 2.5           # a small fleet keeps its 2 s
