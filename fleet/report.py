@@ -361,7 +361,7 @@ def figures(run_dir: Path, robots: list[RobotRun], world, truth_lms, rep: dict) 
         for ax in axes:
             if ax.get_legend_handles_labels()[0]:
                 ax.legend(loc="lower left", fontsize=7)
-        fig.suptitle(f"True and estimated trajectory and landmarks, world frame (estimate placed with the true start pose)",
+        fig.suptitle("True and estimated trajectory and landmarks, world frame (estimate placed with the true start pose)",
                      fontsize=10)
         fig.tight_layout()
         p = figdir / f"map_{r.name}.png"

@@ -207,7 +207,7 @@ def check_robot_overlap(cfg: FleetCfg) -> list[PathProblem]:
     d_min = 2 * ROBOT_RADIUS_M
     for a in range(len(poses)):
         for b in range(a):
-            (i, ri, pi), (j, rj, pj) = poses[a], poses[b]
+            (i, _ri, pi), (j, rj, pj) = poses[a], poses[b]
             d = math.hypot(pi[0] - pj[0], pi[1] - pj[1])
             if d < d_min:
                 what = "same start position as" if d < 1e-9 else f"overlaps (centres {d:.3f} m apart, < {d_min:.3f} m)"

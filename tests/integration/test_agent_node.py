@@ -226,7 +226,7 @@ def test_agent_survives_a_simulator_restart(tmp_path):
                              stdout=log, stderr=subprocess.STDOUT)
     obs = bus.open_session(bus.NetConfig(connect=(ep,)))
     stats: list[dict] = []
-    sub = obs.declare_subscriber(keys.stats("turtlebot2"), lambda s: stats.append(msgpack.unpackb(s.payload.to_bytes())))
+    _sub = obs.declare_subscriber(keys.stats("turtlebot2"), lambda s: stats.append(msgpack.unpackb(s.payload.to_bytes())))
     sims = []
 
     def start_sim():
