@@ -35,6 +35,7 @@ def test_partition_heals_without_restart_or_lost_map(tmp_path):
     assert {"agents", "hosts", "consensus_time_s", "bus_bytes_per_agent_per_s", "router_bytes_per_s",
             "merged_rmse_m_max", "agent_restarts", "partition"} <= set(out)
     assert out["agents"] == 8 and out["hosts"] == 2 and out["merged_maps"] == 8
+    assert out["without_merged_map"] == {}                      # host 0 got every agent's merged map
     part = out["partition"]
     assert part["cut_s"] == 15.0 and part["heal_s"] == 25.0
     assert part["merges_during_cut"] >= 1                     # each side kept merging on its own
