@@ -28,6 +28,7 @@ import time
 import numpy as np
 
 from datasets import mrclam, offline
+from fleetlib.se2 import rot
 from merger import consensus
 from robot_agent.seif import SEIFConfig
 
@@ -81,7 +82,7 @@ def map_diagnostics(runs: dict, landmarks: dict) -> dict:
             continue
         Q = np.array([landmarks[int(j)] for j in mi.ids])
         T = ev.umeyama_se2(mi.means, Q)
-        R = np.array([[np.cos(T[2]), -np.sin(T[2])], [np.sin(T[2]), np.cos(T[2])]])
+        R = rot(float(T[2]))
         e = (R @ mi.means.T).T + T[:2] - Q
         q = sum(float(ei @ np.linalg.solve(R @ C @ R.T, ei)) for ei, C in zip(e, mi.covs))
         scale, sim = similarity_fit(mi.means, Q)
