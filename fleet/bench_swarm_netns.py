@@ -204,11 +204,14 @@ def observe_main(argv: list[str]) -> int:
         with lock:
             if n in mine:
                 st["bytes"][n] += len(data)
-        if topic == "map":
-            m = dec(data, msgs.Map)
+        if topic == "landmarks":
+            # a robot's own map's landmark ids: its correspondence list (announced when it
+            # changes and every 2 s), not its map at 2 Hz, so that host 0's observer, which
+            # hears every agent, decodes half as many messages (a hundred agents)
+            m = dec(data, msgs.Landmarks)
             if m is not None:
                 with lock:
-                    st["own"][n] = sorted({lm.id for lm in m.landmarks})
+                    st["own"][n] = sorted(set(m.ids))
         elif topic == "merged":
             m = dec(data, msgs.Merged)
             if m is not None:
@@ -242,7 +245,7 @@ def observe_main(argv: list[str]) -> int:
               "pose": keys.pose, "landmarks": keys.landmarks, "cmd_vel": keys.cmd_vel}
     subs = []
     for t, key_of in topics.items():
-        if args.all and t in ("map", "merged", "stats"):
+        if args.all and t in ("landmarks", "merged", "stats"):
             subs.append(s.declare_subscriber(keys.all_robots(t), on_agent))
         else:
             subs += [s.declare_subscriber(key_of(n), on_agent) for n in sorted(mine)]
