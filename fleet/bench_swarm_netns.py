@@ -59,6 +59,8 @@ from .supervisor import ChildSpec, Supervisor, warm_seif_kernels
 NS_PREFIX = "mrs-sw"
 PORT = 7447
 MERGE_CORES = 0.4           # what all agents' merge rounds may take together (slam.merge_cpu_budget)
+ODOM_HZ = 10.0              # the kinematic source's odometry rate (sensors.odometry.rate_hz) ...
+DETECTIONS_HZ = 5.0         # ... and its detections' (sensors.camera.rate_hz)
 
 
 def _progress(msg: str) -> None:
@@ -70,7 +72,8 @@ def _progress(msg: str) -> None:
 # ---------------------------------------------------------------------------------------------
 
 def swarm_fleet(n_agents: int, hosts: int, n_landmarks: int, *, seed: int = 7, duration_s: float = 120.0,
-                spacing_m: float = 1.2, merge_cores: float = MERGE_CORES) -> tuple[str, dict[str, int]]:
+                spacing_m: float = 1.2, merge_cores: float = MERGE_CORES, odom_hz: float = ODOM_HZ,
+                detections_hz: float = DETECTIONS_HZ) -> tuple[str, dict[str, int]]:
     """A field for ``n_agents`` camera-less robots (Zenoh clients) and each robot's host."""
     poses = fleet_new.layout_poses(n_agents, "grid", spacing_m)
     half = worldgen.field_half_extent(n_agents, n_landmarks, poses)
@@ -86,7 +89,7 @@ def swarm_fleet(n_agents: int, hosts: int, n_landmarks: int, *, seed: int = 7, d
                         '[network]\nmode = "client"                  # every process is a client of its host\'s router\n'
                         f'connect = ["tcp/127.0.0.1:{PORT}"]')
     text += ("\n[sensors.camera]\nenabled = false                  # odometry and detections from the kinematic source\n"
-             "rate_hz = 5.0\n\n[sensors.odometry]\nrate_hz = 10.0\n")
+             f"rate_hz = {detections_hz:g}\n\n[sensors.odometry]\nrate_hz = {odom_hz:g}\n")
     # merge rounds grow with the peers held (about 0.1 CPU-s for 100 maps): the agents share
     # merge_cores of this machine's cores for merging, the rest is theirs and the routers'
     budget = min(0.1, merge_cores / n_agents)
@@ -197,6 +200,59 @@ def observe_main(argv: list[str]) -> int:
             st["errors"] += 1
             return None
 
+    # host 0 pulls a merged map it missed: a put lost on a congested link between routers
+    # would otherwise leave an agent without a merged map here until its next merge, minutes
+    # later with a hundred agents. Stats tell the merges an agent made (they are small and
+    # arrive); an agent whose count is ahead of the map held is asked for its latest
+    # (``robot/<name>/merged`` as a queryable), a few at a time, each at most every 5 s.
+    recv_at: dict[str, float] = {}          # wall time the last merged map of a robot arrived
+    held_merges: dict[str, int] = {}        # the merge count the merged map held is from
+    pulled_at: dict[str, float] = {}
+    in_flight: set[str] = set()
+    st["merged_pulls"] = st["merged_pulled"] = 0
+
+    def _hold_merged(n, m):
+        if m.stamp < st["merged_stamp"].get(n, -1e18):
+            return False
+        st["merged"][n] = {"ids": sorted({lm.id for lm in m.landmarks}), "frame": m.frame,
+                           "lms": {lm.id: lm.mean for lm in m.landmarks}}
+        st["merged_stamp"][n] = m.stamp
+        return True
+
+    def pull_merged(n, merges):
+        def on_reply(reply):
+            if reply.ok is None:
+                return
+            m = dec(reply.ok.payload.to_bytes(), msgs.Merged)
+            if m is not None:
+                with lock:
+                    if _hold_merged(n, m):
+                        st["merged_pulled"] += 1
+                    held_merges[n] = max(held_merges.get(n, 0), merges)
+
+        def on_done():
+            with lock:
+                in_flight.discard(n)
+
+        in_flight.add(n)
+        pulled_at[n] = time.monotonic()
+        st["merged_pulls"] += 1
+        try:
+            s.get(keys.merged(n), zenoh.handlers.Callback(on_reply, on_done), timeout=5.0,
+                  congestion_control=zenoh.CongestionControl.DROP)
+        except Exception:  # noqa: BLE001 - a failed pull is retried
+            in_flight.discard(n)
+
+    def pull_missed() -> None:
+        now = time.monotonic()
+        with lock:
+            behind = [n for n, v in st["stats"].items()
+                      if v["merges"] > held_merges.get(n, 0) and n not in in_flight
+                      and now - recv_at.get(n, -1e9) >= 3.0 and now - pulled_at.get(n, -1e9) >= 5.0]
+            behind = sorted(behind, key=lambda n: pulled_at.get(n, -1e9))[:max(0, 8 - len(in_flight))]
+            for n in behind:
+                pull_merged(n, st["stats"][n]["merges"])
+
     def on_agent(sample):
         key = str(sample.key_expr)
         n, topic = keys.robot_of(key), key.rsplit("/", 1)[1]
@@ -216,13 +272,14 @@ def observe_main(argv: list[str]) -> int:
             m = dec(data, msgs.Merged)
             if m is not None:
                 with lock:
-                    st["merged"][n] = {"ids": sorted({lm.id for lm in m.landmarks}), "frame": m.frame,
-                                       "lms": {lm.id: lm.mean for lm in m.landmarks}}
-                    st["merged_stamp"][n] = m.stamp
+                    _hold_merged(n, m)
+                    recv_at[n] = time.monotonic()
         elif topic == "stats":
             m = dec(data, msgs.AgentStats)
             if m is not None:
                 with lock:
+                    if time.monotonic() - recv_at.get(n, -1e9) < 3.0:
+                        held_merges[n] = m.merges     # the merged map just received is this merge's
                     st["stats"][n] = {"merges": m.merges, "bytes_exchanged": m.bytes_exchanged,
                                       "landmarks": m.landmarks, "steps": m.steps, "merge_cpu_s": m.merge_cpu_s}
 
@@ -254,6 +311,8 @@ def observe_main(argv: list[str]) -> int:
     try:
         while True:
             time.sleep(1.0)
+            if args.all:
+                pull_missed()
             with lock:
                 line = json.dumps({**st, "alive": sorted(st["alive"]), "wall": time.time()})
             print(line, flush=True)
@@ -290,11 +349,18 @@ class ObserverReader:
 
 
 def _consensus(line: dict, names: list[str]) -> tuple[bool, int]:
+    holding, union_n = _holding(line, names)
+    return bool(union_n) and holding == len(names), union_n
+
+
+def _holding(line: dict, names: list[str]) -> tuple[int, int]:
+    """How many agents' merged maps hold every landmark in anyone's own map; that many landmarks."""
     union = set()
     for ids in line["own"].values():
         union |= set(ids)
-    ok = bool(union) and all(union <= set(line["merged"].get(n, {}).get("ids", [])) for n in names)
-    return ok, len(union)
+    if not union:
+        return 0, 0
+    return sum(union <= set(line["merged"].get(n, {}).get("ids", [])) for n in names), len(union)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -313,6 +379,10 @@ def run(argv: list[str] | None = None) -> dict:
     ap.add_argument("--merge-cores", type=float, default=MERGE_CORES, metavar="C",
                     help=f"cores all agents' merge rounds may take together (slam.merge_cpu_budget = C / agents, "
                          f"at most 0.1 each; default {MERGE_CORES:g})")
+    ap.add_argument("--odom-hz", type=float, default=ODOM_HZ, metavar="HZ",
+                    help=f"each robot's odometry rate (default {ODOM_HZ:g})")
+    ap.add_argument("--detections-hz", type=float, default=DETECTIONS_HZ, metavar="HZ",
+                    help=f"each robot's detections rate (default {DETECTIONS_HZ:g})")
     ap.add_argument("--keep", default=None, metavar="DIR", help="keep the fleet file and logs in DIR")
     ap.add_argument("--json", action="store_true", help="accepted for `fleet bench swarm --json`")
     args = ap.parse_args(argv)
@@ -337,7 +407,8 @@ def run(argv: list[str] | None = None) -> dict:
 
 def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | None) -> dict:
     text, host_of = swarm_fleet(args.agents, args.hosts, n_landmarks, seed=args.seed, duration_s=args.duration,
-                                  merge_cores=args.merge_cores)
+                                  merge_cores=args.merge_cores, odom_hz=args.odom_hz,
+                                  detections_hz=args.detections_hz)
     fleet = work / "swarm.toml"
     fleet.write_text(text)
     cfg = config.load(fleet)
@@ -451,8 +522,10 @@ def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | No
                 if time.monotonic() >= next_note:
                     next_note = time.monotonic() + 10
                     alive = len(ln["alive"]) if ln else 0
-                    _progress(f"t={now_s:.1f} s, {state}, host 0 sees {alive} agents alive, "
-                              f"consensus {'yes' if ln and _consensus(ln, names)[0] else 'no'}")
+                    k, u = _holding(ln, names) if ln else (0, 0)
+                    _progress(f"t={now_s:.1f} s, {state}, host 0 sees {alive} agents alive; {k} merged maps "
+                              f"hold all {u} landmarks mapped"
+                              + (f" ({ln.get('merged_pulled', 0)} pulled after a lost put)" if ln else ""))
                 time.sleep(0.25)
             wall = time.monotonic() - w0
             b1 = hosts.bytes()
@@ -484,6 +557,8 @@ def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | No
         "agents": args.agents,
         "hosts": args.hosts,
         "landmarks": n_landmarks,
+        "odom_hz": args.odom_hz,
+        "detections_hz": args.detections_hz,
         "duration_s": args.duration,
         "consensus_time_s": None if consensus_s is None else round(consensus_s, 2),
         "consensus_landmarks": union_n,
@@ -492,6 +567,9 @@ def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | No
         "inter_host_bytes_per_s": round((b1["links"] - b0["links"]) / wall, 1),
         "merged_rmse_m_max": _rmse_max(cfg, final["merged"]),
         "merged_maps": len(final["merged"]),
+        # merged maps host 0 pulled from an agent's queryable after missing its put, and pulls sent
+        "merged_maps_pulled": final.get("merged_pulled", 0),
+        "merged_pulls": final.get("merged_pulls", 0),
         # the agents host 0 never received a merged map from, with what their stats said
         "without_merged_map": {n: {k: final["stats"].get(n, {}).get(k) for k in ("merges", "landmarks")}
                                for n in names if n not in final["merged"]},

@@ -61,6 +61,17 @@ SERVICE_IDENTITIES = ("sim", "operator", "observer", "router")
 # seconds. Every agent hears every peer's announcements, so their rate times the fleet size is
 # what each agent receives: at 2 Hz, 198 messages a second per agent in a swarm of 100.
 LANDMARKS_ANNOUNCE_S = 2.0
+# ... and with many peers, every LANDMARKS_ANNOUNCE_PER_PEER_S per peer heard, whichever is
+# longer: each agent then receives at most 1 / LANDMARKS_ANNOUNCE_PER_PEER_S heartbeats a
+# second whatever the fleet's size (a swarm of 100: every 9.9 s, 10 a second per agent, where
+# every 2 s made 50, the traffic and callbacks that grew with the square of the fleet).
+# Fleets of up to 20 robots keep the 2 s.
+LANDMARKS_ANNOUNCE_PER_PEER_S = 0.1
+# Agent statistics (robot/<name>/stats) every STATS_PERIOD_S wall seconds, and with many peers
+# every STATS_PERIOD_PER_PEER_S per peer (the message lists the revisions seen and held of
+# every peer, so it grows with the fleet too): 5 s in a swarm of 100.
+STATS_PERIOD_S = 1.0
+STATS_PERIOD_PER_PEER_S = 0.05
 
 # sim/status (SimStatus.contact_events) carries the first this many contact events of a run,
 # each with the true pose and driven twist of the robots in it (fleet bench fleet reports them).

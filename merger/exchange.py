@@ -28,7 +28,14 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 
-from fleetlib.constants import QUERY_TIMEOUT_PER_PEER_S, QUERY_TIMEOUT_S
+from fleetlib.constants import (
+    LANDMARKS_ANNOUNCE_PER_PEER_S,
+    LANDMARKS_ANNOUNCE_S,
+    QUERY_TIMEOUT_PER_PEER_S,
+    QUERY_TIMEOUT_S,
+    STATS_PERIOD_PER_PEER_S,
+    STATS_PERIOD_S,
+)
 from fleetlib.errors import GeometryError, MergeError
 
 from . import consensus, fusion
@@ -42,6 +49,18 @@ def pull_timeout_s(n_queries: int) -> float:
     round waits for the slowest, and N replies come from N peers through the same router links
     (fleetlib.constants.QUERY_TIMEOUT_S, QUERY_TIMEOUT_PER_PEER_S)."""
     return QUERY_TIMEOUT_S + QUERY_TIMEOUT_PER_PEER_S * max(0, int(n_queries))
+
+
+def announce_period_s(n_peers: int) -> float:
+    """How often an agent that hears ``n_peers`` peers repeats its landmark list when it has not
+    changed (a changed list goes out at once): every agent hears every peer's, so the period
+    grows with the fleet and each agent receives a bounded rate of them."""
+    return max(LANDMARKS_ANNOUNCE_S, LANDMARKS_ANNOUNCE_PER_PEER_S * max(0, int(n_peers)))
+
+
+def stats_period_s(n_peers: int) -> float:
+    """How often an agent with ``n_peers`` peers publishes its statistics."""
+    return max(STATS_PERIOD_S, STATS_PERIOD_PER_PEER_S * max(0, int(n_peers)))
 
 
 @dataclass

@@ -7,7 +7,8 @@ keys (``robot/*/landmarks``, ``/posterior``); never
 ``/pose`` (every step), ``/map`` (``slam.map_rate_hz``), ``/landmarks`` (when the
 correspondence list changes, and every 2 s for late joiners), ``/merged``, ``/stats``,
 ``/cmd_vel`` (its behaviour), ``/frame_ack`` (lockstep), holds the liveliness token
-``/alive`` and serves ``/posterior`` as a queryable.
+``/alive`` and serves ``/posterior`` and ``/merged`` (its latest merged map, for a viewer or
+an observer that missed a put) as queryables.
 
 Merging (merger.exchange, merger.consensus): the posterior served carries a content
 revision (``version``, bumped whenever the filter has stepped since the last one) that the
@@ -54,12 +55,12 @@ from fleetlib import config as fconfig
 from fleetlib import bus, keys, msgs
 from fleetlib.bus import (REMIND_S, DropCounter, NetConfig, answering, connect_endpoints, net_from_args, open_session,
                           payload_bytes, sender_of)
-from fleetlib.constants import IDLE_WALL_S, LANDMARKS_ANNOUNCE_S, LOOP_WAIT_S, NOTICE_S
+from fleetlib.constants import IDLE_WALL_S, LOOP_WAIT_S, NOTICE_S
 from fleetlib.errors import BusError, ConfigError, MergeError, MessageError
 from fleetlib.security import secure_net
 
 from merger import packed
-from merger.exchange import pull_timeout_s
+from merger.exchange import announce_period_s, pull_timeout_s, stats_period_s
 from merger.posterior import LocalPosterior
 from merger.posterior import to_msg as posterior_msg
 
@@ -159,6 +160,8 @@ class Agent:
         self.session = None
         self.subs: list = []
         self.queryable = None
+        self.merged_queryable = None
+        self._merged_bytes: bytes | None = None       # the last merged map published, served on query
         self.pub: dict = {}
         self.token = None
         # bookkeeping of the publishing and merging loops
@@ -299,6 +302,17 @@ class Agent:
             self.subs.append(s.declare_subscriber(keys.robot_any(n), on_own_input,
                                                   allowed_origin=zenoh.Locality.REMOTE))
         self.queryable = s.declare_queryable(keys.posterior(n), on_query)
+
+        def on_merged_query(query):
+            # the latest merged map: a put lost on a congested link (a hundred agents across
+            # routers) leaves a subscriber without it until the next merge, minutes later
+            data = self._merged_bytes
+            if data is None:
+                query.reply_err(b"no merged map yet")
+                return
+            query.reply(keys.merged(n), data, congestion_control=zenoh.CongestionControl.DROP)
+
+        self.merged_queryable = s.declare_queryable(keys.merged(n), on_merged_query)
         block = zenoh.CongestionControl.BLOCK
         self.pub = {
             "cmd": s.declare_publisher(keys.cmd_vel(n), congestion_control=block),
@@ -415,10 +429,12 @@ class Agent:
             lm_msg.revision = self.post_revision
         self.pub["map"].put(msgs.encode(map_msg))
         # a new landmark list is announced at once (peers pull on it); a new revision alone,
-        # and the heartbeat, every LANDMARKS_ANNOUNCE_S: peers re-pull a revision only at their
+        # and the heartbeat, every announce_period_s: peers re-pull a revision only at their
         # refresh rounds (slam.merge_refresh_s), and every agent hears every peer's list, so in
-        # a swarm these messages are the traffic that grows with the fleet (N agents: N-1 each)
-        if lm_msg.version != self.published_version or time.monotonic() - self._lm_at >= LANDMARKS_ANNOUNCE_S:
+        # a swarm these messages are the traffic that grows with the fleet (N agents: N-1 each);
+        # the period grows with the peers heard, so each agent receives a bounded rate of them
+        period = announce_period_s(len(self.peers.peers))
+        if lm_msg.version != self.published_version or time.monotonic() - self._lm_at >= period:
             self.pub["landmarks"].put(msgs.encode(lm_msg))
             self.published_version = lm_msg.version
             self._lm_at = time.monotonic()
@@ -489,7 +505,7 @@ class Agent:
             refresh = idle or stamp_now - last_refresh >= refresh_s
             if refresh:
                 last_refresh = stamp_now
-            cpu0 = time.thread_time()
+            cpu0, started = time.thread_time(), time.monotonic()
             last_pub = self._merge_round(refresh, last_pub)
             if last_pub is None:
                 return
@@ -497,8 +513,11 @@ class Agent:
             self.merge_cpu_s += cost
             if budget > 0:
                 # a round's cost grows with the peers held (decoding, the joint fit): the next
-                # waits long enough that merging takes at most `budget` of a core
-                not_before = time.monotonic() + cost / budget
+                # starts late enough that merging takes at most `budget` of a core, counted from
+                # this round's start (counted from its end, a round that took long on a loaded
+                # machine added its wall time to the wait: a hundred agents on two cores used a
+                # third of their budget, and each made one round after the heal)
+                not_before = started + cost / budget
 
     def _merge_round(self, refresh: bool, last_pub: float) -> float | None:
         """One merge round: pull what is due, fuse, publish; the new last_pub (None: stopping)."""
@@ -589,7 +608,9 @@ class Agent:
             self.merged_with = list(fused.merged_with)
             with self.lock:
                 self.tracker.set_links(fused.T_self_peer)
-            self.pub["merged"].put(msgs.encode(to_merged_msg(fused, stamp=stamp, bytes_exchanged=nbytes)))
+            data = msgs.encode(to_merged_msg(fused, stamp=stamp, bytes_exchanged=nbytes))
+            self._merged_bytes = data
+            self.pub["merged"].put(data)
             return now
         return last_pub
 
@@ -674,7 +695,7 @@ class Agent:
             if now - t_map >= map_period:
                 self._publish_map()
                 t_map = now
-            if now - t_stats >= 1.0:
+            if now - t_stats >= stats_period_s(len(self.peers.peers)):
                 self._publish_stats()
                 t_stats = now
             # every checkpoint_s of wall time and of simulated time (a slow run writes no more

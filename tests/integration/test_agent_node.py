@@ -345,3 +345,40 @@ def test_a_landmark_list_is_announced_when_it_changes_and_a_new_revision_only_ev
         assert len(window) <= 6.0 / LANDMARKS_ANNOUNCE_S + 1, [m["revision"] for m in window]
     finally:
         sub.undeclare()
+
+
+def test_the_latest_merged_map_answers_a_query(bench):
+    """robot/<name>/merged is also a queryable with the latest merged map: a put lost on a
+    congested link (a hundred agents across routers lost a quarter of them) is not lost for
+    a viewer or an observer that asks. Before the first merge it answers an error."""
+    from merger.posterior import make
+    from merger.posterior import to_msg as posterior_msg
+
+    s = bench.session
+    puts: list[bytes] = []
+    sub = s.declare_subscriber(keys.merged("r1"), lambda x: puts.append(x.payload.to_bytes()))
+    bench.wait(lambda: bench.stats, 30, "first stats")
+    replies = list(s.get(keys.merged("r1"), timeout=5.0))
+    assert replies and all(r.ok is None for r in replies)            # no merged map yet: an error
+    # a benign peer in the world frame that mapped both landmarks
+    mu = np.array([-1.0, -1.0, 0.0, 2.0, 0.5, 2.0, -0.5])
+    Omega = np.diag([100.0] * 3 + [400.0] * 4)
+    peer = make("r2", "world", [1, 2], Omega, Omega @ mu, mu, version=1, stamp=1.0)
+    q = s.declare_queryable(keys.posterior("r2"), lambda query: query.reply(keys.posterior("r2"),
+                                                                            msgs.encode(posterior_msg(peer))))
+    try:
+        s.put(keys.landmarks("r2"), msgs.encode(msgs.Landmarks(stamp=1.0, ids=[1, 2], version=1, frame="world",
+                                                               revision=1)))
+        bench.drive_step(20)
+        bench.wait(lambda: (x := bench.last_stats()) and x["merges"] >= 1 and puts, 40, "a merge and its put")
+        got = None
+        for r in s.get(keys.merged("r1"), timeout=5.0):
+            if r.ok is not None:
+                got = r.ok.payload.to_bytes()
+        assert got is not None
+        m = msgs.decode(got, msgs.Merged)
+        assert "r2" in m.merged_with and {lm.id for lm in m.landmarks} == {1, 2}
+        assert got in puts[-3:]                                          # the latest one published
+    finally:
+        q.undeclare()
+        sub.undeclare()

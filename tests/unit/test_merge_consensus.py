@@ -559,3 +559,16 @@ def test_merge_takes_the_snapshot_drops_the_own_posterior_and_reports_failures(c
     c = EX.PeerBook("me")
     fused, changed = c.merge(posts["me"], {"p2": lone})
     assert fused is None and changed and c.last_failures == {"merge": "no peer in this robot's group"}
+
+
+def test_heartbeats_and_stats_slow_down_with_the_peers_heard():
+    # every agent hears every peer's landmark list: at a fixed 2 s, a hundred agents each
+    # received 50 a second; the period grows with the peers so the rate each receives is bounded
+    from fleetlib.constants import LANDMARKS_ANNOUNCE_PER_PEER_S, LANDMARKS_ANNOUNCE_S, STATS_PERIOD_S
+    assert EX.announce_period_s(0) == EX.announce_period_s(19) == LANDMARKS_ANNOUNCE_S   # up to 20 robots: 2 s
+    assert EX.announce_period_s(-1) == LANDMARKS_ANNOUNCE_S
+    for n in (40, 99, 400):
+        assert n / EX.announce_period_s(n) <= 1.0 / LANDMARKS_ANNOUNCE_PER_PEER_S + 1e-9
+    assert 9.0 <= EX.announce_period_s(99) <= 10.0
+    assert EX.stats_period_s(4) == EX.stats_period_s(19) == STATS_PERIOD_S                # small fleets: 1 s
+    assert EX.stats_period_s(99) > EX.stats_period_s(40) > STATS_PERIOD_S
