@@ -160,8 +160,6 @@ def _dataset_dir(run: dict, truth_dir: str | None) -> str | None:
 def run_batch(run_dir: str, names: list[str], truth_dir: str | None = None) -> tuple[core.BatchResult, dict]:
     """The joint batch of a run directory's robots ``names`` and what it was built from
     (``{"source", "noise", "initial_pose"}``). Raises ``Unavailable`` with the reason."""
-    if not core.available():
-        raise Unavailable("gtsam is not importable (install the batch extra: pip install 'mrslam[batch]')")
     run = read_json(os.path.join(run_dir, "run.json")) or {}
     cfg = _fleet(run_dir)
     mode = (cfg.slam.initial_pose if cfg is not None else None) or run.get("initial_pose") or "unknown"
@@ -213,6 +211,9 @@ def run_batch(run_dir: str, names: list[str], truth_dir: str | None = None) -> t
         if not tracks:
             raise Unavailable("the recording holds no odometry or detections of the robots")
         source = "recording.mcap: robot/<name>/odom and robot/<name>/detections"
+    # the inputs first: a run that lacks them says so whether or not gtsam is installed
+    if not core.available():
+        raise Unavailable("gtsam is not importable (install the batch extra: pip install 'mrslam[batch]')")
     try:
         res = core.solve(tracks, noise, known)
     except core.BatchError as e:

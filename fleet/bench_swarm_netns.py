@@ -247,11 +247,11 @@ def observe_main(argv: list[str]) -> int:
         now = time.monotonic()
         with lock:
             behind = [n for n, v in st["stats"].items()
-                      if v["merges"] > held_merges.get(n, 0) and n not in in_flight
+                      if v["merges"] + v["adoptions"] > held_merges.get(n, 0) and n not in in_flight
                       and now - recv_at.get(n, -1e9) >= 3.0 and now - pulled_at.get(n, -1e9) >= 5.0]
             behind = sorted(behind, key=lambda n: pulled_at.get(n, -1e9))[:max(0, 8 - len(in_flight))]
             for n in behind:
-                pull_merged(n, st["stats"][n]["merges"])
+                pull_merged(n, st["stats"][n]["merges"] + st["stats"][n]["adoptions"])
 
     def on_agent(sample):
         key = str(sample.key_expr)
@@ -279,8 +279,8 @@ def observe_main(argv: list[str]) -> int:
             if m is not None:
                 with lock:
                     if time.monotonic() - recv_at.get(n, -1e9) < 3.0:
-                        held_merges[n] = m.merges     # the merged map just received is this merge's
-                    st["stats"][n] = {"merges": m.merges, "bytes_exchanged": m.bytes_exchanged,
+                        held_merges[n] = m.merges + m.adoptions   # the merged map just received is this one's
+                    st["stats"][n] = {"merges": m.merges, "adoptions": m.adoptions, "bytes_exchanged": m.bytes_exchanged,
                                       "landmarks": m.landmarks, "steps": m.steps, "merge_cpu_s": m.merge_cpu_s}
 
     def on_clock(sample):
@@ -574,6 +574,8 @@ def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | No
         "without_merged_map": {n: {k: final["stats"].get(n, {}).get(k) for k in ("merges", "landmarks")}
                                for n in names if n not in final["merged"]},
         "merges_per_agent": round(sum(s.get("merges", 0) for s in final["stats"].values()) / args.agents, 2),
+        # peers' fresher consensus maps taken, re-expressed, while a round waited for the budget
+        "adoptions_per_agent": round(sum(s.get("adoptions", 0) for s in final["stats"].values()) / args.agents, 2),
         "cpu_s_per_agent_per_s": round(sum(cpu1[n] - cpu0[n] for n in names) / args.agents / wall, 4),
         "merge_cpu_s_per_agent_per_s": round(sum(s.get("merge_cpu_s", 0.0) for s in final["stats"].values())
                                              / max(1, len(final["stats"])) / sim_s, 4),

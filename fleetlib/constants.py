@@ -72,6 +72,12 @@ LANDMARKS_ANNOUNCE_PER_PEER_S = 0.1
 # every peer, so it grows with the fleet too): 5 s in a swarm of 100.
 STATS_PERIOD_S = 1.0
 STATS_PERIOD_PER_PEER_S = 0.05
+# An agent whose next merge round is at least ADOPT_MIN_WAIT_S away (its CPU budget, a large
+# fleet) checks every ADOPT_CHECK_S whether a peer announces a fresher consensus than its own
+# merged map (Landmarks.fused), and takes it re-expressed in its own frame if that consensus
+# fused every posterior version its own did or a later one (merger.fusion.adopt_merged).
+ADOPT_MIN_WAIT_S = 10.0
+ADOPT_CHECK_S = 5.0
 
 # sim/status (SimStatus.contact_events) carries the first this many contact events of a run,
 # each with the true pose and driven twist of the robots in it (fleet bench fleet reports them).

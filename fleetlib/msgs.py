@@ -81,6 +81,7 @@ class Landmarks(Msg, kw_only=True):
     version: int
     frame: str = ""
     revision: int = -1   # extension: version of the posterior the agent serves now (-1: not announced)
+    fused: int = -1      # extension: the sum of the posterior versions its latest merged map fused (-1: none)
 
 
 class LandmarkEstimate(msgspec.Struct, kw_only=True):
@@ -133,6 +134,7 @@ class AgentStats(Msg, kw_only=True):
     merge_held: dict[str, int] = {}     # last round: the revision of each posterior it merged (own included)
     merge_due: list[str] = []           # last round: linked peers whose announced revision it does not hold
     merge_cpu_s: float = 0.0            # CPU seconds spent in merge rounds so far (slam.merge_cpu_budget)
+    adoptions: int = 0                  # peers' fresher consensus maps taken instead of a round (merger.fusion.adopt_merged)
 
 
 class PeerPose(msgspec.Struct, kw_only=True):
@@ -155,6 +157,7 @@ class Merged(Msg, kw_only=True):
     versions: dict[str, int] = {}      # posterior version of every fused origin (self included)
     links: list[list[str]] = []        # [a, b]: fused maps sharing >= 2 landmarks (a chain merges the rest)
     links_complete: bool = True        # False: `links` is a spanning forest of those pairs (a large group)
+    adopted_from: str = ""             # the peer whose consensus this is, re-expressed (merger.fusion.adopt_merged)
 
 
 class SparseMatrix(msgspec.Struct, kw_only=True):

@@ -68,6 +68,7 @@ class PeerState:
     ids: set = field(default_factory=set)
     version: int = -1           # correspondence list version
     revision: int = -1          # announced posterior version (-1: not announced)
+    fused: int = -1             # announced sum of the versions its merged map fused (-1: none)
     frame: str = ""
     pulled_revision: int = -2
     pulled_version: int = -2
@@ -103,12 +104,14 @@ class PeerBook:
         return self.peers.setdefault(name, PeerState())
 
     # ------------------------------------------------------------------ inputs
-    def on_landmarks(self, peer: str, ids, version: int, frame: str = "", revision: int | None = None) -> None:
+    def on_landmarks(self, peer: str, ids, version: int, frame: str = "", revision: int | None = None,
+                     fused: int = -1) -> None:
         if peer == self.self_name:
             return
         st = self.peer(peer)
         st.ids, st.version, st.frame = {int(i) for i in ids}, int(version), frame
         st.revision = -1 if revision is None else int(revision)
+        st.fused = int(fused)
 
     def on_posterior(self, peer: str, post: LocalPosterior, nbytes: int, now: float) -> None:
         st = self.peer(peer)

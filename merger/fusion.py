@@ -39,7 +39,7 @@ import scipy.sparse as sp
 
 from fleetlib import msgs
 from fleetlib.errors import MergeError
-from fleetlib.se2 import wrap_angle
+from fleetlib.se2 import compose, inverse, rot, wrap_angle
 
 from .posterior import LocalPosterior, Solver, check_frame
 
@@ -287,3 +287,68 @@ def to_merged_msg(fused: FusedMap, stamp: float = 0.0, bytes_exchanged: int = 0)
         bytes_exchanged=int(bytes_exchanged), excluded=dict(fused.excluded),
         versions={nm: int(v) for nm, v in fused.versions.items()},
         links=[[a, b] for a, b in fused.links], links_complete=fused.links_complete)
+
+
+def dominates(newer: dict, older: dict) -> bool:
+    """Whether a merged map that fused the posterior versions ``newer`` holds at least what one
+    that fused ``older`` did: every origin of ``older`` at the same or a later version."""
+    return all(int(newer.get(nm, -1)) >= int(v) for nm, v in older.items())
+
+
+def fresher(newer: dict, older: dict) -> bool:
+    """The order in which an agent takes a peer's consensus (``adopt_merged``): ``newer`` fused
+    every origin ``older`` did, and more posterior versions in all (a sum of per-robot counters
+    that only grow). It is a strict order on the sums, so agents that keep taking the fresher
+    one end with the same consensus. (``dominates`` asks more, and in a swarm it never held: an
+    agent's own merged map has its own newest version, which no peer had pulled yet.)"""
+    return set(older) <= set(newer) and sum(int(v) for v in newer.values()) > sum(int(v) for v in older.values())
+
+
+def adopt_merged(msg: msgs.Merged, source: str, self_name: str, frame: str, pose, pose_cov) -> msgs.Merged:
+    """A peer's merged map (``msg``, from ``source``) re-expressed in ``self_name``'s own frame:
+    the same consensus, so the same landmark estimates up to the frame (merger.consensus is
+    frame-equivariant: every robot holding the same posteriors computes it, to 1e-9), at the
+    cost of a transform instead of a joint fit of every posterior.
+
+    The peer's consensus places this robot's frame at ``T_self_peer[self_name]`` (x_source =
+    T (+) x_self); the landmarks are moved by its inverse and their covariances rotated. What the
+    copy cannot carry is this robot's own frame uncertainty relative to the source's frame (a
+    computed round adds it): the adopted covariances are the source's, rotated.
+    ``pose``, ``pose_cov``: this robot's own current estimate (its frame is the merged map's).
+    MergeError when the message cannot be adopted (this robot not in its group, a world-frame
+    consensus, non-finite numbers)."""
+    if frame == "world" or msg.frame == "world":
+        raise MergeError("a world-frame consensus is not adopted (every robot computes its own)")
+    if self_name == source or self_name not in msg.T_self_peer:
+        raise MergeError(f"{source!r}'s consensus does not place {self_name!r}")
+    T_s_a = np.asarray(msg.T_self_peer[self_name], dtype=float)
+    if T_s_a.shape != (3,) or not np.all(np.isfinite(T_s_a)):
+        raise MergeError(f"{source!r}'s T_self_peer for {self_name!r} is not 3 finite numbers")
+    T_a_s = inverse(T_s_a)
+    R = rot(float(T_a_s[2]))
+    lms = []
+    for lm in msg.landmarks:
+        m, C = np.asarray(lm.mean, float), np.asarray(lm.cov, float)
+        if m.shape != (2,) or C.shape != (2, 2) or not (np.all(np.isfinite(m)) and np.all(np.isfinite(C))):
+            raise MergeError(f"{source!r}'s landmark {lm.id}: not a finite 2-vector and 2x2 covariance")
+        Cn = R @ C @ R.T
+        lms.append(msgs.LandmarkEstimate(id=int(lm.id), mean=(R @ m + T_a_s[:2]).tolist(),
+                                         cov=(0.5 * (Cn + Cn.T)).tolist()))
+    T_self_peer = {source: T_a_s}
+    peer_poses = {source: compose(T_a_s, msg.pose)}
+    for nm, T in msg.T_self_peer.items():
+        if nm != self_name:
+            T_self_peer[nm] = compose(T_a_s, T)
+    for nm, p in msg.peer_poses.items():
+        if nm != self_name:
+            peer_poses[nm] = compose(T_a_s, p)
+    return msgs.Merged(
+        stamp=float(msg.stamp), frame=frame, pose=[float(v) for v in pose],
+        pose_cov=np.asarray(pose_cov, float).tolist(), landmarks=lms,
+        merged_with=sorted((set(msg.merged_with) | {source}) - {self_name}),
+        T_self_peer={nm: [float(v) for v in T] for nm, T in sorted(T_self_peer.items())},
+        peer_poses={nm: [float(v) for v in p] for nm, p in sorted(peer_poses.items())},
+        bytes_exchanged=int(msg.bytes_exchanged),
+        excluded={nm: r for nm, r in msg.excluded.items() if nm != self_name},
+        versions=dict(msg.versions), links=[list(x) for x in msg.links], links_complete=msg.links_complete,
+        adopted_from=source)

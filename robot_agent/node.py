@@ -55,7 +55,7 @@ from fleetlib import config as fconfig
 from fleetlib import bus, keys, msgs
 from fleetlib.bus import (REMIND_S, DropCounter, NetConfig, answering, connect_endpoints, net_from_args, open_session,
                           payload_bytes, sender_of)
-from fleetlib.constants import IDLE_WALL_S, LOOP_WAIT_S, NOTICE_S
+from fleetlib.constants import ADOPT_CHECK_S, ADOPT_MIN_WAIT_S, IDLE_WALL_S, LOOP_WAIT_S, NOTICE_S
 from fleetlib.errors import BusError, ConfigError, MergeError, MessageError
 from fleetlib.security import secure_net
 
@@ -162,6 +162,10 @@ class Agent:
         self.queryable = None
         self.merged_queryable = None
         self._merged_bytes: bytes | None = None       # the last merged map published, served on query
+        self._merged_versions: dict[str, int] = {}    # the posterior versions it fused (computed or adopted)
+        self._merged_at = -math.inf                   # wall time of the last new merged map (computed or adopted)
+        self._merged_adopted = False                  # the latest merged map is a peer's consensus
+        self.adoptions = 0
         self.pub: dict = {}
         self.token = None
         # bookkeeping of the publishing and merging loops
@@ -269,7 +273,7 @@ class Agent:
                                  m.map_from_odom, m.map_frame)
 
         on_peer_landmarks = from_peer(dec_lm, lambda peer, m: self.peers.on_landmarks(peer, m.ids, m.version, m.frame,
-                                                                                     m.revision))
+                                                                                     m.revision, m.fused))
         on_peer_detections = from_peer(dec_det, sightings_of_self)
 
         def on_query(query):
@@ -427,6 +431,7 @@ class Agent:
                 self._post_steps = self.core.stats.steps
                 self.post_revision += 1
             lm_msg.revision = self.post_revision
+            lm_msg.fused = sum(self._merged_versions.values()) if self._merged_versions else -1
         self.pub["map"].put(msgs.encode(map_msg))
         # a new landmark list is announced at once (peers pull on it); a new revision alone,
         # and the heartbeat, every announce_period_s: peers re-pull a revision only at their
@@ -481,7 +486,7 @@ class Agent:
                 posterior_current=self.post_revision > 0 and self._post_steps == st.steps,
                 merge_rounds=self.merge_round[0], merge_seen=dict(self.merge_round[1]),
                 merge_held=dict(self.merge_round[2]), merge_due=list(self.merge_round[3]),
-                merge_cpu_s=round(self.merge_cpu_s, 4))
+                merge_cpu_s=round(self.merge_cpu_s, 4), adoptions=self.adoptions)
         self.pub["stats"].put(msgs.encode(msg))
 
     # ----------------------------------------------------------------- merge
@@ -604,15 +609,87 @@ class Agent:
             if fused.excluded:   # logged when the set changes (the reasons' figures change every merge)
                 log.info("not fused: %s", "; ".join(f"{k}: {v}" for k, v in sorted(fused.excluded.items())))
             self._last_excluded = set(fused.excluded)
-        if changed or now - last_pub >= 2.0:
-            self.merged_with = list(fused.merged_with)
+        if changed:
+            from merger.fusion import fresher
+
             with self.lock:
-                self.tracker.set_links(fused.T_self_peer)
-            data = msgs.encode(to_merged_msg(fused, stamp=stamp, bytes_exchanged=nbytes))
-            self._merged_bytes = data
-            self.pub["merged"].put(data)
+                keep = self._merged_adopted and fresher(self._merged_versions, dict(fused.versions))
+            if keep:
+                log.debug("keeping the adopted consensus: fresher than this round's")
+            else:
+                self.merged_with = list(fused.merged_with)
+                data = msgs.encode(to_merged_msg(fused, stamp=stamp, bytes_exchanged=nbytes))
+                with self.lock:
+                    self.tracker.set_links(fused.T_self_peer)
+                    self._merged_bytes, self._merged_versions = data, dict(fused.versions)
+                    self._merged_at, self._merged_adopted = time.monotonic(), False
+                self.pub["merged"].put(data)
+                return now
+        if now - last_pub >= 2.0 and self._merged_bytes is not None:
+            self.pub["merged"].put(self._merged_bytes)   # again, the latest (computed or adopted)
             return now
         return last_pub
+
+    def _adopt_loop(self) -> None:
+        """A large fleet's rounds are far apart (each fuses every posterior, within the CPU
+        budget; on a loaded machine one takes a minute): when no merged map was published for
+        ADOPT_MIN_WAIT_S, a peer's fresher consensus is taken instead, the same map re-expressed
+        (merger.fusion.adopt_merged). A small fleet publishes every round, every few seconds,
+        and never gets here."""
+        while not self.stop_event.wait(ADOPT_CHECK_S):
+            if self._merged_versions and time.monotonic() - self._merged_at >= ADOPT_MIN_WAIT_S:
+                try:
+                    self._adopt_fresher()
+                except Exception as e:  # noqa: BLE001 - a Zenoh error must not stop the thread
+                    if self.stop_event.is_set():
+                        return
+                    log.debug("adopting a peer's consensus failed: %s", e)
+
+    def _adopt_fresher(self) -> bool:
+        """Take the freshest consensus a peer announces, if it fused every origin this agent's
+        merged map did, with more versions in all (merger.fusion.fresher); publish it in the own
+        frame. Whether it did."""
+        from merger.fusion import adopt_merged, fresher
+
+        mine = dict(self._merged_versions)
+        with self.lock:
+            cands = sorted(((st.fused, nm) for nm, st in self.peers.peers.items()
+                            if st.fused > (sum(mine.values()) if mine else -1)), reverse=True)
+            pose = self.core.pose_msg(self.stamp)
+        if not cands:
+            return False
+        peer = cands[0][1]
+        answers = bus.query_all(self.session, [keys.merged(peer)], pull_timeout_s(1), droppable=True)[0][1]
+        if isinstance(answers, Exception):
+            return False
+        for r in answers:
+            if r.ok is None:
+                continue
+            data = r.ok.payload.to_bytes()
+            try:
+                m = msgs.decode(data, msgs.Merged)
+                if not fresher(m.versions, mine):
+                    log.debug("not adopting %s's merged map: not fresher than this one's", peer)
+                    return False
+                got = adopt_merged(m, peer, self.name, self.frame, pose.pose, pose.pose_cov)
+            except (MessageError, MergeError) as e:
+                log.debug("not adopting %s's merged map: %s", peer, e)
+                return False
+            out = msgs.encode(got)
+            with self.lock:
+                if not fresher(got.versions, self._merged_versions):     # a round published meanwhile
+                    return False
+                self._merged_bytes, self._merged_versions = out, dict(got.versions)
+                self._merged_at, self._merged_adopted = time.monotonic(), True
+            self.merged_with = list(got.merged_with)
+            with self.lock:
+                self.tracker.set_links({nm: np.asarray(T, dtype=float) for nm, T in got.T_self_peer.items()})
+                self.adoptions += 1
+            self.pub["merged"].put(out)
+            log.debug("adopted %s's consensus of %d posteriors (%d landmarks)", peer, len(got.versions),
+                      len(got.landmarks))
+            return True
+        return False
 
     def _round_inputs(self, own) -> tuple[dict, list]:
         with self.lock:
@@ -659,6 +736,7 @@ class Agent:
                          daemon=True).start()
         if self.merge_enabled:
             threading.Thread(target=self._merge_loop, name="merge", daemon=True).start()
+            threading.Thread(target=self._adopt_loop, name="adopt", daemon=True).start()
         t_map = t_stats = t_ckpt = time.monotonic()
         ckpt_stamp, ckpt_steps = -math.inf, -1
         start = time.monotonic()

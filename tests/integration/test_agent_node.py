@@ -29,11 +29,11 @@ FLEET = fleet_toml(
 class Bench:
     """The test process plays the simulator side: it listens, the agent connects."""
 
-    def __init__(self, tmp_path: Path):
+    def __init__(self, tmp_path: Path, fleet: str = FLEET):
         self.port = free_port()
         self.ep = f"tcp/127.0.0.1:{self.port}"
         self.fleet = tmp_path / "fleet.toml"
-        self.fleet.write_text(FLEET)
+        self.fleet.write_text(fleet)
         self.state = tmp_path / "state"
         self.log = tmp_path / "agent.log"
         self.session = bus.open_session(bus.NetConfig(listen=(self.ep,)))
@@ -382,3 +382,86 @@ def test_the_latest_merged_map_answers_a_query(bench):
     finally:
         q.undeclare()
         sub.undeclare()
+
+
+def test_an_agent_without_a_fresh_round_adopts_a_peers_fresher_consensus(tmp_path):
+    """A large fleet's rounds are far apart: an agent that has published no merged map for
+    ADOPT_MIN_WAIT_S takes the consensus of the peer announcing the most fused versions
+    (`Landmarks.fused`), pulled from `robot/<peer>/merged`, when it covers every origin the
+    agent's own merged map did, with more versions in all; it publishes it in its own frame
+    (`adopted_from`), and a stale or foreign one is refused. Unknown start poses: r1 maps in
+    r1/start."""
+    from merger.posterior import make
+    from merger.posterior import to_msg as posterior_msg
+
+    from fleetlib.se2 import compose, inverse
+
+    b = Bench(tmp_path, FLEET.replace('initial_pose = "known"', 'initial_pose = "unknown"'))
+    b.start_agent()
+    s = b.session
+    puts: list[msgs.Merged] = []
+    sub = s.declare_subscriber(keys.merged("r1"), lambda x: puts.append(msgs.decode(x.payload.to_bytes(), msgs.Merged)))
+    # r2 in its own start frame, which sits at T_21 in r1's: landmarks 1 and 2 seen from there
+    T_12 = np.array([-1.0, -1.0, 0.3])            # r2's frame in r1's (x_r1 = T_12 (+) x_r2)
+    T_21 = inverse(T_12)
+    l1, l2 = compose(T_21, [2.0, 0.5, 0.0])[:2], compose(T_21, [2.0, -0.5, 0.0])[:2]
+    mu = np.array([0.0, 0.0, 0.0, *l1, *l2])
+    Omega = np.diag([100.0] * 3 + [400.0] * 4)
+    peer = make("r2", "r2/start", [1, 2], Omega, Omega @ mu, mu, version=1, stamp=1.0)
+    served: dict[str, bytes] = {}
+
+    def on_query(query):
+        k = str(query.key_expr)
+        if k in served:
+            query.reply(k, served[k])
+
+    q = [s.declare_queryable(keys.posterior("r2"), on_query), s.declare_queryable(keys.merged("r2"), on_query)]
+    served[keys.posterior("r2")] = msgs.encode(posterior_msg(peer))
+    try:
+        b.wait(lambda: b.stats, 30, "first stats")
+        s.put(keys.landmarks("r2"), msgs.encode(msgs.Landmarks(stamp=1.0, ids=[1, 2], version=1, frame="r2/start",
+                                                               revision=1)))
+        b.drive_step(20)
+        b.wait(lambda: puts and "r2" in puts[-1].merged_with, 40, "a merged map with r2")
+        mine = dict(puts[-1].versions)
+        assert set(mine) == {"r1", "r2"} and not puts[-1].adopted_from
+        # r2's consensus of r1, r2 and r3 (landmark 3 only r3 mapped), in r2's frame; r1 stops driving
+        lm3_r2 = compose(T_21, [3.0, 1.5, 0.0])[:2]
+        C3 = np.array([[0.02, 0.005], [0.005, 0.01]])
+        theirs = {"r1": mine["r1"], "r2": 1, "r3": 4}
+
+        def consensus(versions, T_for_r1=T_21):
+            return msgs.encode(msgs.Merged(
+                stamp=2.0, frame="r2/start", pose=[0.1, 0.0, 0.0], pose_cov=np.eye(3).tolist(),
+                landmarks=[msgs.LandmarkEstimate(id=1, mean=[float(v) for v in l1], cov=(np.eye(2) * 1e-3).tolist()),
+                           msgs.LandmarkEstimate(id=2, mean=[float(v) for v in l2], cov=(np.eye(2) * 1e-3).tolist()),
+                           msgs.LandmarkEstimate(id=3, mean=[float(v) for v in lm3_r2], cov=C3.tolist())],
+                merged_with=["r1", "r3"], T_self_peer={"r1": [float(v) for v in T_for_r1], "r3": [0.5, 0.5, 0.0]},
+                versions=versions))
+
+        # first a consensus that lacks nothing but is not fresher (fewer versions in all): refused
+        served[keys.merged("r2")] = consensus({"r1": mine["r1"], "r2": 0})
+        s.put(keys.landmarks("r2"), msgs.encode(msgs.Landmarks(stamp=2.0, ids=[1, 2], version=1, frame="r2/start",
+                                                               revision=1, fused=10**6)))
+        time.sleep(scaled(17.0))
+        assert b.last_stats()["adoptions"] == 0 and not any(m.adopted_from for m in puts)
+        # then a fresher one: adopted and published in r1's frame
+        served[keys.merged("r2")] = consensus(theirs)
+        b.wait(lambda: b.last_stats()["adoptions"] >= 1 and puts[-1].adopted_from == "r2", 30, "an adoption")
+        got = puts[-1]
+        assert got.frame == "r1/start" and got.versions == theirs and set(got.merged_with) == {"r2", "r3"}
+        est = {lm.id: lm for lm in got.landmarks}
+        assert set(est) == {1, 2, 3}
+        np.testing.assert_allclose(est[3].mean, [3.0, 1.5], atol=1e-9)      # T_12 (+) its position in r2's frame
+        R = np.array([[np.cos(0.3), -np.sin(0.3)], [np.sin(0.3), np.cos(0.3)]])
+        np.testing.assert_allclose(est[3].cov, R @ C3 @ R.T, atol=1e-12)
+        np.testing.assert_allclose(got.T_self_peer["r2"], T_12, atol=1e-9)
+        np.testing.assert_allclose(got.T_self_peer["r3"], compose(T_12, [0.5, 0.5, 0.0]), atol=1e-9)
+        # the merged queryable serves the adopted map
+        replies = [r.ok.payload.to_bytes() for r in s.get(keys.merged("r1"), timeout=5.0) if r.ok is not None]
+        assert replies and msgs.decode(replies[-1], msgs.Merged).adopted_from == "r2"
+    finally:
+        for x in q:
+            x.undeclare()
+        sub.undeclare()
+        b.close()

@@ -572,3 +572,42 @@ def test_heartbeats_and_stats_slow_down_with_the_peers_heard():
     assert 9.0 <= EX.announce_period_s(99) <= 10.0
     assert EX.stats_period_s(4) == EX.stats_period_s(19) == STATS_PERIOD_S                # small fleets: 1 s
     assert EX.stats_period_s(99) > EX.stats_period_s(40) > STATS_PERIOD_S
+
+
+def test_a_peers_consensus_adopted_is_the_own_consensus_up_to_the_frame():
+    # an agent that cannot afford a round (a hundred maps on two cores) takes a peer's fresher
+    # consensus: re-expressed in its own frame it must be what the agent would have computed
+    rng = np.random.default_rng(21)
+    offs = {n: (*rng.uniform(-2, 2, 2), rng.uniform(-3, 3)) for n in ("r0", "r1", "r2", "r3")}
+    _truth, posts = fleet(rng, offs, frame_world=False)
+    fused = {me: CS.Merger(me).merge(posts[me], [p for n, p in posts.items() if n != me])[0] for me in posts}
+    for a, b in (("r0", "r3"), ("r2", "r1")):
+        msg_b = msgs.decode(msgs.encode(F.to_merged_msg(fused[b], stamp=5.0)), msgs.Merged)
+        got = F.adopt_merged(msg_b, b, a, posts[a].frame, fused[a].pose, fused[a].pose_cov)
+        assert got.adopted_from == b and got.frame == posts[a].frame
+        assert got.merged_with == sorted(fused[a].merged_with) and got.versions == fused[a].versions
+        mine = {lm.id: np.asarray(lm.mean) for lm in got.landmarks}
+        assert mine.keys() == fused[a].landmarks.keys()
+        for j, m in mine.items():
+            assert np.max(np.abs(m - fused[a].landmarks[j][0])) < 1e-9, (a, b, j)
+        for nm, T in got.T_self_peer.items():
+            d = np.asarray(T) - fused[a].T_self_peer[nm]
+            d[2] = wrap_angle(d[2])
+            assert np.max(np.abs(d)) < 1e-9, (a, nm)
+        for lm in got.landmarks:
+            assert np.all(np.linalg.eigvalsh(np.asarray(lm.cov)) > 0)
+        assert F.dominates(got.versions, fused[a].versions) and F.dominates(fused[a].versions, got.versions)
+    assert not F.dominates({"r0": 3}, {"r0": 4}) and not F.dominates({"r0": 4}, {"r1": 1})
+    msg = F.to_merged_msg(fused["r1"])
+    with pytest.raises(MergeError, match="does not place"):
+        F.adopt_merged(msg, "r1", "r9", "r9/start", np.zeros(3), np.eye(3))
+    with pytest.raises(MergeError, match="world"):
+        F.adopt_merged(msg, "r1", "r0", "world", np.zeros(3), np.eye(3))
+
+
+def test_a_consensus_is_fresher_when_it_covers_every_origin_with_more_versions():
+    assert F.fresher({"a": 3, "b": 5}, {"a": 4, "b": 3})          # b is newer, a older: more in all
+    assert not F.fresher({"a": 3, "b": 5}, {"a": 4, "b": 4})        # as many in all
+    assert not F.fresher({"a": 9}, {"a": 1, "b": 1})                # b missing
+    assert F.fresher({"a": 1, "b": 1, "c": 1}, {"a": 1, "b": 1})    # one more origin
+    assert not F.fresher({}, {}) and F.fresher({"a": 1}, {})
