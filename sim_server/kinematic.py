@@ -156,12 +156,16 @@ def main(argv: list[str] | None = None) -> int:
             for r in robots:
                 pose, twist = r.step(dt)
                 po, pd, pt = pub[r.name]
-                po.put(msgs.encode(msgs.Odom(stamp=t, pose=[float(v) for v in pose],
-                                             twist=[float(twist[0]), float(twist[1])], seq=seq)))
-                pt.put(msgs.encode(msgs.Truth(stamp=t, pose=[float(v) for v in r.pose])))
+                # an instant's detections before its odometry: the detections carry the odometry
+                # pose and make the filter step; odometry first would make an agent that has not
+                # stepped for IDLE_STEP_S (robot_agent.core) step on odometry alone and then again
+                # on the detections, at the same instant: twice the filter's work for nothing
                 if det_now:
                     pd.put(msgs.encode(msgs.Detections(stamp=t, detections=r.detections(),
                                                        odom_pose=[float(v) for v in pose])))
+                po.put(msgs.encode(msgs.Odom(stamp=t, pose=[float(v) for v in pose],
+                                             twist=[float(twist[0]), float(twist[1])], seq=seq)))
+                pt.put(msgs.encode(msgs.Truth(stamp=t, pose=[float(v) for v in r.pose])))
             clock.put(msgs.encode(msgs.Clock(stamp=t, real_time_factor=1.0, step=seq)))
     finally:
         session.close()
