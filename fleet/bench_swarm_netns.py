@@ -29,7 +29,9 @@ per agent and second), ``router_bytes_per_s`` (bytes through the routers: every 
 loopback, clients to router, plus the inter-host links), ``merged_rmse_m_max``,
 ``merge_cpu_s_per_agent_per_s`` (what the merge rounds took, ``slam.merge_cpu_budget``),
 ``cpu_s_per_s`` {``router``, ``source``, ``observer``} (CPU of the bench's other processes),
-``agent_restarts``, ``lost_maps`` (agents whose own map ever shrank), and with a partition
+``agent_restarts``, ``lost_maps`` (agents whose own map ever shrank), ``agent_lag_s``
+{``median``, ``max``} (how far the agents' filters were behind their newest input, stats
+``backlog_s``), and with a partition
 ``partition`` {``cut_s``, ``heal_s``, ``reconsensus_s`` (seconds after the heal until every
 agent's merged map again holds every landmark anyone mapped), ``relinked_s`` (seconds after
 the heal until host 0 sees every agent's liveliness token again), ``merges_during_cut``}.
@@ -281,7 +283,9 @@ def observe_main(argv: list[str]) -> int:
                     if time.monotonic() - recv_at.get(n, -1e9) < 3.0:
                         held_merges[n] = m.merges + m.adoptions   # the merged map just received is this one's
                     st["stats"][n] = {"merges": m.merges, "adoptions": m.adoptions, "bytes_exchanged": m.bytes_exchanged,
-                                      "landmarks": m.landmarks, "steps": m.steps, "merge_cpu_s": m.merge_cpu_s}
+                                      "landmarks": m.landmarks, "steps": m.steps, "merge_cpu_s": m.merge_cpu_s,
+                                      # how far the agent's filter is behind its newest input
+                                      "lag_s": m.backlog_s}
 
     def on_clock(sample):
         m = dec(sample.payload.to_bytes(), msgs.Clock)
@@ -346,6 +350,15 @@ class ObserverReader:
     def last(self) -> dict | None:
         with self.lock:
             return self.lines[-1] if self.lines else None
+
+
+def _lag_summary(stats: dict) -> dict:
+    """{median, max}: how many simulated seconds the agents' filters were behind their newest
+    input, in their last stats (an agent short of CPU steps on old input: its map is an old map)."""
+    lags = sorted(v["lag_s"] for v in stats.values() if v.get("lag_s") is not None)
+    if not lags:
+        return {"median": None, "max": None}
+    return {"median": lags[len(lags) // 2], "max": lags[-1]}
 
 
 def _consensus(line: dict, names: list[str]) -> tuple[bool, int]:
@@ -575,6 +588,7 @@ def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | No
                                for n in names if n not in final["merged"]},
         "merges_per_agent": round(sum(s.get("merges", 0) for s in final["stats"].values()) / args.agents, 2),
         # peers' fresher consensus maps taken, re-expressed, while a round waited for the budget
+        "agent_lag_s": _lag_summary(final["stats"]),
         "adoptions_per_agent": round(sum(s.get("adoptions", 0) for s in final["stats"].values()) / args.agents, 2),
         "cpu_s_per_agent_per_s": round(sum(cpu1[n] - cpu0[n] for n in names) / args.agents / wall, 4),
         "merge_cpu_s_per_agent_per_s": round(sum(s.get("merge_cpu_s", 0.0) for s in final["stats"].values())

@@ -140,6 +140,7 @@ class Agent:
         self.last_odom: msgs.Odom | None = None
         self.first_input_at: float | None = None     # monotonic time of the first sensor message
         self.last_input_at = -math.inf               # and of the latest
+        self.newest_input_stamp = -math.inf          # the stamp of the newest odometry or detections received
         self.last_step_stamp = -math.inf
         self.stamp = 0.0
         self.posterior_cache: bytes | None = None     # PackedPosterior/1 of the revision built
@@ -229,6 +230,7 @@ class Agent:
             if m is not None:
                 self.first_input_at = self.first_input_at or time.monotonic()
                 self.last_input_at = time.monotonic()
+                self.newest_input_stamp = max(self.newest_input_stamp, m.stamp)
                 try:
                     (self.odom_q if self.camera_on else self.det_q).put_nowait(m)
                 except queue.Full:
@@ -247,6 +249,7 @@ class Agent:
             if m is not None:
                 self.first_input_at = self.first_input_at or time.monotonic()
                 self.last_input_at = time.monotonic()
+                self.newest_input_stamp = max(self.newest_input_stamp, m.stamp)
                 try:
                     self.det_q.put_nowait(m)
                 except queue.Full:
@@ -486,7 +489,9 @@ class Agent:
                 posterior_current=self.post_revision > 0 and self._post_steps == st.steps,
                 merge_rounds=self.merge_round[0], merge_seen=dict(self.merge_round[1]),
                 merge_held=dict(self.merge_round[2]), merge_due=list(self.merge_round[3]),
-                merge_cpu_s=round(self.merge_cpu_s, 4), adoptions=self.adoptions)
+                merge_cpu_s=round(self.merge_cpu_s, 4), adoptions=self.adoptions,
+                backlog_s=round(max(0.0, self.newest_input_stamp - self.stamp), 3)
+                if self.newest_input_stamp > -math.inf and self.stamp > 0 else 0.0)
         self.pub["stats"].put(msgs.encode(msg))
 
     # ----------------------------------------------------------------- merge
@@ -804,11 +809,32 @@ class Agent:
                 log.debug("close: %s", e)
 
 
+def _load_kernels(camera: bool) -> None:
+    """Load the compiled SEIF (and, with a camera, detector) kernels before the session opens:
+    from numba's cache that takes about 0.5 s of CPU per process, which the first filter step
+    would otherwise pay with its input queued behind it (a hundred agents starting together
+    spent their first 25 s of data on it). The launchers compile the cache once beforehand
+    (fleet.supervisor.warm_seif_kernels); a failure here only moves the cost to the first step."""
+    from . import seif_kernels
+
+    if not seif_kernels.AVAILABLE:
+        return
+    try:
+        seif_kernels.warm()
+        if camera:
+            from . import detect_kernels
+
+            detect_kernels.warm()
+    except Exception as e:  # noqa: BLE001 - the kernels compile again at the first step
+        log.debug("loading the kernels ahead failed: %s", e)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     cfg = fconfig.load(args.fleet)
     net = secure_net(cfg, args.fleet, args.identity or args.robot, net_from_args(agent_net(cfg), args.listen, args.connect))
     agent = Agent(cfg, args.robot, net, args.state_dir, args.checkpoint_s, merge=not args.no_merge)
+    _load_kernels(agent.camera_on)
     got: list[int] = []
 
     def on_signal(signum, _frame) -> None:

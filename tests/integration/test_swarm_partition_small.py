@@ -47,5 +47,8 @@ def test_partition_heals_without_restart_or_lost_map(tmp_path):
     assert out["agent_restarts"] == 0 and out["lost_maps"] == 0
     assert out["consensus_time_s"] is not None and out["consensus_time_s"] < 15.0
     assert out["merged_rmse_m_max"] < 0.2
+    # eight agents keep up with their input: their filters are within a few steps of the clock
+    lag = out["agent_lag_s"]
+    assert lag["median"] is not None and 0.0 <= lag["median"] <= lag["max"] < 5.0
     assert out["router_bytes_per_s"] > out["inter_host_bytes_per_s"] > 0
     assert not {ns for ns in _namespaces() if ns.startswith("mrs-sw-")} - before   # cleaned up
