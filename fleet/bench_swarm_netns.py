@@ -30,8 +30,8 @@ loopback, clients to router, plus the inter-host links), ``merged_rmse_m_max``,
 ``merge_cpu_s_per_agent_per_s`` (what the merge rounds took, ``slam.merge_cpu_budget``),
 ``cpu_s_per_s`` {``router``, ``source``, ``observer``} (CPU of the bench's other processes),
 ``agent_restarts``, ``lost_maps`` (agents whose own map ever shrank), ``agent_lag_s``
-{``median``, ``max``} (how far the agents' filters were behind their newest input, stats
-``backlog_s``), and with a partition
+{``median``, ``max``} (how many seconds the agents' filters were behind the sources when
+they stopped, from their last checkpoints), and with a partition
 ``partition`` {``cut_s``, ``heal_s``, ``reconsensus_s`` (seconds after the heal until every
 agent's merged map again holds every landmark anyone mapped), ``relinked_s`` (seconds after
 the heal until host 0 sees every agent's liveliness token again), ``merges_during_cut``}.
@@ -49,6 +49,8 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+
+import numpy as np
 
 from fleetlib import config, keys, msgs
 from fleetlib.errors import MessageError
@@ -283,9 +285,7 @@ def observe_main(argv: list[str]) -> int:
                     if time.monotonic() - recv_at.get(n, -1e9) < 3.0:
                         held_merges[n] = m.merges + m.adoptions   # the merged map just received is this one's
                     st["stats"][n] = {"merges": m.merges, "adoptions": m.adoptions, "bytes_exchanged": m.bytes_exchanged,
-                                      "landmarks": m.landmarks, "steps": m.steps, "merge_cpu_s": m.merge_cpu_s,
-                                      # how far the agent's filter is behind its newest input
-                                      "lag_s": m.backlog_s}
+                                      "landmarks": m.landmarks, "steps": m.steps, "merge_cpu_s": m.merge_cpu_s}
 
     def on_clock(sample):
         m = dec(sample.payload.to_bytes(), msgs.Clock)
@@ -352,12 +352,23 @@ class ObserverReader:
             return self.lines[-1] if self.lines else None
 
 
-def _lag_summary(stats: dict) -> dict:
-    """{median, max}: how many simulated seconds the agents' filters were behind their newest
-    input, in their last stats (an agent short of CPU steps on old input: its map is an old map)."""
-    lags = sorted(v["lag_s"] for v in stats.values() if v.get("lag_s") is not None)
+def _lag_summary(state_dir: Path, names: list[str], t_end: float | None) -> dict:
+    """{median, max}: how many simulated seconds the agents' filters were behind the sources
+    when they stopped, from the agents' last checkpoints (the stamp of each filter's last
+    step). An agent short of CPU steps on old input, and its map is an old map. Neither the
+    agents' stats nor host 0's observer can tell: on a saturated machine the input waits in
+    Zenoh before it reaches an agent, and the observer hears everything late by as much."""
+    from robot_agent import checkpoint
+
+    lags = []
+    for n in names:
+        d = checkpoint.load(state_dir / n / "checkpoint.npz") or {}
+        last = d.get("core.last_stamp")
+        if t_end is not None and last is not None and np.isfinite(float(np.asarray(last).ravel()[0])):
+            lags.append(round(max(0.0, t_end - float(np.asarray(last).ravel()[0])), 1))
     if not lags:
         return {"median": None, "max": None}
+    lags.sort()
     return {"median": lags[len(lags) // 2], "max": lags[-1]}
 
 
@@ -432,6 +443,7 @@ def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | No
     env = {"PYTHONPATH": os.environ.get("PYTHONPATH", "")} if os.environ.get("PYTHONPATH") else None
     tag = f"{os.getpid() % 100000}"
     sup = Supervisor()
+    t0: float | None = None            # the sources' clock origin (Unix time), once they start
     observers: list[ObserverReader] = []
     obs_procs: list[subprocess.Popen] = []
     with Hosts(args.hosts, tag) as hosts:
@@ -548,6 +560,7 @@ def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | No
             restarts = sum(sup.children[f"agent-{n}"].restarts for n in names)
         finally:
             sup.stopping = True
+            t_end = time.time() - t0 if t0 is not None else None    # the sources' last instant, about
             sup.stop([c for c in sup.children if c.startswith("source")], grace_s=5.0)
             sup.stop([c for c in sup.children if c.startswith("agent")], grace_s=10.0)
             sup.stop([c for c in sup.children if c.startswith("router")], grace_s=5.0)
@@ -588,7 +601,7 @@ def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | No
                                for n in names if n not in final["merged"]},
         "merges_per_agent": round(sum(s.get("merges", 0) for s in final["stats"].values()) / args.agents, 2),
         # peers' fresher consensus maps taken, re-expressed, while a round waited for the budget
-        "agent_lag_s": _lag_summary(final["stats"]),
+        "agent_lag_s": _lag_summary(rd / "state", names, t_end),
         "adoptions_per_agent": round(sum(s.get("adoptions", 0) for s in final["stats"].values()) / args.agents, 2),
         "cpu_s_per_agent_per_s": round(sum(cpu1[n] - cpu0[n] for n in names) / args.agents / wall, 4),
         "merge_cpu_s_per_agent_per_s": round(sum(s.get("merge_cpu_s", 0.0) for s in final["stats"].values())
