@@ -686,8 +686,7 @@ class Agent:
                     return False
                 self._merged_bytes, self._merged_versions = out, dict(got.versions)
                 self._merged_at, self._merged_adopted = time.monotonic(), True
-            self.merged_with = list(got.merged_with)
-            with self.lock:
+                self.merged_with = list(got.merged_with)
                 self.tracker.set_links({nm: np.asarray(T, dtype=float) for nm, T in got.T_self_peer.items()})
                 self.adoptions += 1
             self.pub["merged"].put(out)
