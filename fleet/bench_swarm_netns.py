@@ -560,7 +560,7 @@ def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | No
             restarts = sum(sup.children[f"agent-{n}"].restarts for n in names)
         finally:
             sup.stopping = True
-            t_end = time.time() - t0 if t0 is not None else None    # the sources' last instant, about
+            t_end = time.time() - t0 if t0 is not None else None    # the sources' clock as they stop
             sup.stop([c for c in sup.children if c.startswith("source")], grace_s=5.0)
             sup.stop([c for c in sup.children if c.startswith("agent")], grace_s=10.0)
             sup.stop([c for c in sup.children if c.startswith("router")], grace_s=5.0)
@@ -601,8 +601,8 @@ def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | No
                                for n in names if n not in final["merged"]},
         "merges_per_agent": round(sum(s.get("merges", 0) for s in final["stats"].values()) / args.agents, 2),
         # peers' fresher consensus maps taken, re-expressed, while a round waited for the budget
-        "agent_lag_s": _lag_summary(rd / "state", names, t_end),
         "adoptions_per_agent": round(sum(s.get("adoptions", 0) for s in final["stats"].values()) / args.agents, 2),
+        "agent_lag_s": _lag_summary(rd / "state", names, t_end),
         "cpu_s_per_agent_per_s": round(sum(cpu1[n] - cpu0[n] for n in names) / args.agents / wall, 4),
         "merge_cpu_s_per_agent_per_s": round(sum(s.get("merge_cpu_s", 0.0) for s in final["stats"].values())
                                              / max(1, len(final["stats"])) / sim_s, 4),
