@@ -26,7 +26,11 @@ system time of each process and, for the simulator, of its render workers):
   second: everything published on their keys (detections, pose, map, merged, landmarks,
   stats, cmd_vel, frame_ack) plus the posteriors they pulled from each other (AgentStats
   bytes_exchanged counts each transfer at both ends: halved);
-- ``merges_per_agent``: AgentStats.merges at the end, mean over agents;
+- ``merges_per_agent``: AgentStats.merges at the end, mean over agents (consensus maps the agent
+  computed); ``adoptions_per_agent`` and ``turns_left_per_agent``: the peers' consensus maps it
+  took instead, and the rounds it left to the member whose turn it was (``slam.merge_turns``);
+  ``merge_cpu_s_per_agent_per_sim_s``: the CPU its merge rounds took (AgentStats.merge_cpu_s),
+  part of ``cpu_s_per_agent_per_sim_s``;
 - ``consensus_time_s``: the first simulated time at which every robot's merged map holds
   every landmark mapped by anyone (``consensus_landmarks``: the landmarks in any robot's
   own map by the end of the window); None when some robot's merged map never does;
@@ -186,7 +190,10 @@ class Observer:
                     "exchanged": {n: s.bytes_exchanged for n, s in self.stats.items()},
                     "steps": {n: s.steps for n, s in self.stats.items()},
                     "steps_stamp": {n: s.stamp for n, s in self.stats.items()},
-                    "merges": {n: s.merges for n, s in self.stats.items()}}
+                    "merges": {n: s.merges for n, s in self.stats.items()},
+                    "merge_cpu": {n: s.merge_cpu_s for n, s in self.stats.items()},
+                    "adoptions": {n: s.adoptions for n, s in self.stats.items()},
+                    "turns_left": {n: s.turns_left for n, s in self.stats.items()}}
 
     def close(self) -> None:
         for s in self._subs:
@@ -229,7 +236,7 @@ def _rmse_max(cfg: config.FleetCfg, merged: dict[str, msgs.Merged]) -> float | N
 
 def run_case(n: int, *, duration_s: float, warmup_s: float, workdir: Path, lockstep: bool = False,
              landmarks: int | None = None, seed: int = 7, agent_timeout_s: float = 120.0,
-             agent_args: tuple[str, ...] = (), camera_hz: float | None = None) -> dict:
+             agent_args: tuple[str, ...] = (), camera_hz: float | None = None, merge_turns: bool = True) -> dict:
     fleet = workdir / f"field{n}.toml"
     new_args = ["-n", str(n), "--world", "field", "--behavior", "wander", "--seed", str(seed),
                 "--duration", str(duration_s), "-o", str(fleet), "--force"]
@@ -239,6 +246,12 @@ def run_case(n: int, *, duration_s: float, warmup_s: float, workdir: Path, locks
         new_args += ["--camera-hz", str(camera_hz)]
     if fleet_new.new_main(new_args) != 0:
         raise RuntimeError(f"fleet new {' '.join(new_args)} failed")
+    if not merge_turns:
+        text = fleet.read_text()
+        if "[slam]\n" not in text:
+            raise RuntimeError(f"{fleet}: fleet new wrote no [slam] table")
+        fleet.write_text(text.replace("[slam]\n", "[slam]\nmerge_turns = false              # fleet bench fleet "
+                                                   "--merge-turns off: every robot computes every round\n", 1))
     cfg = config.load(fleet)
     names = [r.name for r in cfg.robots]
     rd = workdir / f"run{n}"
@@ -327,6 +340,11 @@ def run_case(n: int, *, duration_s: float, warmup_s: float, workdir: Path, locks
         "bus_bytes_per_agent_per_s": round((pub + pulled) / n / sim_s, 1),
         "posterior_bytes_per_agent_per_s": round(pulled / n / sim_s, 1),
         "merges_per_agent": round(sum(s1["merges"].get(nm, 0) for nm in names) / n, 2),
+        "adoptions_per_agent": round(sum(s1["adoptions"].get(nm, 0) for nm in names) / n, 2),
+        "turns_left_per_agent": round(sum(s1["turns_left"].get(nm, 0) for nm in names) / n, 2),
+        "merge_turns": merge_turns,
+        "merge_cpu_s_per_agent_per_sim_s": round(sum(s1["merge_cpu"].get(nm, 0.0) - s0["merge_cpu"].get(nm, 0.0)
+                                                     for nm in names) / n / sim_s, 4),
         "consensus_time_s": None if consensus_s is None else round(consensus_s, 2),
         "consensus_landmarks": consensus_n,
         "merged_rmse_m_max": _rmse_max(cfg, obs.merged),
@@ -353,6 +371,9 @@ def run(argv: list[str] | None = None) -> dict:
                     help="camera rate (default: a field's, 5 Hz; see fleet new --camera-hz)")
     ap.add_argument("--agent-arg", action="append", default=[], metavar="ARG",
                     help="extra argument for every `fleet agent` (repeatable), e.g. --agent-arg=--no-merge")
+    ap.add_argument("--merge-turns", choices=("on", "off"), default="on",
+                    help="slam.merge_turns of the generated fleets (default on; off: every robot computes every "
+                         "merge round, for a side-by-side comparison)")
     ap.add_argument("--keep", default=None, metavar="DIR", help="keep the fleet files and logs in DIR")
     ap.add_argument("--json", action="store_true", help="accepted for `fleet bench fleet --json`")
     args = ap.parse_args(argv)
@@ -367,7 +388,7 @@ def run(argv: list[str] | None = None) -> dict:
             _progress(f"{n} robots, {args.duration:g} s simulated ({'lockstep' if args.lockstep else 'paced'})")
             c = run_case(n, duration_s=args.duration, warmup_s=args.warmup, workdir=work, lockstep=args.lockstep,
                          landmarks=args.landmarks, seed=args.seed, agent_args=tuple(args.agent_arg),
-                         camera_hz=args.camera_hz)
+                         camera_hz=args.camera_hz, merge_turns=args.merge_turns == "on")
             _progress(f"{n} robots: rtf {c['real_time_factor']}, cpu/agent/sim-s {c['cpu_s_per_agent_per_sim_s']}, "
                       f"collisions {({k: v for k, v in c['collisions'].items() if k != 'events'})}, consensus {c['consensus_time_s']} s")
             cases.append(c)

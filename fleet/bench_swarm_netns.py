@@ -77,7 +77,7 @@ def _progress(msg: str) -> None:
 
 def swarm_fleet(n_agents: int, hosts: int, n_landmarks: int, *, seed: int = 7, duration_s: float = 120.0,
                 spacing_m: float = 1.2, merge_cores: float = MERGE_CORES, odom_hz: float = ODOM_HZ,
-                detections_hz: float = DETECTIONS_HZ) -> tuple[str, dict[str, int]]:
+                detections_hz: float = DETECTIONS_HZ, merge_turns: bool = True) -> tuple[str, dict[str, int]]:
     """A field for ``n_agents`` camera-less robots (Zenoh clients) and each robot's host."""
     poses = fleet_new.layout_poses(n_agents, "grid", spacing_m)
     half = worldgen.field_half_extent(n_agents, n_landmarks, poses)
@@ -99,6 +99,8 @@ def swarm_fleet(n_agents: int, hosts: int, n_landmarks: int, *, seed: int = 7, d
     budget = min(0.1, merge_cores / n_agents)
     text = text.replace("[slam]\n", f"[slam]\nmerge_cpu_budget = {budget:.4g}        # {n_agents} agents share "
                                     f"{merge_cores:g} of a core for merging\n", 1)
+    if not merge_turns:
+        text = text.replace("[slam]\n", "[slam]\nmerge_turns = false              # every robot computes every round\n", 1)
     config.loads(text)
     return text, host_of
 
@@ -284,7 +286,8 @@ def observe_main(argv: list[str]) -> int:
                 with lock:
                     if time.monotonic() - recv_at.get(n, -1e9) < 3.0:
                         held_merges[n] = m.merges + m.adoptions   # the merged map just received is this one's
-                    st["stats"][n] = {"merges": m.merges, "adoptions": m.adoptions, "bytes_exchanged": m.bytes_exchanged,
+                    st["stats"][n] = {"merges": m.merges, "adoptions": m.adoptions, "turns_left": m.turns_left,
+                                      "bytes_exchanged": m.bytes_exchanged,
                                       "landmarks": m.landmarks, "steps": m.steps, "merge_cpu_s": m.merge_cpu_s}
 
     def on_clock(sample):
@@ -403,6 +406,8 @@ def run(argv: list[str] | None = None) -> dict:
     ap.add_argument("--merge-cores", type=float, default=MERGE_CORES, metavar="C",
                     help=f"cores all agents' merge rounds may take together (slam.merge_cpu_budget = C / agents, "
                          f"at most 0.1 each; default {MERGE_CORES:g})")
+    ap.add_argument("--merge-turns", choices=("on", "off"), default="on",
+                    help="slam.merge_turns (default on; off: every agent computes every merge round)")
     ap.add_argument("--odom-hz", type=float, default=ODOM_HZ, metavar="HZ",
                     help=f"each robot's odometry rate (default {ODOM_HZ:g})")
     ap.add_argument("--detections-hz", type=float, default=DETECTIONS_HZ, metavar="HZ",
@@ -432,7 +437,7 @@ def run(argv: list[str] | None = None) -> dict:
 def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | None) -> dict:
     text, host_of = swarm_fleet(args.agents, args.hosts, n_landmarks, seed=args.seed, duration_s=args.duration,
                                   merge_cores=args.merge_cores, odom_hz=args.odom_hz,
-                                  detections_hz=args.detections_hz)
+                                  detections_hz=args.detections_hz, merge_turns=args.merge_turns == "on")
     fleet = work / "swarm.toml"
     fleet.write_text(text)
     cfg = config.load(fleet)
@@ -602,6 +607,9 @@ def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | No
         "merges_per_agent": round(sum(s.get("merges", 0) for s in final["stats"].values()) / args.agents, 2),
         # peers' fresher consensus maps taken, re-expressed, while a round waited for the budget
         "adoptions_per_agent": round(sum(s.get("adoptions", 0) for s in final["stats"].values()) / args.agents, 2),
+        # merge rounds left to the member whose turn it was (slam.merge_turns)
+        "turns_left_per_agent": round(sum(s.get("turns_left", 0) for s in final["stats"].values()) / args.agents, 2),
+        "merge_turns": args.merge_turns == "on",
         "agent_lag_s": _lag_summary(rd / "state", names, t_end),
         "cpu_s_per_agent_per_s": round(sum(cpu1[n] - cpu0[n] for n in names) / args.agents / wall, 4),
         "merge_cpu_s_per_agent_per_s": round(sum(s.get("merge_cpu_s", 0.0) for s in final["stats"].values())

@@ -82,3 +82,7 @@ ADOPT_CHECK_S = 5.0
 # sim/status (SimStatus.contact_events) carries the first this many contact events of a run,
 # each with the true pose and driven twist of the robots in it (fleet bench fleet reports them).
 CONTACT_EVENTS_IN_STATUS = 20
+# Merge turns (slam.merge_turns, merger.exchange.turn_of): in a group of at least this many
+# robots mapping in their own frames, one member computes each round and the others adopt its
+# consensus; two robots both compute every round (it costs little, and neither waits for the other).
+MERGE_TURNS_MIN_GROUP = 3

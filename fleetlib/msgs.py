@@ -135,6 +135,7 @@ class AgentStats(Msg, kw_only=True):
     merge_due: list[str] = []           # last round: linked peers whose announced revision it does not hold
     merge_cpu_s: float = 0.0            # CPU seconds spent in merge rounds so far (slam.merge_cpu_budget)
     adoptions: int = 0                  # peers' fresher consensus maps taken instead of a round (merger.fusion.adopt_merged)
+    turns_left: int = 0                 # merge rounds left to the member whose turn it was (slam.merge_turns)
     backlog_s: float = 0.0              # the newest input received minus the filter's last step, simulated seconds
 
 

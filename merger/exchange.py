@@ -19,16 +19,30 @@ version (merger.consensus.Merger caches marginals per version and the whole resu
 of versions), the fused map rebuilt from local posteriors only (the local SEIF never absorbs
 a peer's information, so nothing is counted twice, and re-merging the same set is a no-op).
 
+Turns (``slam.merge_turns``): every robot that holds the same posteriors computes the same
+consensus, so in a group of at least ``MERGE_TURNS_MIN_GROUP`` robots in their own start frames
+the rounds are taken in turn. Round k (``floor(stamp / merge_period_s)`` of the shared simulated
+clock) is computed by ``turn_of(group, k)``, the member whose hash of (name, k) is smallest, a
+different member every round; the others take its consensus re-expressed in their frames
+(merger.fusion.adopt_merged) when it announces it. ``group`` is the agent's own view: the peers
+linked to it (as ``peers_to_pull``) that announce revisions and map in their own frames. Views
+that differ (a peer just heard) make two members compute, or none; an agent that obtained no
+new consensus for ``merge_refresh_s`` computes its own round whatever the turn (a silent turn
+holder: crashed, partitioned away), and at a run's end (the clock stands still) every agent
+computes its own.
+
 Robot-to-robot sightings are not used for merging (merger.consensus docstring): every robot
 must reach the same result from the same set of posteriors.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
 from dataclasses import dataclass, field
 
 from fleetlib.constants import (
+    MERGE_TURNS_MIN_GROUP,
     LANDMARKS_ANNOUNCE_PER_PEER_S,
     LANDMARKS_ANNOUNCE_S,
     QUERY_TIMEOUT_PER_PEER_S,
@@ -63,12 +77,29 @@ def stats_period_s(n_peers: int) -> float:
     return max(STATS_PERIOD_S, STATS_PERIOD_PER_PEER_S * max(0, int(n_peers)))
 
 
+def turn_of(group, round_index: int) -> str:
+    """The member of ``group`` (robot names) whose turn it is to compute merge round
+    ``round_index``: the smallest 64-bit BLAKE2b digest of ``name NUL round_index``, so every
+    agent with the same view names the same member, and the turn moves to a member drawn afresh
+    each round (each computes about one round in len(group))."""
+    members = sorted(set(group))
+    if not members:
+        raise ValueError("an empty group has no turn")
+    return min(members, key=lambda nm: hashlib.blake2b(f"{nm}\0{int(round_index)}".encode(), digest_size=8).digest())
+
+
+def round_index(stamp: float, period_s: float) -> int:
+    """The merge round a simulated instant falls in: rounds are the periods of the shared clock."""
+    return int(stamp // period_s) if period_s > 0 else int(stamp * 1e6)
+
+
 @dataclass
 class PeerState:
     ids: set = field(default_factory=set)
     version: int = -1           # correspondence list version
     revision: int = -1          # announced posterior version (-1: not announced)
     fused: int = -1             # announced sum of the versions its merged map fused (-1: none)
+    heard_at: float = -1e9      # when its last announcement arrived (the caller's clock)
     frame: str = ""
     pulled_revision: int = -2
     pulled_version: int = -2
@@ -105,10 +136,11 @@ class PeerBook:
 
     # ------------------------------------------------------------------ inputs
     def on_landmarks(self, peer: str, ids, version: int, frame: str = "", revision: int | None = None,
-                     fused: int = -1) -> None:
+                     fused: int = -1, now: float = 0.0) -> None:
         if peer == self.self_name:
             return
         st = self.peer(peer)
+        st.heard_at = float(now)
         st.ids, st.version, st.frame = {int(i) for i in ids}, int(version), frame
         st.revision = -1 if revision is None else int(revision)
         st.fused = int(fused)
@@ -157,6 +189,24 @@ class PeerBook:
             if due:
                 out.append(name)
         return out
+
+    def group(self, own_ids, own_frame: str, now: float) -> list[str]:
+        """The robots this agent takes merge turns with, itself included, sorted: the peers
+        linked to it (``peers_to_pull``'s rule) that announce revisions, map in their own start
+        frames like it, and were heard within three announcement periods (a crashed peer, or one
+        behind a cut link, leaves the turns). Empty when turns do not apply: a world-frame agent
+        (known start poses: every robot computes its own, merger.fusion.adopt_merged), or fewer
+        than MERGE_TURNS_MIN_GROUP members."""
+        if own_frame == "world":
+            return []
+        own = {int(i) for i in own_ids}
+        heard = now - 3.0 * announce_period_s(len(self.peers))
+        out = [self.self_name]
+        for name, st in sorted(self.peers.items()):
+            if (st.ids and st.revision >= 0 and st.frame != "world" and st.heard_at >= heard
+                    and self._linked(name, st, own, own_frame)):
+                out.append(name)
+        return sorted(out) if len(out) >= MERGE_TURNS_MIN_GROUP else []
 
     def outstanding(self, own_ids, own_frame: str = "") -> tuple[dict[str, int], list[str]]:
         """(the posterior revision each peer announced, the linked peers whose announced

@@ -60,7 +60,7 @@ from fleetlib.errors import BusError, ConfigError, MergeError, MessageError
 from fleetlib.security import secure_net
 
 from merger import packed
-from merger.exchange import announce_period_s, pull_timeout_s, stats_period_s
+from merger.exchange import announce_period_s, pull_timeout_s, round_index, stats_period_s, turn_of
 from merger.posterior import LocalPosterior
 from merger.posterior import to_msg as posterior_msg
 
@@ -123,6 +123,7 @@ class Agent:
         self.state_dir = Path(state_dir) if state_dir else None
         self.checkpoint_s = checkpoint_s
         self.merge_enabled = merge
+        self.turns = merge and bool(slam.merge_turns) and not self.known   # merger.exchange, "Turns"
         self.restored = False
         self.drops = DropCounter()
         self.lock = threading.RLock()
@@ -166,7 +167,12 @@ class Agent:
         self._merged_versions: dict[str, int] = {}    # the posterior versions it fused (computed or adopted)
         self._merged_at = -math.inf                   # wall time of the last new merged map (computed or adopted)
         self._merged_adopted = False                  # the latest merged map is a peer's consensus
+        self._merged_stamp = -math.inf                # simulated time of the last new merged map (turns' fallback)
+        self._announce_now = False                    # a computed consensus: announce its `fused` at once
+        self._group_since: float | None = None        # simulated time the agent first had a group to take turns in
+        self._adopt_tried: tuple[int, str] | None = None   # the last (fused, peer) announcement queried
         self.adoptions = 0
+        self.turns_left = 0
         self.pub: dict = {}
         self.token = None
         # bookkeeping of the publishing and merging loops
@@ -275,8 +281,8 @@ class Agent:
                                  [(d.robot, d.range, d.bearing) for d in m.detections if d.robot is not None],
                                  m.map_from_odom, m.map_frame)
 
-        on_peer_landmarks = from_peer(dec_lm, lambda peer, m: self.peers.on_landmarks(peer, m.ids, m.version, m.frame,
-                                                                                     m.revision, m.fused))
+        on_peer_landmarks = from_peer(dec_lm, lambda peer, m: self.peers.on_landmarks(
+            peer, m.ids, m.version, m.frame, m.revision, m.fused, now=time.monotonic()))
         on_peer_detections = from_peer(dec_det, sightings_of_self)
 
         def on_query(query):
@@ -442,7 +448,9 @@ class Agent:
         # a swarm these messages are the traffic that grows with the fleet (N agents: N-1 each);
         # the period grows with the peers heard, so each agent receives a bounded rate of them
         period = announce_period_s(len(self.peers.peers))
-        if lm_msg.version != self.published_version or time.monotonic() - self._lm_at >= period:
+        # (and a consensus this agent computed, at once: in turns, its peers adopt it on hearing it)
+        if lm_msg.version != self.published_version or self._announce_now or time.monotonic() - self._lm_at >= period:
+            self._announce_now = False
             self.pub["landmarks"].put(msgs.encode(lm_msg))
             self.published_version = lm_msg.version
             self._lm_at = time.monotonic()
@@ -489,7 +497,7 @@ class Agent:
                 posterior_current=self.post_revision > 0 and self._post_steps == st.steps,
                 merge_rounds=self.merge_round[0], merge_seen=dict(self.merge_round[1]),
                 merge_held=dict(self.merge_round[2]), merge_due=list(self.merge_round[3]),
-                merge_cpu_s=round(self.merge_cpu_s, 4), adoptions=self.adoptions,
+                merge_cpu_s=round(self.merge_cpu_s, 4), adoptions=self.adoptions, turns_left=self.turns_left,
                 backlog_s=round(max(0.0, self.newest_input_stamp - self.stamp), 3)
                 if self.newest_input_stamp > -math.inf and self.stamp > 0 else 0.0)
         self.pub["stats"].put(msgs.encode(msg))
@@ -499,20 +507,38 @@ class Agent:
         last_pub = -1e9
         period, refresh_s = float(self.cfg.slam.merge_period_s), float(self.cfg.slam.merge_refresh_s)
         budget = float(self.cfg.slam.merge_cpu_budget)
-        last_round = last_refresh = -math.inf
+        last_k: int | None = None
+        last_refresh = -math.inf
         not_before = -math.inf       # wall time: the CPU budget's wait after the last round
         while not self.stop_event.wait(0.5):
-            # a round every merge_period_s of simulated time, pulling the peers whose maps grew;
-            # every merge_refresh_s, and at every wait while the clock stands still, all news
+            # a round in every period of merge_period_s of simulated time (round k: stamps in
+            # [k, k + 1) periods, the same rounds for every agent on the shared clock), pulling
+            # the peers whose maps grew; every merge_refresh_s, and at every wait while the clock
+            # stands still, all news
             stamp_now = self.stamp
             # the clock stands still: no sensor message for IDLE_WALL_S (a run's end, a pause)
             idle = time.monotonic() - self.last_input_at >= IDLE_WALL_S
-            if not idle and stamp_now - last_round < period:
+            group = self._turn_group() if self.turns and not idle else []
+            if group:
+                if self._group_since is None:
+                    self._group_since = stamp_now     # the fallback's wait counts from here too
+                self._follow()
+            k = round_index(stamp_now, period)
+            if not idle and last_k is not None and k <= last_k:
                 continue
             if time.monotonic() < not_before:
                 continue
-            last_round = stamp_now
-            refresh = idle or stamp_now - last_refresh >= refresh_s
+            last_k = k
+            if group:
+                if turn_of(group, k) != self.name and stamp_now - max(self._merged_stamp, self._group_since) < refresh_s:
+                    self.turns_left += 1     # another member's turn: its consensus is adopted (_follow)
+                    if time.monotonic() - last_pub >= 2.0 and self._merged_bytes is not None:
+                        self.pub["merged"].put(self._merged_bytes)   # again, as a round does
+                        last_pub = time.monotonic()
+                    continue
+                refresh = True               # this agent's turn (or no new consensus for refresh_s): all news
+            else:
+                refresh = idle or stamp_now - last_refresh >= refresh_s
             if refresh:
                 last_refresh = stamp_now
             cpu0, started = time.thread_time(), time.monotonic()
@@ -628,12 +654,32 @@ class Agent:
                     self.tracker.set_links(fused.T_self_peer)
                     self._merged_bytes, self._merged_versions = data, dict(fused.versions)
                     self._merged_at, self._merged_adopted = time.monotonic(), False
+                    self._merged_stamp, self._announce_now = stamp, True
                 self.pub["merged"].put(data)
                 return now
         if now - last_pub >= 2.0 and self._merged_bytes is not None:
             self.pub["merged"].put(self._merged_bytes)   # again, the latest (computed or adopted)
             return now
         return last_pub
+
+    def _turn_group(self) -> list[str]:
+        with self.lock:
+            return self.peers.group(self.core.seif.ids, self.frame, time.monotonic()) if self.post_revision > 0 else []
+
+    def _follow(self) -> None:
+        """In turns: take the consensus a peer announces if it is fresher than this agent's
+        merged map (a member computed its turn), querying each announcement once."""
+        mine = sum(self._merged_versions.values()) if self._merged_versions else -1
+        with self.lock:
+            best = max(((st.fused, nm) for nm, st in self.peers.peers.items() if st.fused > mine), default=None)
+        if best is None or best == self._adopt_tried:
+            return
+        self._adopt_tried = best
+        try:
+            self._adopt_fresher()
+        except Exception as e:  # noqa: BLE001 - a Zenoh error must not stop the merge thread
+            if not self.stop_event.is_set():
+                log.debug("adopting a peer's consensus failed: %s", e)
 
     def _adopt_loop(self) -> None:
         """A large fleet's rounds are far apart (each fuses every posterior, within the CPU
@@ -686,6 +732,7 @@ class Agent:
                     return False
                 self._merged_bytes, self._merged_versions = out, dict(got.versions)
                 self._merged_at, self._merged_adopted = time.monotonic(), True
+                self._merged_stamp = self.stamp
                 self.merged_with = list(got.merged_with)
                 self.tracker.set_links({nm: np.asarray(T, dtype=float) for nm, T in got.T_self_peer.items()})
                 self.adoptions += 1

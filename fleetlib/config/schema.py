@@ -136,6 +136,11 @@ class SlamCfg(_Cfg):
     # the number of peers (100 maps: ~0.1 s); a robot with its own computer never reaches the
     # default, many agents sharing one machine (fleet bench swarm) set it lower
     merge_cpu_budget: float = 0.1
+    # take merge rounds in turn: in a group of three or more robots in their own start frames,
+    # round k of merge_period_s is computed by one member (a different one each round) and the
+    # others adopt its consensus re-expressed in their frames (merger.exchange, "Turns");
+    # false: every robot computes every round
+    merge_turns: bool = True
 
 
 class NetworkCfg(_Cfg):
