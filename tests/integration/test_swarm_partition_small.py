@@ -47,6 +47,11 @@ def test_partition_heals_without_restart_or_lost_map(tmp_path):
     assert out["agent_restarts"] == 0 and out["lost_maps"] == 0
     assert out["consensus_time_s"] is not None and out["consensus_time_s"] < 15.0
     assert out["merged_rmse_m_max"] < 0.2
+    # merge turns (slam.merge_turns): each round one member computes and the others adopt its
+    # consensus, so every agent left rounds to others and took more maps than it computed (all
+    # eight computing every round: about 21 merges each and no adoption)
+    assert out["merge_turns"] is True and out["turns_left_per_agent"] > 0
+    assert out["adoptions_per_agent"] >= 2 and out["merges_per_agent"] < out["adoptions_per_agent"]
     # eight agents keep up with their input: their filters are within a few steps of the clock
     lag = out["agent_lag_s"]
     assert lag["median"] is not None and 0.0 <= lag["median"] <= lag["max"] < 5.0
