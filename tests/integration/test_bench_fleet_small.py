@@ -14,7 +14,8 @@ import pytest
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 KEYS = {"robots", "real_time_factor", "cpu_s_per_agent_per_sim_s", "cpu_s_sim_per_sim_s", "bus_bytes_per_agent_per_s",
-        "merges_per_agent", "consensus_time_s", "merged_rmse_m_max", "collisions"}
+        "merges_per_agent", "adoptions_per_agent", "turns_left_per_agent", "merge_cpu_s_per_agent_per_sim_s",
+        "consensus_time_s", "merged_rmse_m_max", "collisions"}
 
 
 @pytest.mark.slow
@@ -40,7 +41,11 @@ def test_bench_fleet_three_robots(tmp_path):
     assert 0.005 < case["cpu_s_per_agent_per_sim_s"] < 1.0 and 0.01 < case["cpu_s_sim_per_sim_s"] < 1.0
     # each agent publishes at least its pose and detections at the 10 Hz camera rate
     assert 1000 < case["bus_bytes_per_agent_per_s"] < 200_000
-    assert case["merges_per_agent"] >= 3 and case["merged_maps"] == 3
+    # three robots take merge turns (slam.merge_turns): each computes some rounds and adopts the others'
+    assert case["merge_turns"] is True and case["merged_maps"] == 3
+    assert case["merges_per_agent"] >= 1 and case["adoptions_per_agent"] >= 1 and case["turns_left_per_agent"] >= 1
+    assert case["merges_per_agent"] + case["adoptions_per_agent"] >= 3
+    assert 0.0 < case["merge_cpu_s_per_agent_per_sim_s"] < case["cpu_s_per_agent_per_sim_s"]
     assert case["consensus_landmarks"] >= 4 and case["consensus_time_s"] is not None
     assert 2.0 < case["consensus_time_s"] <= 30.5
     assert case["merged_rmse_m_max"] < 0.2
