@@ -28,7 +28,9 @@ different member every round; the others take its consensus re-expressed in thei
 linked to it (as ``peers_to_pull``) that announce revisions and map in their own frames. Views
 that differ (a peer just heard) make two members compute, or none; an agent that obtained no
 new consensus for ``merge_refresh_s`` computes its own round whatever the turn (a silent turn
-holder: crashed, partitioned away), and at a run's end (the clock stands still) every agent
+holder: crashed, partitioned away). For a period after its view changed (a member joined or
+left), an agent also computes the rounds its previous view names it for, since peers that have
+not heard of the change yet name that member. At a run's end (the clock stands still) every agent
 computes its own.
 
 Robot-to-robot sightings are not used for merging (merger.consensus docstring): every robot
@@ -39,6 +41,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import math
 from dataclasses import dataclass, field
 
 from fleetlib.constants import (
@@ -86,6 +89,19 @@ def turn_of(group, round_index: int) -> str:
     if not members:
         raise ValueError("an empty group has no turn")
     return min(members, key=lambda nm: hashlib.blake2b(f"{nm}\0{int(round_index)}".encode(), digest_size=8).digest())
+
+
+def my_turn(group, round_idx: int, self_name: str, stamp: float, since: float, refresh_s: float,
+            previous=(), changed_at: float = -math.inf, period_s: float = 0.0) -> bool:
+    """Whether ``self_name`` computes round ``round_idx`` itself: no turns (an empty group); its
+    turn in its view of the group; its turn in its ``previous`` view, when the view changed within
+    the last period (``changed_at``: a member joined or left, and the peers that have not heard
+    of it yet still name the previous view's member); or no new consensus since ``since`` (its
+    last new merged map, or when it first had a group) for ``refresh_s`` simulated seconds (the
+    member whose turn it was is silent)."""
+    if not group or turn_of(group, round_idx) == self_name or stamp - since >= refresh_s:
+        return True
+    return bool(previous) and stamp - changed_at < period_s and turn_of(previous, round_idx) == self_name
 
 
 def round_index(stamp: float, period_s: float) -> int:

@@ -60,7 +60,7 @@ from fleetlib.errors import BusError, ConfigError, MergeError, MessageError
 from fleetlib.security import secure_net
 
 from merger import packed
-from merger.exchange import announce_period_s, pull_timeout_s, round_index, stats_period_s, turn_of
+from merger.exchange import announce_period_s, my_turn, pull_timeout_s, round_index, stats_period_s
 from merger.posterior import LocalPosterior
 from merger.posterior import to_msg as posterior_msg
 
@@ -170,6 +170,9 @@ class Agent:
         self._merged_stamp = -math.inf                # simulated time of the last new merged map (turns' fallback)
         self._announce_now = False                    # a computed consensus: announce its `fused` at once
         self._group_since: float | None = None        # simulated time the agent first had a group to take turns in
+        self._group_view: list[str] = []              # that group as last seen, the one before, and when it changed
+        self._group_prev: list[str] = []
+        self._group_changed_at = -math.inf
         self._adopt_tried: tuple[int, str] | None = None   # the last (fused, peer) announcement queried
         self.adoptions = 0
         self.turns_left = 0
@@ -522,6 +525,8 @@ class Agent:
             if group:
                 if self._group_since is None:
                     self._group_since = stamp_now     # the fallback's wait counts from here too
+                if group != self._group_view:
+                    self._group_prev, self._group_view, self._group_changed_at = self._group_view, group, stamp_now
                 self._follow()
             k = round_index(stamp_now, period)
             if not idle and last_k is not None and k <= last_k:
@@ -530,7 +535,8 @@ class Agent:
                 continue
             last_k = k
             if group:
-                if turn_of(group, k) != self.name and stamp_now - max(self._merged_stamp, self._group_since) < refresh_s:
+                if not my_turn(group, k, self.name, stamp_now, max(self._merged_stamp, self._group_since), refresh_s,
+                               self._group_prev, self._group_changed_at, period):
                     self.turns_left += 1     # another member's turn: its consensus is adopted (_follow)
                     if time.monotonic() - last_pub >= 2.0 and self._merged_bytes is not None:
                         self.pub["merged"].put(self._merged_bytes)   # again, as a round does

@@ -7,7 +7,7 @@ import collections
 import pytest
 
 from fleetlib.constants import MERGE_TURNS_MIN_GROUP
-from merger.exchange import PeerBook, round_index, turn_of
+from merger.exchange import PeerBook, my_turn, round_index, turn_of
 
 NAMES = [f"r{k:02d}" for k in range(20)]
 
@@ -77,3 +77,29 @@ def test_turns_need_a_group_of_three():
     assert b.group([1, 2], "me/start", 0.0) == []             # two robots: both compute every round
     b.on_landmarks("b", [1, 2], 1, "b/start", revision=1, now=0.0)
     assert b.group([1, 2], "me/start", 0.0) == ["a", "b", "me"]
+
+
+def test_an_agent_computes_its_own_turns_and_after_a_silent_turn_holder():
+    group = ["a", "b", "c"]
+    mine = [k for k in range(60) if turn_of(group, k) == "a"]
+    assert 5 < len(mine) < 40
+    for k in range(60):
+        t = 2.0 * k
+        # a new consensus 1 s ago: a computes exactly its own turns
+        assert my_turn(group, k, "a", t, t - 1.0, 10.0) == (k in mine)
+        # none for merge_refresh_s (the member whose turn it was is silent): every round
+        assert my_turn(group, k, "a", t, t - 10.0, 10.0)
+        assert my_turn([], k, "a", t, t, 10.0)                  # no turns: every round
+        # for a period after the view changed (d joined), also the turns the previous view gave it
+        new = group + ["d"]
+        before = turn_of(group, k) == "a"
+        now = turn_of(new, k) == "a"
+        assert my_turn(new, k, "a", t, t - 1.0, 10.0, group, changed_at=t - 1.9, period_s=2.0) == (before or now)
+        assert my_turn(new, k, "a", t, t - 1.0, 10.0, group, changed_at=t - 2.0, period_s=2.0) == now
+    # whichever of the two views a peer holds, the member it names computes
+    for k in range(200):
+        computing = {m for m in group + ["d"]
+                     if my_turn(group + ["d"] if m != "c" else group, k, m, 0.0, -1.0, 10.0,
+                                group if m != "c" else [], changed_at=-0.5, period_s=2.0)}
+        assert turn_of(group, k) in computing or turn_of(group + ["d"], k) in computing
+        assert len(computing) <= 2
