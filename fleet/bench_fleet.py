@@ -28,7 +28,8 @@ system time of each process and, for the simulator, of its render workers):
   bytes_exchanged counts each transfer at both ends: halved);
 - ``merges_per_agent``: AgentStats.merges at the end, mean over agents (consensus maps the agent
   computed); ``adoptions_per_agent`` and ``turns_left_per_agent``: the peers' consensus maps it
-  took instead, and the rounds it left to the member whose turn it was (``slam.merge_turns``);
+  took instead (``views_adopted_per_agent``: of those, the computing member's exact view of the
+  robot), and the rounds it left to the member whose turn it was (``slam.merge_turns``);
   ``merge_cpu_s_per_agent_per_sim_s``: the CPU its merge rounds took (AgentStats.merge_cpu_s),
   part of ``cpu_s_per_agent_per_sim_s``;
 - ``consensus_time_s``: the first simulated time at which every robot's merged map holds
@@ -193,7 +194,8 @@ class Observer:
                     "merges": {n: s.merges for n, s in self.stats.items()},
                     "merge_cpu": {n: s.merge_cpu_s for n, s in self.stats.items()},
                     "adoptions": {n: s.adoptions for n, s in self.stats.items()},
-                    "turns_left": {n: s.turns_left for n, s in self.stats.items()}}
+                    "turns_left": {n: s.turns_left for n, s in self.stats.items()},
+                    "views_adopted": {n: s.views_adopted for n, s in self.stats.items()}}
 
     def close(self) -> None:
         for s in self._subs:
@@ -342,6 +344,7 @@ def run_case(n: int, *, duration_s: float, warmup_s: float, workdir: Path, locks
         "merges_per_agent": round(sum(s1["merges"].get(nm, 0) for nm in names) / n, 2),
         "adoptions_per_agent": round(sum(s1["adoptions"].get(nm, 0) for nm in names) / n, 2),
         "turns_left_per_agent": round(sum(s1["turns_left"].get(nm, 0) for nm in names) / n, 2),
+        "views_adopted_per_agent": round(sum(s1["views_adopted"].get(nm, 0) for nm in names) / n, 2),
         "merge_turns": merge_turns,
         "merge_cpu_s_per_agent_per_sim_s": round(sum(s1["merge_cpu"].get(nm, 0.0) - s0["merge_cpu"].get(nm, 0.0)
                                                      for nm in names) / n / sim_s, 4),

@@ -287,6 +287,7 @@ def observe_main(argv: list[str]) -> int:
                     if time.monotonic() - recv_at.get(n, -1e9) < 3.0:
                         held_merges[n] = m.merges + m.adoptions   # the merged map just received is this one's
                     st["stats"][n] = {"merges": m.merges, "adoptions": m.adoptions, "turns_left": m.turns_left,
+                                      "views_adopted": m.views_adopted,
                                       "bytes_exchanged": m.bytes_exchanged,
                                       "landmarks": m.landmarks, "steps": m.steps, "merge_cpu_s": m.merge_cpu_s}
 
@@ -609,6 +610,8 @@ def _run(args, work: Path, n_landmarks: int, cut: float | None, heal: float | No
         "adoptions_per_agent": round(sum(s.get("adoptions", 0) for s in final["stats"].values()) / args.agents, 2),
         # merge rounds left to the member whose turn it was (slam.merge_turns)
         "turns_left_per_agent": round(sum(s.get("turns_left", 0) for s in final["stats"].values()) / args.agents, 2),
+        # of the adoptions, the computing member's exact view of the agent (the rest re-expressed)
+        "views_adopted_per_agent": round(sum(s.get("views_adopted", 0) for s in final["stats"].values()) / args.agents, 2),
         "merge_turns": args.merge_turns == "on",
         "agent_lag_s": _lag_summary(rd / "state", names, t_end),
         "cpu_s_per_agent_per_s": round(sum(cpu1[n] - cpu0[n] for n in names) / args.agents / wall, 4),

@@ -77,6 +77,16 @@ def posterior_packed(name: str) -> str:
     return f"{posterior(name)}?{POSTERIOR_FORM_PARAM}={POSTERIOR_PACKED}"
 
 
+MERGED_VIEWER_PARAM = "for"
+
+
+def merged_for(name: str, viewer: str) -> str:
+    """Selector of ``name``'s merged map as ``viewer`` would compute it in its own frame (merge
+    turns: the member that computed the consensus serves each other member its view); a robot
+    that did not compute its map, or an older agent, answers with its merged map as published."""
+    return f"{merged(name)}?{MERGED_VIEWER_PARAM}={viewer}"
+
+
 def alive(name: str) -> str:
     return _robot(name, "alive")
 

@@ -136,6 +136,7 @@ class AgentStats(Msg, kw_only=True):
     merge_cpu_s: float = 0.0            # CPU seconds spent in merge rounds so far (slam.merge_cpu_budget)
     adoptions: int = 0                  # peers' fresher consensus maps taken instead of a round (merger.fusion.adopt_merged)
     turns_left: int = 0                 # merge rounds left to the member whose turn it was (slam.merge_turns)
+    views_adopted: int = 0              # adoptions that were the computing member's view of this robot (exact)
     backlog_s: float = 0.0              # the newest input received minus the filter's last step, simulated seconds
 
 

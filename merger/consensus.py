@@ -518,6 +518,21 @@ def rotation_apply_all(mu: np.ndarray, slices: dict, T) -> np.ndarray:
     return out
 
 
+def _view_of(groups: list[Consensus], name: str, preps: dict[str, Prepared]) -> FusedMap | None:
+    """``name``'s fused map from a solved set of groups: its group's view, with every posterior
+    held but not fused in it listed under ``excluded``."""
+    for g in groups:
+        if name in g.members and (name in g.T or g.frame == "world"):
+            fused = view(g, name, preps[name])
+            others = {nm: r for gg in groups if gg is not g for nm, r in gg.excluded.items()}
+            for nm in sorted(set(preps) - set(g.members)):
+                others.setdefault(nm, "no common landmarks with this robot's group "
+                                      f"(a free map needs {joint.MIN_COMMON} shared with it)")
+            fused.excluded.update(others)
+            return fused
+    return None
+
+
 def joint_landmark_cov(cons: Consensus, ids) -> np.ndarray:
     """Sigma_LL = (Omega^-1)_LL + K_L Sigma_theta K_L^T of the landmarks ``ids`` (canonical
     frame, in that order): for NEES over a whole map; dense, small maps only."""
@@ -544,6 +559,7 @@ class Merger:
         self._prep: dict[str, Prepared] = {}
         self._last_key: tuple | None = None
         self._last: tuple[FusedMap | None, list[Consensus]] = (None, [])
+        self._last_solved: tuple = (None, [], {})
         self.stats = {"prepared": 0, "solved": 0, "cached": 0}
 
     def prepared(self, post: LocalPosterior, sources=None) -> Prepared:
@@ -575,19 +591,24 @@ class Merger:
             return self._last[0], False
         groups = solve(preps)
         self.stats["solved"] += 1
-        fused = None
-        for g in groups:
-            if own.robot in g.members and (own.robot in g.T or g.frame == "world"):
-                fused = view(g, own.robot, preps[own.robot])
-                others = {nm: r for gg in groups if gg is not g for nm, r in gg.excluded.items()}
-                for nm in sorted(set(posts) - set(g.members)):
-                    others.setdefault(nm, "no common landmarks with this robot's group "
-                                          f"(a free map needs {joint.MIN_COMMON} shared with it)")
-                fused.excluded.update(others)
-                break
+        fused = _view_of(groups, own.robot, preps)
         self._last_key = key
         self._last = (fused, groups)
+        self._last_solved = (fused, groups, preps)    # one assignment: view_for may run in another thread
         return fused, True
+
+    def view_for(self, viewer: str) -> FusedMap | None:
+        """The last consensus computed, in ``viewer``'s frame: exactly the fused map ``viewer``
+        computes from the same posteriors (means, covariances and offsets), for a member that
+        takes this robot's consensus instead of computing it (slam.merge_turns). None when
+        ``viewer`` is not placed in this robot's group."""
+        fused, groups, preps = self._last_solved
+        if viewer not in preps or fused is None:
+            return None
+        mine = next((g for g in groups if self.name in g.members), None)
+        if mine is None or viewer not in mine.members:
+            return None
+        return _view_of(groups, viewer, preps)
 
     @property
     def groups(self) -> list[Consensus]:

@@ -304,6 +304,24 @@ def fresher(newer: dict, older: dict) -> bool:
     return set(older) <= set(newer) and sum(int(v) for v in newer.values()) > sum(int(v) for v in older.values())
 
 
+def checked_view(msg: msgs.Merged, source: str, self_name: str, frame: str) -> msgs.Merged:
+    """``msg`` as ``source``'s view of its consensus for ``self_name`` (``robot/<source>/merged?for=``,
+    merge turns), taken as it is: the same numbers ``self_name`` computes from the same posteriors.
+    MergeError when it is not one (another frame, this robot placed as a peer, a world-frame map,
+    non-finite numbers)."""
+    if frame == "world" or msg.frame != frame or msg.adopted_from != source or self_name in msg.T_self_peer:
+        raise MergeError(f"{source!r}'s reply is not its view for {self_name!r} in {frame!r}")
+    for lm in msg.landmarks:
+        m, C = np.asarray(lm.mean, float), np.asarray(lm.cov, float)
+        if m.shape != (2,) or C.shape != (2, 2) or not (np.all(np.isfinite(m)) and np.all(np.isfinite(C))):
+            raise MergeError(f"{source!r}'s landmark {lm.id}: not a finite 2-vector and 2x2 covariance")
+    for nm, T in msg.T_self_peer.items():
+        _check_transform(nm, T)
+    if not (np.all(np.isfinite(np.asarray(msg.pose, float))) and np.asarray(msg.pose, float).shape == (3,)):
+        raise MergeError(f"{source!r}'s view: the pose is not 3 finite numbers")
+    return msg
+
+
 def adopt_merged(msg: msgs.Merged, source: str, self_name: str, frame: str, pose, pose_cov) -> msgs.Merged:
     """A peer's merged map (``msg``, from ``source``) re-expressed in ``self_name``'s own frame:
     the same consensus, so the same landmark estimates up to the frame (merger.consensus is

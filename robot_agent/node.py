@@ -60,7 +60,7 @@ from fleetlib.errors import BusError, ConfigError, MergeError, MessageError
 from fleetlib.security import secure_net
 
 from merger import packed
-from merger.exchange import announce_period_s, my_turn, pull_timeout_s, round_index, stats_period_s
+from merger.exchange import announce_period_s, my_turn, pull_timeout_s, round_index, stats_period_s, turn_of
 from merger.posterior import LocalPosterior
 from merger.posterior import to_msg as posterior_msg
 
@@ -168,6 +168,9 @@ class Agent:
         self._merged_at = -math.inf                   # wall time of the last new merged map (computed or adopted)
         self._merged_adopted = False                  # the latest merged map is a peer's consensus
         self._merged_stamp = -math.inf                # simulated time of the last new merged map (turns' fallback)
+        self._merged_meta = (0.0, 0)                  # (stamp, bytes_exchanged) of the last computed one
+        self._views: dict[str, bytes] = {}            # views of it served to other members, by viewer
+        self.views_adopted = 0                        # adoptions that were the computing member's view of this robot
         self._announce_now = False                    # a computed consensus: announce its `fused` at once
         self._group_since: float | None = None        # simulated time the agent first had a group to take turns in
         self._group_view: list[str] = []              # that group as last seen, the one before, and when it changed
@@ -321,11 +324,16 @@ class Agent:
 
         def on_merged_query(query):
             # the latest merged map: a put lost on a congested link (a hundred agents across
-            # routers) leaves a subscriber without it until the next merge, minutes later
+            # routers) leaves a subscriber without it until the next merge, minutes later; asked
+            # for another member's view (`?for=<name>`, merge turns), that member's own fused map
+            # of the consensus this agent computed, when it computed the one it serves
             data = self._merged_bytes
             if data is None:
                 query.reply_err(b"no merged map yet")
                 return
+            viewer = query.parameters.get(keys.MERGED_VIEWER_PARAM)
+            if viewer and viewer != n:
+                data = self._view_bytes(str(viewer)) or data
             query.reply(keys.merged(n), data, congestion_control=zenoh.CongestionControl.DROP)
 
         self.merged_queryable = s.declare_queryable(keys.merged(n), on_merged_query)
@@ -501,6 +509,7 @@ class Agent:
                 merge_rounds=self.merge_round[0], merge_seen=dict(self.merge_round[1]),
                 merge_held=dict(self.merge_round[2]), merge_due=list(self.merge_round[3]),
                 merge_cpu_s=round(self.merge_cpu_s, 4), adoptions=self.adoptions, turns_left=self.turns_left,
+                views_adopted=self.views_adopted,
                 backlog_s=round(max(0.0, self.newest_input_stamp - self.stamp), 3)
                 if self.newest_input_stamp > -math.inf and self.stamp > 0 else 0.0)
         self.pub["stats"].put(msgs.encode(msg))
@@ -527,7 +536,8 @@ class Agent:
                     self._group_since = stamp_now     # the fallback's wait counts from here too
                 if group != self._group_view:
                     self._group_prev, self._group_view, self._group_changed_at = self._group_view, group, stamp_now
-                self._follow()
+                k_now = round_index(stamp_now, period)
+                self._follow({turn_of(group, k_now), turn_of(group, k_now - 1)})
             k = round_index(stamp_now, period)
             if not idle and last_k is not None and k <= last_k:
                 continue
@@ -661,6 +671,7 @@ class Agent:
                     self._merged_bytes, self._merged_versions = data, dict(fused.versions)
                     self._merged_at, self._merged_adopted = time.monotonic(), False
                     self._merged_stamp, self._announce_now = stamp, True
+                    self._merged_meta, self._views = (stamp, nbytes), {}
                 self.pub["merged"].put(data)
                 return now
         if now - last_pub >= 2.0 and self._merged_bytes is not None:
@@ -668,21 +679,47 @@ class Agent:
             return now
         return last_pub
 
+    def _view_bytes(self, viewer: str) -> bytes | None:
+        """The consensus this agent computed and serves, in ``viewer``'s frame (``Merged/1``,
+        ``adopted_from`` this robot), or None when its served map is adopted or not the last one
+        its merger computed (the viewer then gets the map as published, and re-expresses it)."""
+        from merger.fusion import to_merged_msg
+
+        with self.lock:
+            if self._merged_adopted or self._merged_bytes is None or self.frame == "world":
+                return None
+            if viewer in self._views:
+                return self._views[viewer]
+            versions, (stamp, nbytes) = dict(self._merged_versions), self._merged_meta
+        fm = self.peers.merger.view_for(viewer)          # outside the lock: a few ms of linear algebra
+        if fm is None or dict(fm.versions) != versions:
+            return None
+        msg = to_merged_msg(fm, stamp=stamp, bytes_exchanged=nbytes)
+        msg.adopted_from = self.name
+        data = msgs.encode(msg)
+        with self.lock:
+            if dict(self._merged_versions) == versions and not self._merged_adopted:
+                self._views[viewer] = data
+        return data
+
     def _turn_group(self) -> list[str]:
         with self.lock:
             return self.peers.group(self.core.seif.ids, self.frame, time.monotonic()) if self.post_revision > 0 else []
 
-    def _follow(self) -> None:
+    def _follow(self, computing=()) -> None:
         """In turns: take the consensus a peer announces if it is fresher than this agent's
-        merged map (a member computed its turn), querying each announcement once."""
+        merged map (a member computed its turn), querying each announcement once, and of peers
+        announcing the same, one of ``computing`` (the members whose turn the last rounds were:
+        the one that computed it serves this robot's exact view)."""
         mine = sum(self._merged_versions.values()) if self._merged_versions else -1
         with self.lock:
-            best = max(((st.fused, nm) for nm, st in self.peers.peers.items() if st.fused > mine), default=None)
+            best = max(((st.fused, nm in computing, nm) for nm, st in self.peers.peers.items() if st.fused > mine),
+                       default=None)
         if best is None or best == self._adopt_tried:
             return
         self._adopt_tried = best
         try:
-            self._adopt_fresher()
+            self._adopt_fresher(prefer=computing)
         except Exception as e:  # noqa: BLE001 - a Zenoh error must not stop the merge thread
             if not self.stop_event.is_set():
                 log.debug("adopting a peer's consensus failed: %s", e)
@@ -702,21 +739,24 @@ class Agent:
                         return
                     log.debug("adopting a peer's consensus failed: %s", e)
 
-    def _adopt_fresher(self) -> bool:
-        """Take the freshest consensus a peer announces, if it fused every origin this agent's
-        merged map did, with more versions in all (merger.fusion.fresher); publish it in the own
-        frame. Whether it did."""
-        from merger.fusion import adopt_merged, fresher
+    def _adopt_fresher(self, prefer=()) -> bool:
+        """Take the freshest consensus a peer announces (of equals, one in ``prefer``), if it
+        fused every origin this agent's merged map did, with more versions in all
+        (merger.fusion.fresher); publish it in the own frame. The peer that computed it answers
+        with this robot's own view of it (exact); any other with its map as published, which is
+        re-expressed here (merger.fusion.adopt_merged). Whether it did."""
+        from merger.fusion import adopt_merged, checked_view, fresher
 
         mine = dict(self._merged_versions)
         with self.lock:
-            cands = sorted(((st.fused, nm) for nm, st in self.peers.peers.items()
+            cands = sorted(((st.fused, nm in prefer, nm) for nm, st in self.peers.peers.items()
                             if st.fused > (sum(mine.values()) if mine else -1)), reverse=True)
             pose = self.core.pose_msg(self.stamp)
         if not cands:
             return False
-        peer = cands[0][1]
-        answers = bus.query_all(self.session, [keys.merged(peer)], pull_timeout_s(1), droppable=True)[0][1]
+        peer = cands[0][2]
+        answers = bus.query_all(self.session, [keys.merged_for(peer, self.name)], pull_timeout_s(1),
+                                droppable=True)[0][1]
         if isinstance(answers, Exception):
             return False
         for r in answers:
@@ -728,7 +768,10 @@ class Agent:
                 if not fresher(m.versions, mine):
                     log.debug("not adopting %s's merged map: not fresher than this one's", peer)
                     return False
-                got = adopt_merged(m, peer, self.name, self.frame, pose.pose, pose.pose_cov)
+                # this robot's own view of the consensus the peer computed, or its map to re-express
+                exact = m.adopted_from == peer and m.frame == self.frame != "world"
+                got = (checked_view(m, peer, self.name, self.frame) if exact
+                       else adopt_merged(m, peer, self.name, self.frame, pose.pose, pose.pose_cov))
             except (MessageError, MergeError) as e:
                 log.debug("not adopting %s's merged map: %s", peer, e)
                 return False
@@ -738,7 +781,8 @@ class Agent:
                     return False
                 self._merged_bytes, self._merged_versions = out, dict(got.versions)
                 self._merged_at, self._merged_adopted = time.monotonic(), True
-                self._merged_stamp = self.stamp
+                self._merged_stamp, self._views = self.stamp, {}
+                self.views_adopted += int(exact)
                 self.merged_with = list(got.merged_with)
                 self.tracker.set_links({nm: np.asarray(T, dtype=float) for nm, T in got.T_self_peer.items()})
                 self.adoptions += 1

@@ -581,6 +581,7 @@ def test_a_peers_consensus_adopted_is_the_own_consensus_up_to_the_frame():
     offs = {n: (*rng.uniform(-2, 2, 2), rng.uniform(-3, 3)) for n in ("r0", "r1", "r2", "r3")}
     _truth, posts = fleet(rng, offs, frame_world=False)
     fused = {me: CS.Merger(me).merge(posts[me], [p for n, p in posts.items() if n != me])[0] for me in posts}
+    ratios: list[float] = []
     for a, b in (("r0", "r3"), ("r2", "r1")):
         msg_b = msgs.decode(msgs.encode(F.to_merged_msg(fused[b], stamp=5.0)), msgs.Merged)
         got = F.adopt_merged(msg_b, b, a, posts[a].frame, fused[a].pose, fused[a].pose_cov)
@@ -596,7 +597,15 @@ def test_a_peers_consensus_adopted_is_the_own_consensus_up_to_the_frame():
             assert np.max(np.abs(d)) < 1e-9, (a, nm)
         for lm in got.landmarks:
             assert np.all(np.linalg.eigvalsh(np.asarray(lm.cov)) > 0)
+        # the covariances are b's, rotated: without a's own frame uncertainty relative to b's,
+        # so not a's (the expected NEES of a's errors in the copy's covariance over that in a's
+        # own, measured here: 0.92 to 1.99); the exact copy is b's view for a (next test)
+        ratio = [0.5 * np.trace(np.linalg.solve(np.asarray(lm.cov), fused[a].landmarks[lm.id][1]))
+                 for lm in got.landmarks]
+        ratios.extend(ratio)
+        assert 0.5 < min(ratio) and max(ratio) < 2.5, (a, b, ratio)
         assert F.dominates(got.versions, fused[a].versions) and F.dominates(fused[a].versions, got.versions)
+    assert max(ratios) > 1.2          # the copy is overconfident somewhere: why views are served
     assert not F.dominates({"r0": 3}, {"r0": 4}) and not F.dominates({"r0": 4}, {"r1": 1})
     msg = F.to_merged_msg(fused["r1"])
     with pytest.raises(MergeError, match="does not place"):
@@ -611,3 +620,40 @@ def test_a_consensus_is_fresher_when_it_covers_every_origin_with_more_versions()
     assert not F.fresher({"a": 9}, {"a": 1, "b": 1})                # b missing
     assert F.fresher({"a": 1, "b": 1, "c": 1}, {"a": 1, "b": 1})    # one more origin
     assert not F.fresher({}, {}) and F.fresher({"a": 1}, {})
+
+
+def test_the_consensus_a_member_serves_for_another_is_exactly_that_ones_own():
+    # merge turns: the member whose turn it was serves each other member its view of the
+    # consensus (Merger.view_for); it must be what that member computes itself, covariances
+    # included, not only the means (a rotated copy is off by up to 2x in NEES, test above)
+    rng = np.random.default_rng(21)
+    offs = {n: (*rng.uniform(-2, 2, 2), rng.uniform(-3, 3)) for n in ("r0", "r1", "r2", "r3")}
+    _truth, posts = fleet(rng, offs, frame_world=False)
+    mergers = {me: CS.Merger(me) for me in posts}
+    fused = {me: mergers[me].merge(posts[me], [p for n, p in posts.items() if n != me])[0] for me in posts}
+    for b, a in (("r3", "r0"), ("r1", "r2"), ("r0", "r3")):
+        v = mergers[b].view_for(a)
+        own = fused[a]
+        assert v.robot == a and v.frame == own.frame == posts[a].frame
+        assert v.versions == own.versions and set(v.merged_with) == set(own.merged_with)
+        assert v.landmarks.keys() == own.landmarks.keys()
+        for j, (m, C) in own.landmarks.items():
+            assert np.max(np.abs(v.landmarks[j][0] - m)) < 1e-9 and np.max(np.abs(v.landmarks[j][1] - C)) < 1e-12
+        for nm, T in own.T_self_peer.items():
+            d = v.T_self_peer[nm] - T
+            d[2] = wrap_angle(d[2])
+            assert np.max(np.abs(d)) < 1e-9
+        assert np.max(np.abs(v.pose - own.pose)) < 1e-9 and np.max(np.abs(v.pose_cov - own.pose_cov)) < 1e-12
+        msg_a = F.to_merged_msg(v, stamp=5.0)
+        msg_a.adopted_from = b
+        msg_a = msgs.decode(msgs.encode(msg_a), msgs.Merged)
+        assert msg_a.frame == posts[a].frame and a not in msg_a.T_self_peer and b in msg_a.T_self_peer
+        assert F.checked_view(msg_a, b, a, posts[a].frame) is msg_a
+        with pytest.raises(MergeError):
+            F.checked_view(msg_a, b, b, posts[b].frame)                # not b's frame
+        bad = msgs.decode(msgs.encode(msg_a), msgs.Merged)
+        bad.landmarks[0].cov = [[float("nan"), 0.0], [0.0, 1.0]]
+        with pytest.raises(MergeError):
+            F.checked_view(bad, b, a, posts[a].frame)
+    assert mergers["r0"].view_for("r9") is None                     # not in its group
+    assert CS.Merger("x").view_for("r0") is None                     # nothing computed yet
