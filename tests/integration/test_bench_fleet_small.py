@@ -45,6 +45,7 @@ def test_bench_fleet_three_robots(tmp_path):
     assert case["merge_turns"] is True and case["merged_maps"] == 3
     assert case["merges_per_agent"] >= 1 and case["adoptions_per_agent"] >= 1 and case["turns_left_per_agent"] >= 1
     assert case["merges_per_agent"] + case["adoptions_per_agent"] >= 3
+    assert case["views_adopted_per_agent"] >= 1          # the computing member's exact view of the robot
     assert 0.0 < case["merge_cpu_s_per_agent_per_sim_s"] < case["cpu_s_per_agent_per_sim_s"]
     assert case["consensus_landmarks"] >= 4 and case["consensus_time_s"] is not None
     assert 2.0 < case["consensus_time_s"] <= 30.5

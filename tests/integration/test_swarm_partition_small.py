@@ -52,6 +52,9 @@ def test_partition_heals_without_restart_or_lost_map(tmp_path):
     # eight computing every round: about 21 merges each and no adoption)
     assert out["merge_turns"] is True and out["turns_left_per_agent"] > 0
     assert out["adoptions_per_agent"] >= 2 and out["merges_per_agent"] < out["adoptions_per_agent"]
+    # most adoptions are the computing member's exact view of the agent (measured: 90 %), the
+    # rest copies from peers that only adopted, re-expressed
+    assert out["views_adopted_per_agent"] >= 0.5 * out["adoptions_per_agent"]
     # eight agents keep up with their input: their filters are within a few steps of the clock
     lag = out["agent_lag_s"]
     assert lag["median"] is not None and 0.0 <= lag["median"] <= lag["max"] < 5.0
