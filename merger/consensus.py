@@ -398,8 +398,12 @@ def solve(preps: dict[str, Prepared]) -> list[Consensus]:
     return out
 
 
-def view(cons: Consensus, self_name: str, own: Prepared | None = None) -> FusedMap:
-    """The consensus expressed in ``self_name``'s own frame (module docstring, step 5)."""
+def view(cons: Consensus, self_name: str, own: Prepared | None = None, light: bool = False) -> FusedMap:
+    """The consensus expressed in ``self_name``'s own frame (module docstring, step 5).
+    ``light``: only what a ``Merged/1`` message carries (landmarks, the own pose, the offsets, the
+    peers' pose means): no information form (``Omega``, ``xi``, ``mu`` and ``slices`` empty) and
+    no covariance of a peer's pose (NaN), at a fraction of the cost (a member serving its view to
+    every other member, merge turns)."""
     own_post = own.post if own is not None else cons.posts.get(self_name)
     own_frame = own_post.frame if own_post is not None else cons.frame
     world = cons.frame == "world" and own_frame == "world"
@@ -448,7 +452,20 @@ def view(cons: Consensus, self_name: str, own: Prepared | None = None) -> FusedM
         return m, 0.5 * (C + C.T)
 
     landmarks = _express_landmarks(cons, world, Ra, ta, E_cols, Sa)
-    poses = {nm: express(("robot", nm), cons.mu[cons.slices[("robot", nm)]], True) for nm in cons.included}
+    if light:
+        no_cov = np.full((3, 3), np.nan)
+
+        def pose_mean(nm):
+            m = cons.mu[cons.slices[("robot", nm)]].copy()
+            if not world:
+                m[0:2] = Ra.T @ (m[0:2] - ta)
+                m[2] = m[2] - T_a[2]
+            m[2] = wrap_angle(m[2])
+            return m, no_cov
+        poses = {nm: (express(("robot", nm), cons.mu[cons.slices[("robot", nm)]], True) if nm == self_name
+                      else pose_mean(nm)) for nm in cons.included}
+    else:
+        poses = {nm: express(("robot", nm), cons.mu[cons.slices[("robot", nm)]], True) for nm in cons.included}
     if self_name in poses:
         pose, pose_cov = poses.pop(self_name)
     elif own is not None:
@@ -463,16 +480,18 @@ def view(cons: Consensus, self_name: str, own: Prepared | None = None) -> FusedM
         if nm == self_name:
             continue
         T_self_peer[nm] = compose(T_self_canon, T) if not world else np.asarray(T, dtype=float).copy()
-    if world:
-        Omega, xi, mu = cons.Omega, cons.xi, cons.mu
+    if light:
+        Omega, xi, mu, slices = sp.csr_matrix((0, 0)), np.zeros(0), np.zeros(0), {}
+    elif world:
+        Omega, xi, mu, slices = cons.Omega, cons.xi, cons.mu, dict(cons.slices)
     else:
         Omega, xi = transform_information(cons.Omega, cons.xi, T_self_canon, slices_layout(cons.slices))
-        mu = rotation_apply_all(cons.mu, cons.slices, T_self_canon)
+        mu, slices = rotation_apply_all(cons.mu, cons.slices, T_self_canon), dict(cons.slices)
     frame = own_frame if own_post is not None else cons.frame
     return FusedMap(robot=self_name, frame=frame, pose=pose, pose_cov=pose_cov, peer_poses=poses,
                     landmarks=landmarks, merged_with=tuple(nm for nm in cons.included if nm != self_name),
                     T_self_peer=T_self_peer, Omega=sp.csr_matrix(Omega), xi=np.asarray(xi), mu=mu,
-                    slices=dict(cons.slices), versions=dict(cons.versions), excluded=dict(cons.excluded),
+                    slices=slices, versions=dict(cons.versions), excluded=dict(cons.excluded),
                     links=tuple(cons.links), links_complete=cons.links_complete)
 
 
@@ -518,12 +537,12 @@ def rotation_apply_all(mu: np.ndarray, slices: dict, T) -> np.ndarray:
     return out
 
 
-def _view_of(groups: list[Consensus], name: str, preps: dict[str, Prepared]) -> FusedMap | None:
+def _view_of(groups: list[Consensus], name: str, preps: dict[str, Prepared], light: bool = False) -> FusedMap | None:
     """``name``'s fused map from a solved set of groups: its group's view, with every posterior
     held but not fused in it listed under ``excluded``."""
     for g in groups:
         if name in g.members and (name in g.T or g.frame == "world"):
-            fused = view(g, name, preps[name])
+            fused = view(g, name, preps[name], light=light)
             others = {nm: r for gg in groups if gg is not g for nm, r in gg.excluded.items()}
             for nm in sorted(set(preps) - set(g.members)):
                 others.setdefault(nm, "no common landmarks with this robot's group "
@@ -597,18 +616,19 @@ class Merger:
         self._last_solved = (fused, groups, preps)    # one assignment: view_for may run in another thread
         return fused, True
 
-    def view_for(self, viewer: str) -> FusedMap | None:
+    def view_for(self, viewer: str, light: bool = True) -> FusedMap | None:
         """The last consensus computed, in ``viewer``'s frame: exactly the fused map ``viewer``
         computes from the same posteriors (means, covariances and offsets), for a member that
-        takes this robot's consensus instead of computing it (slam.merge_turns). None when
-        ``viewer`` is not placed in this robot's group."""
+        takes this robot's consensus instead of computing it (slam.merge_turns); ``light``: what
+        its ``Merged/1`` message carries (``view``). None when ``viewer`` is not placed in this
+        robot's group."""
         fused, groups, preps = self._last_solved
         if viewer not in preps or fused is None:
             return None
         mine = next((g for g in groups if self.name in g.members), None)
         if mine is None or viewer not in mine.members:
             return None
-        return _view_of(groups, viewer, preps)
+        return _view_of(groups, viewer, preps, light=light)
 
     @property
     def groups(self) -> list[Consensus]:

@@ -632,8 +632,11 @@ def test_the_consensus_a_member_serves_for_another_is_exactly_that_ones_own():
     mergers = {me: CS.Merger(me) for me in posts}
     fused = {me: mergers[me].merge(posts[me], [p for n, p in posts.items() if n != me])[0] for me in posts}
     for b, a in (("r3", "r0"), ("r1", "r2"), ("r0", "r3")):
-        v = mergers[b].view_for(a)
+        v = mergers[b].view_for(a, light=False)
         own = fused[a]
+        # the light view (what is served): the same message, without the information form
+        lv = mergers[b].view_for(a)
+        assert lv.n == 0 and msgs.encode(F.to_merged_msg(lv, stamp=5.0)) == msgs.encode(F.to_merged_msg(v, stamp=5.0))
         assert v.robot == a and v.frame == own.frame == posts[a].frame
         assert v.versions == own.versions and set(v.merged_with) == set(own.merged_with)
         assert v.landmarks.keys() == own.landmarks.keys()
