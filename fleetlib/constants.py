@@ -86,3 +86,8 @@ CONTACT_EVENTS_IN_STATUS = 20
 # robots mapping in their own frames, one member computes each round and the others adopt its
 # consensus; two robots both compute every round (it costs little, and neither waits for the other).
 MERGE_TURNS_MIN_GROUP = 3
+# ... and in a group of at most this many, a follower asks the computing member for its own view
+# of the consensus (robot/<name>/merged?for=<viewer>: exact, covariances included). In larger
+# groups it takes the map as published and re-expresses it: a hundred agents on two cores (load
+# average 250) answered views too late, adoptions fell from 1.84 to 0.18 per agent (docs/swarms.md).
+MERGE_VIEWS_MAX_GROUP = 32

@@ -55,7 +55,8 @@ from fleetlib import config as fconfig
 from fleetlib import bus, keys, msgs
 from fleetlib.bus import (REMIND_S, DropCounter, NetConfig, answering, connect_endpoints, net_from_args, open_session,
                           payload_bytes, sender_of)
-from fleetlib.constants import ADOPT_CHECK_S, ADOPT_MIN_WAIT_S, IDLE_WALL_S, LOOP_WAIT_S, NOTICE_S
+from fleetlib.constants import (ADOPT_CHECK_S, ADOPT_MIN_WAIT_S, IDLE_WALL_S, LOOP_WAIT_S, MERGE_VIEWS_MAX_GROUP,
+                                NOTICE_S)
 from fleetlib.errors import BusError, ConfigError, MergeError, MessageError
 from fleetlib.security import secure_net
 
@@ -537,7 +538,7 @@ class Agent:
                 if group != self._group_view:
                     self._group_prev, self._group_view, self._group_changed_at = self._group_view, group, stamp_now
                 k_now = round_index(stamp_now, period)
-                self._follow({turn_of(group, k_now), turn_of(group, k_now - 1)})
+                self._follow({turn_of(group, k_now), turn_of(group, k_now - 1)}, views=len(group) <= MERGE_VIEWS_MAX_GROUP)
             k = round_index(stamp_now, period)
             if not idle and last_k is not None and k <= last_k:
                 continue
@@ -706,7 +707,7 @@ class Agent:
         with self.lock:
             return self.peers.group(self.core.seif.ids, self.frame, time.monotonic()) if self.post_revision > 0 else []
 
-    def _follow(self, computing=()) -> None:
+    def _follow(self, computing=(), views: bool = True) -> None:
         """In turns: take the consensus a peer announces if it is fresher than this agent's
         merged map (a member computed its turn), querying each announcement once, and of peers
         announcing the same, one of ``computing`` (the members whose turn the last rounds were:
@@ -719,7 +720,7 @@ class Agent:
             return
         self._adopt_tried = best
         try:
-            self._adopt_fresher(prefer=computing)
+            self._adopt_fresher(prefer=computing, views=views)
         except Exception as e:  # noqa: BLE001 - a Zenoh error must not stop the merge thread
             if not self.stop_event.is_set():
                 log.debug("adopting a peer's consensus failed: %s", e)
@@ -739,7 +740,7 @@ class Agent:
                         return
                     log.debug("adopting a peer's consensus failed: %s", e)
 
-    def _adopt_fresher(self, prefer=()) -> bool:
+    def _adopt_fresher(self, prefer=(), views: bool = False) -> bool:
         """Take the freshest consensus a peer announces (of equals, one in ``prefer``), if it
         fused every origin this agent's merged map did, with more versions in all
         (merger.fusion.fresher); publish it in the own frame. The peer that computed it answers
@@ -755,8 +756,9 @@ class Agent:
         if not cands:
             return False
         peer = cands[0][2]
-        answers = bus.query_all(self.session, [keys.merged_for(peer, self.name)], pull_timeout_s(1),
-                                droppable=True)[0][1]
+        # ``views``: ask for this robot's own view of it (a group of at most MERGE_VIEWS_MAX_GROUP)
+        key = keys.merged_for(peer, self.name) if views else keys.merged(peer)
+        answers = bus.query_all(self.session, [key], pull_timeout_s(1), droppable=True)[0][1]
         if isinstance(answers, Exception):
             return False
         for r in answers:
