@@ -23,8 +23,10 @@ Turns (``slam.merge_turns``): every robot that holds the same posteriors compute
 consensus, so in a group of at least ``MERGE_TURNS_MIN_GROUP`` robots in their own start frames
 the rounds are taken in turn. Round k (``floor(stamp / merge_period_s)`` of the shared simulated
 clock) is computed by ``turn_of(group, k)``, the member whose hash of (name, k) is smallest, a
-different member every round; the others take its consensus re-expressed in their frames
-(merger.fusion.adopt_merged) when it announces it. ``group`` is the agent's own view: the peers
+different member every round; the others take its consensus when it announces it: in a group
+of up to MERGE_VIEWS_MAX_GROUP, each one's own view of it served by that member
+(``robot/<it>/merged?for=<viewer>``, merger.consensus ``Merger.view_for``), else its map as
+published, re-expressed (merger.fusion.adopt_merged). ``group`` is the agent's own view: the peers
 linked to it (as ``peers_to_pull``) that announce revisions and map in their own frames. Views
 that differ (a peer just heard) make two members compute, or none; an agent that obtained no
 new consensus for ``merge_refresh_s`` computes its own round whatever the turn (a silent turn
