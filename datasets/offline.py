@@ -361,7 +361,7 @@ def run_filter(rec: RobotRecord, kind: str = "seif", noise: NoiseModel | None = 
                      pose_cov=Pxx, landmarks=lms, post=post, stats=stats)
 
 
-def merge_all(runs: dict[str, FilterRun]) -> dict[str, MergedRun]:
+def merge_all(runs: dict[str, FilterRun], **solve_kw) -> dict[str, MergedRun]:
     """For every robot, the consensus merge of all robots' final posteriors (merger.consensus).
 
     The same set of posteriors is merged once, in a canonical frame (``world`` with known
@@ -375,7 +375,7 @@ def merge_all(runs: dict[str, FilterRun]) -> dict[str, MergedRun]:
     out: dict[str, MergedRun] = {}
     names = sorted(runs)
     preps = {n: consensus.prepare(runs[n].post) for n in names}
-    groups = consensus.solve(preps)
+    groups = consensus.solve(preps, **solve_kw)
     for me in names:
         g = next((g for g in groups if me in g.members and (me in g.T or g.frame == "world")), None)
         if g is None:

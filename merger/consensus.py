@@ -57,6 +57,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.linalg as sla
 import scipy.sparse as sp
 
 from fleetlib.errors import GeometryError, MergeError
@@ -67,6 +68,7 @@ from .fusion import FusedMap, slices_layout, transform_dense, transform_informat
 from .posterior import DENSE_MAX, LocalPosterior, Solver, check_frame
 
 J2 = joint.J2
+SCALE_MIN_MAPS = 3     # map scales are estimated in groups of at least this many maps
 
 
 @dataclass(frozen=True, eq=False)
@@ -105,6 +107,37 @@ def prepare(post: LocalPosterior, sources=None) -> Prepared:
     mi = joint.MapInput(post.robot, post.ids, mu[3:].reshape(-1, 2), covs, prior, fcov)
     src = frozenset(sources) if sources else frozenset([post.robot])
     return Prepared(post=post, mu=mu, pose_cov=blocks[0], map_input=mi, sources=src)
+
+
+def scale_centre(post: LocalPosterior) -> np.ndarray:
+    """The point a map's scale error grows from: its robot's start position (``anchor`` of a
+    world-frame map; the origin of a map in its own start frame)."""
+    if post.frame == "world":
+        return np.array(post.anchor[:2], dtype=float) if post.anchor is not None else np.zeros(2)
+    return np.zeros(2)
+
+
+def scaled(post: LocalPosterior, k: float, c) -> LocalPosterior:
+    """``post`` with every position scaled by ``k`` about ``c`` (headings unchanged).
+
+    The state maps linearly, x' = D x + b with D = diag(k, k, 1, k, k, ...) and b = (1 - k) c
+    in the position rows, so the information form maps exactly:
+    Omega' = D^-1 Omega D^-1, xi' = Omega' (D mu + b) = D^-1 (xi + Omega D^-1 b).
+    """
+    n = post.n
+    pos = np.r_[0, 1, np.arange(3, n)]
+    dg = np.ones(n)
+    dg[pos] = k
+    b = np.zeros(n)
+    cc = np.asarray(c, dtype=float)
+    b[0:2] = (1.0 - k) * cc
+    b[3::2] = (1.0 - k) * cc[0]
+    b[4::2] = (1.0 - k) * cc[1]
+    Dinv = sp.diags(1.0 / dg)
+    Omega = (Dinv @ post.Omega @ Dinv).tocsr()
+    xi = (post.xi + post.Omega @ (b / dg)) / dg
+    return LocalPosterior(robot=post.robot, frame=post.frame, ids=post.ids, Omega=Omega, xi=xi,
+                          mu=dg * post.mu + b, version=post.version, stamp=post.stamp, anchor=post.anchor)
 
 
 def anchored_prior(P: np.ndarray, anchor) -> np.ndarray:
@@ -184,6 +217,7 @@ class Consensus:
     fit: joint.JointFit | None = None
     posts: dict[str, LocalPosterior] = field(default_factory=dict)
     ci_groups: list = field(default_factory=list)
+    scales: dict = field(default_factory=dict)   # name -> the scale its map was fused at (fit_scales)
     links: tuple = ()                        # pairs of fused maps sharing >= joint.MIN_COMMON landmarks
     links_complete: bool = True              # False: `links` is a spanning forest of them (_links)
 
@@ -235,7 +269,7 @@ def _ci_groups(preps: list[Prepared]) -> list[list[int]]:
 
 
 def _fuse(preps: list[Prepared], T: dict, s2: dict, Sigma_theta: np.ndarray, frame: str, members, excluded,
-          T_all, T_cov_all, fit, k2) -> Consensus:
+          T_all, T_cov_all, fit, k2, Sigma_lambda: np.ndarray | None = None) -> Consensus:
     names = tuple(p.post.robot for p in preps)
     slices: dict[tuple, slice] = {}
     n = 0
@@ -256,7 +290,10 @@ def _fuse(preps: list[Prepared], T: dict, s2: dict, Sigma_theta: np.ndarray, fra
     rows, cols, vals = [], [], []
     Od = np.zeros((n, n)) if dense else None
     xi = np.zeros(n)
-    B = np.zeros((n, 3 * len(preps)))
+    M = len(preps)
+    lam = Sigma_lambda is not None
+    # the offsets' columns, then (maps fused at estimated scales) one column per map's log-scale
+    B = np.zeros((n, 3 * M + (M if lam else 0)))
     for i, p in enumerate(preps):
         post = p.post
         Ti = np.asarray(T[post.robot], dtype=float)
@@ -285,6 +322,14 @@ def _fuse(preps: list[Prepared], T: dict, s2: dict, Sigma_theta: np.ndarray, fra
         G = _state_jacobian(mu_t, Ti[:2])
         # B_i = M_i^T Omega_i' G_i  (so that d mu / d theta_i = Omega^-1 B_i)
         B[target, 3 * i:3 * i + 3] += w * (Om_t @ G)
+        if lam:
+            # d x_fused / d lambda_i = R_i (x_i' - c_i) for every position, 0 for the headings
+            c_t = rot(float(Ti[2])) @ scale_centre(post) + Ti[:2]
+            g = np.zeros(len(mu_t))
+            pos = np.r_[0, np.arange(3, len(mu_t), 2)]
+            g[pos] = mu_t[pos] - c_t[0]
+            g[pos + 1] = mu_t[pos + 1] - c_t[1]
+            B[target, 3 * M + i] += w * (Om_t @ g)
     if dense:
         Od = 0.5 * (Od + Od.T)
         Omega = sp.csr_matrix(Od)
@@ -299,6 +344,10 @@ def _fuse(preps: list[Prepared], T: dict, s2: dict, Sigma_theta: np.ndarray, fra
     K = solver.solve(B) if B.shape[1] else np.zeros((n, 0))
     keys = list(slices)
     covs = solver.marginals([slices[k].start for k in keys], [slices[k].stop - slices[k].start for k in keys])
+    if lam:
+        # Sigma = Omega^-1 + K blockdiag(Sigma_theta, Sigma_lambda) K^T (the scales' uncertainty
+        # propagated like the offsets'; their correlation with the offsets is neglected)
+        Sigma_theta = sla.block_diag(Sigma_theta, Sigma_lambda)
     return Consensus(frame=frame, members=members, included=names, excluded=excluded, T=T_all, T_cov=T_cov_all,
                      Sigma_theta=Sigma_theta, shape_scale=dict(s2), prior_scale=dict(k2), Omega=Omega, xi=xi, mu=mu,
                      slices=slices, base_cov=dict(zip(keys, covs)), K=K,
@@ -352,7 +401,7 @@ def rotation_apply(mu: np.ndarray, T) -> np.ndarray:
     return out
 
 
-def solve(preps: dict[str, Prepared]) -> list[Consensus]:
+def solve(preps: dict[str, Prepared], scale_sigma: float | None = joint.SCALE_PRIOR_SD) -> list[Consensus]:
     """Every group's consensus from the prepared posteriors (keyed by robot name)."""
     names = sorted(preps)
     maps = [preps[nm].map_input for nm in names]
@@ -380,6 +429,10 @@ def solve(preps: dict[str, Prepared]) -> list[Consensus]:
         f = sc.fit
         if f is None or len(sc.included) < 2:
             continue
+        fused_preps = {nm: preps[nm] for nm in sc.included}
+        scales, S_lam = {}, None
+        if scale_sigma is not None and len(sc.included) >= SCALE_MIN_MAPS:
+            fused_preps, scales, S_lam, f = _rescaled(fused_preps, sc.included, scale_sigma, f)
         frame = "world" if any(preps[nm].post.frame == "world" for nm in sc.included) else f"{sc.included[0]}/start"
         T = {nm: f.T_of(nm) for nm in f.names}
         T_cov = {nm: f.cov_of(nm) for nm in f.names}
@@ -393,9 +446,34 @@ def solve(preps: dict[str, Prepared]) -> list[Consensus]:
             if one is not None:
                 T_all[nm], Tc_all[nm] = one["T"], one["cov"]
         exc = {nm: excluded_all[nm] for nm in gnames if nm in excluded_all}
-        cons = _fuse([preps[nm] for nm in f.names], T, s2, f.cov_excess, frame, gnames, exc, T_all, Tc_all, f, k2)
+        cons = _fuse([fused_preps[nm] for nm in f.names], T, s2, f.cov_excess, frame, gnames, exc, T_all, Tc_all, f, k2,
+                     S_lam)
+        cons.scales = scales
         out.append(cons)
     return out
+
+
+def _rescaled(preps: dict[str, Prepared], names, sigma: float, f: joint.JointFit):
+    """The included maps scaled to their common scale (joint.fit_scales), and their joint fit."""
+    names = list(names)
+    try:
+        sf = joint.fit_scales([preps[nm].map_input for nm in names],
+                              np.array([scale_centre(preps[nm].post) for nm in names]), sigma)
+    except GeometryError:
+        return preps, {}, None, f
+    out, scales = {}, {}
+    for nm, lam in zip(names, sf.log_scale):
+        k = float(np.exp(lam))
+        scales[nm] = k
+        p = preps[nm]
+        out[nm] = p if abs(k - 1.0) < 1e-12 else prepare(scaled(p.post, k, scale_centre(p.post)), p.sources)
+    try:
+        f2 = joint.fit([out[nm].map_input for nm in names])
+    except GeometryError:
+        return preps, {}, None, f
+    if not scales or f2.names != tuple(names):
+        return out, scales, None, f2
+    return out, scales, sf.log_scale_cov, f2
 
 
 def view(cons: Consensus, self_name: str, own: Prepared | None = None, light: bool = False) -> FusedMap:

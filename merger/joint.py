@@ -67,6 +67,7 @@ SCALE_TOL = 1.0e-4
 PRIOR_SCALE_MIN = 1.0
 PRIOR_NU = 4.0          # Student-t degrees of freedom of the offset priors (Lange et al.'s choice)
 EXCESS_MIN = 1e-6
+SCALE_PRIOR_SD = 0.02    # prior sd of a map's log-scale (fit_scales; tuned on MR.CLAM Dataset 1 windows)
 
 
 @dataclass(frozen=True, eq=False)
@@ -680,3 +681,142 @@ def components(maps: list[MapInput]) -> list[list[MapInput]]:
     for i in range(n):
         groups.setdefault(find(i), []).append(maps[i])
     return [groups[k] for k in sorted(groups)]
+
+
+# --------------------------------------------------------------------------------------
+# map scales (similarity offsets)
+# --------------------------------------------------------------------------------------
+@dataclass
+class ScaleFit:
+    names: tuple[str, ...]
+    log_scale: np.ndarray          # (M,) lambda_i: map i is scaled by exp(lambda_i) about its centre
+    log_scale_sd: np.ndarray       # (M,) their standard deviations (the normal equations' inverse)
+    log_scale_cov: np.ndarray      # (M, M) their joint covariance
+    shape_scale: np.ndarray        # (M,) s_i^2 of the similarity fit (variance components)
+    iterations: int = 0
+
+
+def fit_scales(maps: list[MapInput], centres: np.ndarray, sigma: float, max_outer: int = 8) -> ScaleFit:
+    """Each map's scale relative to the others, from their common landmarks, with prior 1.
+
+    The rigid problem of the module docstring with one more unknown per map, a log-scale
+    ``lambda_i`` about the map's centre ``c_i`` (its robot's start position: the point its
+    odometry drifts away from), and a prior ``lambda_i ~ N(0, sigma^2)``::
+
+        p_ref = R(alpha_i) (c_i + exp(lambda_i) (p_i - c_i)) + t_i
+        e_i   = p_i - c_i - exp(-lambda_i) (R_i^T (m_L - t_i) - c_i)
+
+    A filter whose odometry reports 3 % more distance than was driven places its landmarks
+    about 3 % too far from its start (docs/mrclam.md measured 1.7-4 % on Dataset 1): maps that
+    agree once scaled look inconsistent when aligned rigidly, and the most metric map is then
+    the one taken for overconfident. Gauge: the first map's rigid offset is held at its initial
+    value (the scales do not depend on it). Gauss-Newton with the landmarks eliminated (Schur
+    complement on their 2x2 blocks); each map's residuals are weighted by ``C^-1 / s_i^2`` with
+    the variance components re-estimated as in ``fit`` (redundancy shared in proportion to the
+    observations). Needs the maps to be connected (``components``).
+    """
+    maps = [MapInput(mp.name, mp.ids, mp.means, mp.covs, None, mp.frame_cov) for mp in maps]
+    M = len(maps)
+    names = tuple(mp.name for mp in maps)
+    if M < 2:
+        return ScaleFit(names, np.zeros(M), np.full(M, float(sigma)), np.full((M, M), float(sigma) ** 2), np.ones(M))
+    pb = _Problem(maps, _select_landmarks(maps), 0)
+    theta, m = _initial(pb, maps)
+    c = np.asarray(centres, dtype=float).reshape(M, 2)
+    om, ol, p, Ci = pb.om, pb.ol, pb.p, pb.Ci
+    K, nL = len(om), pb.nL
+    lam = np.zeros(M)
+    s2 = np.ones(M)
+    inv_var = 1.0 / float(sigma) ** 2
+    free = np.array([k for k in range(4 * M) if k >= 3], dtype=np.int64)   # map 0's t, alpha: the gauge
+    rows = 4 * om[:, None] + np.arange(4)
+
+    def terms(theta, m, lam):
+        Rt = _rt(theta[om, 2])
+        d = m[ol] - theta[om, :2]
+        q = np.einsum("kij,kj->ki", Rt, d) - c[om]
+        sc = np.exp(-lam[om])
+        e = p - c[om] - sc[:, None] * q
+        return e, Rt, d, q, sc
+
+    def cost(theta, m, lam, s2):
+        e, *_ = terms(theta, m, lam)
+        return float(np.sum(np.einsum("ki,kij,kj->k", e, Ci, e) / s2[om]) + inv_var * float(lam @ lam))
+
+    def normal(theta, m, lam, s2):
+        e, Rt, d, q, sc = terms(theta, m, lam)
+        W = Ci / s2[om][:, None, None]
+        A = np.concatenate([sc[:, None, None] * Rt,
+                            (sc[:, None] * np.einsum("kij,kj->ki", Rt, d @ J2.T))[:, :, None],
+                            (sc[:, None] * q)[:, :, None]], axis=2)            # (K, 2, 4)
+        Am = -sc[:, None, None] * Rt                                           # (K, 2, 2)
+        WA = W @ A
+        H = np.zeros((4 * M, 4 * M))
+        g = np.zeros(4 * M)
+        Hk = np.swapaxes(A, 1, 2) @ WA                                         # (K, 4, 4)
+        gk = np.einsum("kia,ki->ka", WA, e)
+        np.add.at(H, (rows[:, :, None], rows[:, None, :]), Hk)
+        np.add.at(g, rows, gk)
+        idx = 4 * np.arange(M) + 3
+        H[idx, idx] += inv_var
+        g[idx] += inv_var * lam
+        Htm_k = np.swapaxes(A, 1, 2) @ (W @ Am)                               # (K, 4, 2)
+        Hmm = np.zeros((nL, 2, 2))
+        np.add.at(Hmm, ol, np.swapaxes(Am, 1, 2) @ W @ Am)
+        gm = np.zeros((nL, 2))
+        np.add.at(gm, ol, np.einsum("kai,ki->ka", np.swapaxes(Am, 1, 2) @ W, e))
+        Hmm_inv = np.linalg.inv(Hmm)
+        Htm = np.zeros((4 * M, nL, 2))
+        Htm[rows, ol[:, None]] = Htm_k
+        B = np.einsum("alj,ljk->alk", Htm, Hmm_inv)                           # H_tm H_mm^-1
+        Hred = H - B.reshape(4 * M, -1) @ Htm.reshape(4 * M, -1).T
+        gred = g - B.reshape(4 * M, -1) @ gm.reshape(-1)
+        Hf = Hred[np.ix_(free, free)]
+        return 0.5 * (Hf + Hf.T), gred[free], (Htm, Hmm_inv, gm), e
+
+    def step(theta, m, lam, dth, parts, a):
+        Htm, Hmm_inv, gm = parts
+        full = np.zeros(4 * M)
+        full[free] = dth
+        dm = -np.einsum("lij,lj->li", Hmm_inv, gm + np.einsum("alj,a->lj", Htm, full))
+        x = full.reshape(M, 4)
+        th = theta + a * x[:, :3]
+        th[:, 2] = wrap_angle(th[:, 2])
+        return th, m + a * dm, lam + a * x[:, 3], a * np.max(np.abs(np.r_[full, dm.reshape(-1)]), initial=0.0)
+
+    iters = 0
+    n_obs = np.bincount(om, minlength=M) * 2.0
+    redundancy_total = 2.0 * K + M - (len(free) + 2 * nL)
+    for _outer in range(max_outer):
+        for _ in range(30):
+            iters += 1
+            Hf, gf, parts, _e = normal(theta, m, lam, s2)
+            try:
+                dth = -sla.cho_solve(sla.cho_factor(Hf), gf)
+            except (np.linalg.LinAlgError, sla.LinAlgError):
+                raise GeometryError("the map scales are not observable (singular normal equations)") from None
+            c0, a = cost(theta, m, lam, s2), 1.0
+            while True:
+                th_n, m_n, lam_n, moved = step(theta, m, lam, dth, parts, a)
+                if cost(th_n, m_n, lam_n, s2) <= c0 * (1.0 + 1e-12) + 1e-300 or a < 1e-3:
+                    break
+                a *= 0.5
+            theta, m, lam = th_n, m_n, lam_n
+            if moved < 1e-10:
+                break
+        # variance components, the redundancy shared in proportion to each map's observations
+        e, *_ = terms(theta, m, lam)
+        chi2 = np.bincount(om, weights=np.einsum("ki,kij,kj->k", e, Ci, e), minlength=M)
+        r = n_obs * max(redundancy_total, 0.0) / max(float(n_obs.sum()), 1.0)
+        new = np.where(r > 0.5, np.maximum(1.0, chi2 / np.maximum(r, 1e-12)), s2)
+        done = np.max(np.abs(new - s2) / s2) < 1e-3
+        s2 = new
+        if done:
+            break
+    Hf, *_ = normal(theta, m, lam, s2)
+    cov = np.zeros((4 * M, 4 * M))
+    cov[np.ix_(free, free)] = sla.cho_solve(sla.cho_factor(Hf), np.eye(len(free)))
+    li = 4 * np.arange(M) + 3
+    Sl = 0.5 * (cov[np.ix_(li, li)] + cov[np.ix_(li, li)].T)
+    return ScaleFit(names=names, log_scale=lam, log_scale_sd=np.sqrt(np.maximum(np.diag(Sl), 0.0)), log_scale_cov=Sl,
+                    shape_scale=s2, iterations=iters)
