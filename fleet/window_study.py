@@ -29,7 +29,7 @@ import numpy as np
 
 from datasets import mrclam, offline
 from fleetlib.se2 import rot
-from merger import consensus
+from merger import consensus, joint
 from robot_agent.seif import SEIFConfig
 
 from . import evaluate as ev
@@ -67,14 +67,15 @@ def similarity_fit(P: np.ndarray, Q: np.ndarray) -> tuple[float, float]:
     return scale, float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))
 
 
-def map_diagnostics(runs: dict, landmarks: dict) -> dict:
+def map_diagnostics(runs: dict, landmarks: dict, scale_sigma: float | None = joint.SCALE_PRIOR_SD) -> dict:
     """Per map, against the groundtruth: heading offset, shape after an SE(2) fit, scale and
     shape after a similarity fit, overconfidence (chi2 per dof of the SE(2)-fitted residuals
     in the map's own claimed covariances), and the merge's shape factor s^2 (None: not fused)."""
     preps = {n: consensus.prepare(r.post) for n, r in runs.items()}
-    s2 = {}
-    for g in consensus.solve(preps):
+    s2, k = {}, {}
+    for g in consensus.solve(preps, scale_sigma=scale_sigma):
         s2.update(g.shape_scale)
+        k.update(g.scales)
     out = {}
     for n, p in preps.items():
         mi = p.map_input
@@ -88,11 +89,12 @@ def map_diagnostics(runs: dict, landmarks: dict) -> dict:
         scale, sim = similarity_fit(mi.means, Q)
         out[n] = {"heading_offset_rad": float(T[2]), "shape_se2_m": float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))),
                   "scale": scale, "shape_similarity_m": sim, "chi2_per_dof": q / max(1, 2 * len(Q) - 3),
-                  "merge_shape_scale": s2.get(n)}
+                  "merge_shape_scale": s2.get(n), "merge_scale": k.get(n)}
     return out
 
 
-def run_window(ds: mrclam.Dataset, variants: list[fs.Variant], batch: bool) -> dict:
+def run_window(ds: mrclam.Dataset, variants: list[fs.Variant], batch: bool,
+               scale_sigma: float | None = joint.SCALE_PRIOR_SD) -> dict:
     """{variant name: {merged_rmse_m, merged_rmse_aligned_m, landmarks, excluded, frame_z}, batch: ...}."""
     out: dict = {"variants": {}}
     names = sorted(ds.robots, key=lambda n: ds.robots[n].subject)
@@ -105,7 +107,7 @@ def run_window(ds: mrclam.Dataset, variants: list[fs.Variant], batch: bool) -> d
                                       every_odometry=v.every_odometry) for n in names}
         if v.kind == "ekf" and v.max_step_s == 1.0 and not v.every_odometry and ekf_runs is None:
             ekf_runs = runs
-        merged = offline.merge_all(runs)
+        merged = offline.merge_all(runs, scale_sigma=scale_sigma)
         worst = None
         for n, m in merged.items():
             e = ev.landmark_errors(m.fused.landmarks, ds.landmarks)
@@ -119,7 +121,7 @@ def run_window(ds: mrclam.Dataset, variants: list[fs.Variant], batch: bool) -> d
             "landmarks": None if worst is None else worst["landmarks"],
             "excluded": excluded, "own_rmse_m": own,
             "frame_z": {n: frame_z(r.post, ds.landmarks) for n, r in runs.items()},
-            "maps": map_diagnostics(runs, ds.landmarks)}
+            "maps": map_diagnostics(runs, ds.landmarks, scale_sigma)}
     if batch and offline.gtsam_available() and len(names) > 1:
         if ekf_runs is None:
             ekf_runs = {n: offline.run_filter(ds.robots[n], "ekf", offline.NoiseModel(), "known", None, 1.0, ids)
@@ -162,7 +164,7 @@ def markdown(rows: list[tuple[float, float, dict]], variants: list[fs.Variant]) 
 
 def per_map_markdown(rows: list[tuple[float, float, dict]], variants: list[fs.Variant]) -> str:
     head = ["window s", "variant", "map", "heading offset rad", "shape after SE(2) fit m", "scale",
-            "shape after similarity fit m", "chi2/dof against the truth", "merge's s^2"]
+            "shape after similarity fit m", "chi2/dof against the truth", "merge's s^2", "merge's scale"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for a, b, r in rows:
         for v in variants:
@@ -170,7 +172,8 @@ def per_map_markdown(rows: list[tuple[float, float, dict]], variants: list[fs.Va
                 s2 = d["merge_shape_scale"]
                 lines.append(f"| {a:.0f}-{b:.0f} | {v.name} | {n} | {d['heading_offset_rad']:+.3f} | "
                              f"{d['shape_se2_m']:.3f} | {d['scale']:.3f} | {d['shape_similarity_m']:.3f} | "
-                             f"{d['chi2_per_dof']:.1f} | {'not fused' if s2 is None else f'{s2:.1f}'} |")
+                             f"{d['chi2_per_dof']:.1f} | {'not fused' if s2 is None else f'{s2:.1f}'} | "
+                             f"{'-' if d.get('merge_scale') is None else format(d['merge_scale'], '.4f')} |")
     return "\n".join(lines)
 
 
@@ -189,6 +192,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--per-map", action="store_true",
                     help="also a table of every map against the truth: heading offset, shape, scale, "
                          "overconfidence, and the merge's shape factor")
+    ap.add_argument("--merge-scale-sd", type=float, default=joint.SCALE_PRIOR_SD, metavar="SD",
+                    help=f"prior sd of each map's log-scale in the merge (slam.merge_scale_sd; default "
+                         f"{joint.SCALE_PRIOR_SD:g}); 0: rigid offsets only")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     return ap
 
@@ -212,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     for a in windows(ds.duration_s, args.length, args.step):
         t0 = time.monotonic()
         w = mrclam.window(ds, a, args.length)
-        r = run_window(w, variants, not args.no_batch)
+        r = run_window(w, variants, not args.no_batch, args.merge_scale_sd if args.merge_scale_sd > 0 else None)
         b = a + w.duration_s
         rows.append((a, b, r))
         summary = " ".join(f"{n} {x['merged_rmse_m']:.3f}" for n, x in r["variants"].items() if x["merged_rmse_m"] is not None)

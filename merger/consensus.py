@@ -651,8 +651,9 @@ class Merger:
     are recomputed only when the set of versions differs from the last call's.
     """
 
-    def __init__(self, name: str) -> None:
+    def __init__(self, name: str, scale_sd: float = joint.SCALE_PRIOR_SD) -> None:
         self.name = name
+        self.scale_sd = float(scale_sd)      # 0: rigid offsets only (solve's scale_sigma None)
         self._prep: dict[str, Prepared] = {}
         self._last_key: tuple | None = None
         self._last: tuple[FusedMap | None, list[Consensus]] = (None, [])
@@ -686,7 +687,7 @@ class Merger:
         if key == self._last_key:
             self.stats["cached"] += 1
             return self._last[0], False
-        groups = solve(preps)
+        groups = solve(preps, scale_sigma=self.scale_sd if self.scale_sd > 0 else None)
         self.stats["solved"] += 1
         fused = _view_of(groups, own.robot, preps)
         self._last_key = key

@@ -57,7 +57,7 @@ from fleetlib.constants import (
 )
 from fleetlib.errors import GeometryError, MergeError
 
-from . import consensus, fusion
+from . import consensus, fusion, joint
 from .posterior import LocalPosterior
 
 log = logging.getLogger(__name__)
@@ -135,14 +135,14 @@ def _news(st: PeerState) -> bool:
 
 class PeerBook:
     def __init__(self, self_name: str, min_common: int = 2, min_interval_s: float = 1.0, refresh_s: float = 10.0,
-                 retry_s: float = 2.0, **_ignored) -> None:
+                 retry_s: float = 2.0, scale_sd: float = joint.SCALE_PRIOR_SD, **_ignored) -> None:
         self.self_name = self_name
         self.min_common = min_common
         self.min_interval_s = min_interval_s
         self.refresh_s = refresh_s
         self.retry_s = retry_s
         self.peers: dict[str, PeerState] = {}
-        self.merger = consensus.Merger(self_name)
+        self.merger = consensus.Merger(self_name, scale_sd=scale_sd)
         self.bytes_received = 0
         self.merges = 0          # merges computed (a new set of versions)
         self.rejections = 0

@@ -151,7 +151,7 @@ class Agent:
         self.published_version = -1
         from merger.exchange import PeerBook
 
-        self.peers = PeerBook(name)
+        self.peers = PeerBook(name, scale_sd=float(cfg.slam.merge_scale_sd))
         self.post_revision = 0
         self._post_steps = -1
         self.bytes_sent = 0

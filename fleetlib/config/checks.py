@@ -67,7 +67,7 @@ _SCALAR_RULES: dict[tuple[type, str], Callable[[float], tuple[bool, str]]] = {
     (LandmarkCfg, "radius_m"): _pos, (LandmarkCfg, "height_m"): _pos,
     (RobotCfg, "max_speed_mps"): _pos, (RobotCfg, "max_turn_rps"): _pos,
     (SlamCfg, "max_active"): _count, (SlamCfg, "range_sigma_m"): _pos, (SlamCfg, "bearing_sigma_rad"): _pos,
-    (SlamCfg, "map_rate_hz"): _pos, (SlamCfg, "merge_period_s"): _nonneg, (SlamCfg, "merge_refresh_s"): _nonneg, (SlamCfg, "merge_cpu_budget"): _budget, (SlamCfg, "gate_chi2"): _pos, (SlamCfg, "relocalise_after"): _nonneg,
+    (SlamCfg, "map_rate_hz"): _pos, (SlamCfg, "merge_period_s"): _nonneg, (SlamCfg, "merge_refresh_s"): _nonneg, (SlamCfg, "merge_cpu_budget"): _budget, (SlamCfg, "merge_scale_sd"): _nonneg, (SlamCfg, "gate_chi2"): _pos, (SlamCfg, "relocalise_after"): _nonneg,
 }
 
 # (class, field) -> (length, element rule or None, what it is)

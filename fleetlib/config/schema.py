@@ -141,6 +141,12 @@ class SlamCfg(_Cfg):
     # others adopt its consensus re-expressed in their frames (merger.exchange, "Turns");
     # false: every robot computes every round
     merge_turns: bool = True
+    # prior sd of each map's log-scale when a group of three or more maps is merged: each map's
+    # scale about its robot's start is estimated jointly with the offsets (a filter whose odometry
+    # misreports distance maps its landmarks too far from, or too near to, its start) and the maps
+    # are fused at their common scale, its uncertainty propagated (merger.joint.fit_scales); 0:
+    # rigid offsets only
+    merge_scale_sd: float = 0.02
 
 
 class NetworkCfg(_Cfg):
