@@ -559,6 +559,24 @@ def _colour_table(targets: tuple[Target, ...], cfg: DetectorConfig) -> np.ndarra
     return np.zeros(1 << 24, dtype=np.int8 if len(targets) < 126 else np.int16)
 
 
+_LAST_SET: list = [None, None, (), None]     # [targets object, cfg object, its tuple, its colour table]
+
+
+def _target_set(targets: Sequence[Target], cfg: DetectorConfig) -> tuple[tuple[Target, ...], np.ndarray]:
+    """(the targets as a tuple, checked; their colour table), remembered for the caller's last
+    target list: an agent passes the same list and config with every frame, and hashing some
+    sixty targets and the config for the caches took a tenth of a frame's detection time."""
+    last = _LAST_SET
+    if targets is last[0] and cfg is last[1] and len(targets) == len(last[2]) \
+            and all(a is b for a, b in zip(targets, last[2])):
+        return last[2], last[3]
+    key = tuple(targets)
+    _checked(key)
+    table = _colour_table(key, cfg)
+    _LAST_SET[:] = [targets, cfg, key, table]
+    return key, table
+
+
 def segment(rgb: np.ndarray, targets: Sequence[Target], cfg: DetectorConfig) -> np.ndarray:
     """Per-pixel label: index into ``targets`` of the colour it matches, or -1.
 
@@ -569,8 +587,7 @@ def segment(rgb: np.ndarray, targets: Sequence[Target], cfg: DetectorConfig) -> 
     a = np.ascontiguousarray(np.asarray(rgb, dtype=np.uint8))
     if not targets:
         return np.full(a.shape[:2], -1, dtype=np.int32)
-    key = tuple(targets)
-    table = _colour_table(key, cfg)
+    key, table = _target_set(targets, cfg)
     if _k.AVAILABLE and a.ndim == 3 and a.shape[2] == 3:
         out = np.empty(a.shape[:2], dtype=np.int32)
         if _k.lookup_labels(a, table, out):      # every colour known: one compiled pass
@@ -606,8 +623,9 @@ def detect_all(rgb: np.ndarray, depth: np.ndarray, fx: float, fy: float, cx: flo
         raise DetectError(f"depth shape {depth.shape} does not match rgb {rgb.shape[:2]}")
     if not all(math.isfinite(q) for q in (fx, fy, cx, cy)) or fx <= 0 or fy <= 0:
         raise DetectError(f"bad intrinsics fx={fx} fy={fy} cx={cx} cy={cy}")
-    targets = list(targets)
-    _checked(tuple(targets))
+    if not isinstance(targets, (list, tuple)):
+        targets = list(targets)
+    _target_set(targets, cfg)                 # checked (raises DetectError for a bad set)
     out = DetectResult()
     labels = segment(rgb, targets, cfg)
     h, w = labels.shape
@@ -629,6 +647,10 @@ def detect_all(rgb: np.ndarray, depth: np.ndarray, fx: float, fy: float, cx: flo
         x0, y0, bw, bh, area = (int(q) for q in stats[j])
         x0, y0 = x0 + tx0, y0 + ty0
         area = int(area)
+        early = _too_small_or_clipped(area, (x0, y0, bw, bh), (h, w), cfg)
+        if early is not None:                 # decided by the blob's box alone: no crop needed
+            out.rejections.append(Rejection(t.key, early, area))
+            continue
         # the blob and the depth on a crop of its bounding box (the same numbers as on the
         # whole image, at a fraction of the cost)
         ya, xa = max(y0 - pad, 0), max(x0 - pad, 0)
@@ -646,6 +668,19 @@ def detect_all(rgb: np.ndarray, depth: np.ndarray, fx: float, fy: float, cx: flo
     return out
 
 
+def _too_small_or_clipped(area: int, bbox: tuple[int, int, int, int], shape: tuple[int, int],
+                          cfg: DetectorConfig) -> str | None:
+    """"too_small", "clipped" (the blob's box touches the image border) or None."""
+    h, w = shape
+    x0, y0, bw, bh = bbox
+    if area < cfg.min_pixels:
+        return "too_small"
+    m = cfg.border_margin_px
+    if x0 < m or y0 < m or x0 + bw > w - m or y0 + bh > h - m:
+        return "clipped"
+    return None
+
+
 def _measure(t: Target, blob: np.ndarray, area: int, bbox: tuple[int, int, int, int],
              centroid: np.ndarray, z_all: np.ndarray, shape: tuple[int, int],
              fx: float, fy: float, cx: float, cy: float, kernel: np.ndarray,
@@ -655,11 +690,9 @@ def _measure(t: Target, blob: np.ndarray, area: int, bbox: tuple[int, int, int, 
     whole image's."""
     h, w = shape
     x0, y0, bw, bh = bbox
-    if area < cfg.min_pixels:
-        return "too_small"
-    m = cfg.border_margin_px
-    if x0 < m or y0 < m or x0 + bw > w - m or y0 + bh > h - m:
-        return "clipped"
+    early = _too_small_or_clipped(area, bbox, shape, cfg)
+    if early is not None:
+        return early
     # the crop's pixel coordinates: the principal point moves with the origin
     x0, cx, cy = x0 - origin[0], cx - origin[0], cy - origin[1]
     interior = cv2.erode(blob.astype(np.uint8), kernel).astype(bool) if cfg.erode_px > 0 else blob
