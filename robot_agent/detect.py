@@ -657,7 +657,8 @@ def detect_all(rgb: np.ndarray, depth: np.ndarray, fx: float, fy: float, cx: flo
         yb, xb = min(y0 + bh + pad, h), min(x0 + bw + pad, w)
         blob = np.zeros((yb - ya, xb - xa), dtype=bool)
         blob[y0 - ya:y0 - ya + bh, x0 - xa:x0 - xa + bw] = comp[y0 - ty0:y0 - ty0 + bh, x0 - tx0:x0 - tx0 + bw] == j
-        z_crop = np.nan_to_num(depth[ya:yb, xa:xb].astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+        # (a depth that is not finite fails every validity test, as a 0 does: no nan_to_num)
+        z_crop = depth[ya:yb, xa:xb].astype(np.float64)
         centroid = (float(cents[j][0]) + tx0, float(cents[j][1]) + ty0)
         det = _measure(t, blob, area, (x0, y0, bw, bh), centroid, z_crop, (h, w),
                        fx, fy, cx, cy, kernel, cfg, origin=(xa, ya))
@@ -695,19 +696,32 @@ def _measure(t: Target, blob: np.ndarray, area: int, bbox: tuple[int, int, int, 
         return early
     # the crop's pixel coordinates: the principal point moves with the origin
     x0, cx, cy = x0 - origin[0], cx - origin[0], cy - origin[1]
-    interior = cv2.erode(blob.astype(np.uint8), kernel).astype(bool) if cfg.erode_px > 0 else blob
-    if int(interior.sum()) < cfg.min_depth_pixels:
-        interior = blob                       # too thin to erode (a far ball): use every pixel
-    n_interior = int(interior.sum())
-    z = z_all[interior]
-    valid = (z >= cfg.depth_min_m) & (z <= cfg.depth_max_m)
-    n_valid = int(valid.sum())
-    if n_valid < cfg.min_depth_pixels or n_valid < cfg.min_valid_fraction * n_interior:
-        return "no_depth"
-    rows, cols = np.nonzero(interior)
-    pts = backproject(cols[valid] + 0.5, rows[valid] + 0.5, z[valid], fx, fy, cx, cy)
+    axis = None
+    if _k.AVAILABLE:
+        # the same steps as below in one compiled pass (robot_agent.detect_kernels)
+        pts, z_valid, n_interior, axis = _k.blob_points(blob, z_all, cfg.erode_px, cfg.depth_min_m, cfg.depth_max_m,
+                                                        cfg.min_depth_pixels, fx, fy, cx, cy)
+        n_valid = len(z_valid)
+        if n_valid < cfg.min_depth_pixels or n_valid < cfg.min_valid_fraction * n_interior:
+            return "no_depth"
+        near = _k.percentile(z_valid, 10.0) - cfg.occlusion_margin_m
+        occluded, ring_unknown = _k.ring_occlusion(blob, z_all, cfg.occlusion_ring_px, cfg.depth_min_m,
+                                                   cfg.depth_max_m, near)
+    else:
+        interior = cv2.erode(blob.astype(np.uint8), kernel).astype(bool) if cfg.erode_px > 0 else blob
+        if int(interior.sum()) < cfg.min_depth_pixels:
+            interior = blob                       # too thin to erode (a far ball): use every pixel
+        n_interior = int(interior.sum())
+        z = z_all[interior]
+        valid = (z >= cfg.depth_min_m) & (z <= cfg.depth_max_m)
+        n_valid = int(valid.sum())
+        if n_valid < cfg.min_depth_pixels or n_valid < cfg.min_valid_fraction * n_interior:
+            return "no_depth"
+        rows, cols = np.nonzero(interior)
+        pts = backproject(cols[valid] + 0.5, rows[valid] + 0.5, z[valid], fx, fy, cx, cy)
+        z_valid = z[valid]
+        occluded, ring_unknown = _occlusion(blob, z_all, z_valid, cfg)
     r = t.radius_m
-    occluded, ring_unknown = _occlusion(blob, z_all, z[valid], cfg)
     if t.shape == "cylinder":
         pts = pts[:, :2]                      # a vertical cylinder: a circle in the ground plane
     surface = np.linalg.norm(pts, axis=1)
@@ -715,8 +729,10 @@ def _measure(t: Target, blob: np.ndarray, area: int, bbox: tuple[int, int, int, 
     if t.shape == "sphere" and not occluded:
         # Whole silhouette visible: its cone's axis is the direction to the centre; fit only
         # the distance along it (one well-conditioned unknown).
-        rows_all, cols_all = np.nonzero(blob)
-        a = silhouette_axis(cols_all + 0.5, rows_all + 0.5, fx, fy, cx, cy)
+        if axis is None:
+            rows_all, cols_all = np.nonzero(blob)
+            axis = silhouette_axis(cols_all + 0.5, rows_all + 0.5, fx, fy, cx, cy)
+        a = axis
         s0 = median(surface) + r
         s_fit, res = fit_distance_on_ray(pts, r, a, s0, cfg.fit_iterations)
         keep = _inliers(res)
@@ -741,7 +757,7 @@ def _measure(t: Target, blob: np.ndarray, area: int, bbox: tuple[int, int, int, 
     if t.shape == "sphere" and occluded:
         # Partly hidden: fit the centre to the visible surface points (depth) and to the free
         # part of the silhouette (its rays are tangent to the ball), each by its own noise.
-        edges = _free_edge_rays(blob, z_all, z[valid], fx, fy, cx, cy, cfg, strict_edges)
+        edges = _free_edge_rays(blob, z_all, z_valid, fx, fy, cx, cy, cfg, strict_edges)
         dirs = pts / surface[:, None]
         ray = dirs.mean(axis=0)
         ray /= np.linalg.norm(ray)

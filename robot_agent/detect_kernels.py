@@ -24,7 +24,8 @@ import numpy as np
 from .jit import AVAILABLE
 from .jit import jit as _jit
 
-__all__ = ["AVAILABLE", "fit_center", "fit_distance_on_ray", "fit_center_with_silhouette", "lookup_labels", "warm"]
+__all__ = ["AVAILABLE", "blob_points", "fit_center", "fit_distance_on_ray", "fit_center_with_silhouette", "lookup_labels",
+           "percentile", "ring_occlusion", "warm"]
 
 
 @_jit
@@ -196,6 +197,137 @@ def fit_center_with_silhouette(P, wd, E, sigma_edge_rad, radius, c0, iterations)
 
 
 @_jit
+def blob_points(blob, z, erode_px, depth_min, depth_max, min_depth_pixels, fx, fy, cx, cy):
+    """One pass over a blob's crop, as ``detect._measure`` does it in numpy:
+
+    - the interior: the blob eroded by a (2 erode_px + 1)^2 square (pixels beyond the crop count
+      as set, as cv2.erode's default border), or the whole blob when fewer than
+      ``min_depth_pixels`` pixels survive;
+    - its pixels with a valid depth, back-projected (``detect.backproject``, pixel centres), in
+      row-major order: ``pts`` (N, 3) and their depths ``zv``;
+    - the silhouette axis of the whole blob (``detect.silhouette_axis``).
+    Returns (pts, zv, n_interior, axis)."""
+    h, w = blob.shape
+    inner = np.zeros((h, w), np.bool_)
+    n_in = 0
+    if erode_px > 0:
+        for r in range(h):
+            for c in range(w):
+                if not blob[r, c]:
+                    continue
+                ok = True
+                for dr in range(-erode_px, erode_px + 1):
+                    rr = r + dr
+                    if rr < 0 or rr >= h:
+                        continue
+                    for dc in range(-erode_px, erode_px + 1):
+                        cc = c + dc
+                        if cc < 0 or cc >= w:
+                            continue
+                        if not blob[rr, cc]:
+                            ok = False
+                            break
+                    if not ok:
+                        break
+                if ok:
+                    inner[r, c] = True
+                    n_in += 1
+    if erode_px <= 0 or n_in < min_depth_pixels:
+        n_in = 0
+        for r in range(h):
+            for c in range(w):
+                inner[r, c] = blob[r, c]
+                if blob[r, c]:
+                    n_in += 1
+    nv = 0
+    for r in range(h):
+        for c in range(w):
+            if inner[r, c] and z[r, c] >= depth_min and z[r, c] <= depth_max:
+                nv += 1
+    pts = np.empty((nv, 3))
+    zv = np.empty(nv)
+    k = 0
+    m0 = 0.0
+    m1 = 0.0
+    m2 = 0.0
+    for r in range(h):
+        for c in range(w):
+            if blob[r, c]:
+                y = -((c + 0.5) - cx) / fx
+                up = -((r + 0.5) - cy) / fy
+                nn = math.sqrt(1.0 + y * y + up * up)
+                wgt = 1.0 / (nn * nn * nn * nn)          # (ray / |ray|) / |ray|^3
+                m0 += wgt
+                m1 += y * wgt
+                m2 += up * wgt
+            if inner[r, c]:
+                zz = z[r, c]
+                if zz >= depth_min and zz <= depth_max:
+                    pts[k, 0] = zz
+                    pts[k, 1] = -((c + 0.5) - cx) * zz / fx
+                    pts[k, 2] = -((r + 0.5) - cy) * zz / fy
+                    zv[k] = zz
+                    k += 1
+    axis = np.empty(3)
+    mn = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+    axis[0] = m0 / mn if mn > 0 else 1.0
+    axis[1] = m1 / mn if mn > 0 else 0.0
+    axis[2] = m2 / mn if mn > 0 else 0.0
+    return pts, zv, n_in, axis
+
+
+@_jit
+def percentile(a, q):
+    """``detect.percentile`` (np.percentile, linear interpolation) of a 1-d float array."""
+    n = a.shape[0]
+    if n == 0:
+        return math.nan
+    s = np.sort(a)
+    virtual = (q / 100.0) * (n - 1)
+    lo = min(max(int(math.floor(virtual)), 0), n - 1)
+    hi = min(lo + 1, n - 1)
+    x0 = s[lo]
+    x1 = s[hi]
+    t = virtual - lo
+    d = x1 - x0
+    return x1 - d * (1.0 - t) if t >= 0.5 else x0 + d * t
+
+
+@_jit
+def ring_occlusion(blob, z, ring_px, depth_min, depth_max, near):
+    """``detect._occlusion``: over the pixels within ``ring_px`` (a square) of the blob and not in
+    it, (some valid depth is nearer than ``near``, some depth is not valid)."""
+    h, w = blob.shape
+    occluded = False
+    unknown = False
+    for r in range(h):
+        for c in range(w):
+            if blob[r, c]:
+                continue
+            hit = False
+            for dr in range(-ring_px, ring_px + 1):
+                rr = r + dr
+                if rr < 0 or rr >= h:
+                    continue
+                for dc in range(-ring_px, ring_px + 1):
+                    cc = c + dc
+                    if cc >= 0 and cc < w and blob[rr, cc]:
+                        hit = True
+                        break
+                if hit:
+                    break
+            if not hit:
+                continue
+            zz = z[r, c]
+            if zz >= depth_min and zz <= depth_max:
+                if zz < near:
+                    occluded = True
+            else:
+                unknown = True
+    return occluded, unknown
+
+
+@_jit
 def lookup_labels(rgb, table, out):
     """out[r, c] = table[colour of pixel (r, c)] - 2 (the target index, or -1); False as soon as
     a colour is not in the table yet (0: not classified), out then incomplete."""
@@ -220,6 +352,10 @@ def warm() -> None:
     fit_center_with_silhouette(P3, np.full(20, 100.0), np.zeros((0, 3)), 1.0, 0.1, np.array([2.1, 0.1, 0.0]), 4)
     fit_center_with_silhouette(P3, np.full(20, 100.0), np.array([[1.0, 0.0, 0.0]]), 0.003, 0.1,
                                np.array([2.1, 0.1, 0.0]), 4)
+    blob = np.ones((4, 4), np.bool_)
+    z = np.full((4, 4), 2.0)
+    _pts, zv, _n, _a = blob_points(blob, z, 1, 0.5, 5.0, 4, 100.0, 100.0, 2.0, 2.0)
+    ring_occlusion(blob, z, 2, 0.5, 5.0, percentile(zv, 10.0) - 0.05)
     rgb = np.zeros((2, 2, 3), np.uint8)
     for dtype in (np.int8, np.int16):         # the colour table's two widths (detect._colour_table)
         table = np.zeros(1, dtype)

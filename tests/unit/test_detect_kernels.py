@@ -126,3 +126,51 @@ def test_rendered_field_frames_detect_the_same(tmp_path, numpy_only):
         seen += len(a.detections)
         occluded += sum(d.occluded for d in a.detections)
     assert seen >= 100 and occluded >= 5       # both fits of a ball and the band fit were exercised
+
+
+def _random_blob(rng, h=14, w=17):
+    """A blob (an ellipse, sometimes a thin one) on a crop with NaN, inf and out-of-range depths."""
+    rr, cc = np.mgrid[0:h, 0:w]
+    a, b = rng.uniform(1.0, 6.0), rng.uniform(0.6, 6.0)
+    r0, c0 = rng.uniform(0, h), rng.uniform(0, w)
+    blob = ((rr - r0) / a) ** 2 + ((cc - c0) / b) ** 2 <= 1.0
+    z = rng.uniform(0.3, 5.5, (h, w))
+    bad = rng.random((h, w))
+    z[bad < 0.05] = np.nan
+    z[(bad >= 0.05) & (bad < 0.08)] = np.inf
+    return blob, z
+
+
+def test_blob_points_ring_and_percentile_match_the_numpy_steps():
+    rng = np.random.default_rng(4)
+    cfg = detect.DetectorConfig()
+    fx = fy = 138.6
+    kernel = np.ones((2 * cfg.erode_px + 1,) * 2, np.uint8)
+    tested = 0
+    for _ in range(300):
+        blob, z = _random_blob(rng)
+        if not blob.any():
+            continue
+        cx, cy = rng.uniform(-40, 40), rng.uniform(-30, 30)
+        pts, zv, n_in, axis = K.blob_points(blob, z, cfg.erode_px, cfg.depth_min_m, cfg.depth_max_m,
+                                            cfg.min_depth_pixels, fx, fy, cx, cy)
+        interior = detect.cv2.erode(blob.astype(np.uint8), kernel).astype(bool)
+        if int(interior.sum()) < cfg.min_depth_pixels:
+            interior = blob
+        zi = z[interior]
+        valid = (zi >= cfg.depth_min_m) & (zi <= cfg.depth_max_m)
+        rows, cols = np.nonzero(interior)
+        ref = detect.backproject(cols[valid] + 0.5, rows[valid] + 0.5, zi[valid], fx, fy, cx, cy)
+        assert n_in == int(interior.sum())
+        assert np.array_equal(zv, zi[valid])
+        assert np.allclose(pts, ref, rtol=1e-12, atol=1e-12)
+        ra, ca = np.nonzero(blob)
+        assert np.allclose(axis, detect.silhouette_axis(ca + 0.5, ra + 0.5, fx, fy, cx, cy), atol=1e-12)
+        if len(zv):
+            assert K.percentile(zv, 10.0) == pytest.approx(detect.percentile(zv, 10.0), abs=1e-12)
+            assert K.percentile(zv, 10.0) == pytest.approx(np.percentile(zv, 10.0), abs=1e-12)
+            near = detect.percentile(zv, 10.0) - cfg.occlusion_margin_m
+            got = K.ring_occlusion(blob, z, cfg.occlusion_ring_px, cfg.depth_min_m, cfg.depth_max_m, near)
+            assert got == detect._occlusion(blob, np.nan_to_num(z, nan=0.0, posinf=0.0, neginf=0.0), zv, cfg)
+            tested += 1
+    assert tested > 200
