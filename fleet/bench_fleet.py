@@ -20,7 +20,9 @@ Measured over the simulated window [``--warmup``, ``--duration``] (CPU from /pro
 system time of each process and, for the simulator, of its render workers):
 
 - ``real_time_factor``: simulated seconds per wall second;
-- ``cpu_s_per_agent_per_sim_s`` (mean over agents; ``..._max`` the busiest),
+- ``cpu_s_per_agent_per_sim_s`` (mean over agents; ``..._max`` the busiest; ``..._by_thread``:
+  the mean split into ``main`` (camera, detection, filter), ``python`` (merge and adopt loops,
+  Zenoh's callback threads) and ``native`` (Zenoh's runtime), ``thread_cpu_s``),
   ``cpu_s_sim_per_sim_s``;
 - ``bus_bytes_per_agent_per_s``: bytes the agents put on the bus per agent and simulated
   second: everything published on their keys (detections, pose, map, merged, landmarks,
@@ -94,6 +96,30 @@ def proc_cpu_s(pid: int, children: bool = False) -> float:
                     total += one(int(d))
     return total
 
+
+
+def thread_cpu_s(pid: int) -> dict[str, float]:
+    """User + system CPU seconds of a live process's threads by kind, from /proc/PID/task:
+    ``main`` (the main thread: an agent's camera and filter loop), ``native`` (threads the
+    process's libraries named, Zenoh's runtime among them: rx-N, tx-N, net-N, acc-N, app-N) and
+    ``python`` (the other threads, which carry the process's own name: the merge and adopt
+    loops, and the Python threads Zenoh runs callbacks on). Threads that ended are not in it."""
+    out = {"main": 0.0, "native": 0.0, "python": 0.0}
+    try:
+        comm = open(f"/proc/{pid}/comm").read().strip()
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for t in tids:
+        try:
+            with open(f"/proc/{pid}/task/{t}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            name = open(f"/proc/{pid}/task/{t}/comm").read().strip()
+        except OSError:
+            continue
+        kind = "main" if t == str(pid) else ("python" if name == comm else "native")
+        out[kind] += (int(fields[11]) + int(fields[12])) / CLOCK_TICK
+    return out
 
 class Observer:
     """What the bench needs from the bus: clock, status, per-agent bytes, stats, maps."""
@@ -282,9 +308,9 @@ def run_case(n: int, *, duration_s: float, warmup_s: float, workdir: Path, locks
         def sample():
             snap = obs.snapshot()
             return (time.monotonic(), snap, {nm: proc_cpu_s(p) for nm, p in pids.items()},
-                    proc_cpu_s(sim_pid, children=True))
+                    proc_cpu_s(sim_pid, children=True), {nm: thread_cpu_s(p) for nm, p in pids.items()})
 
-        w0, s0, a0, c0 = sample()
+        w0, s0, a0, c0, t0 = sample()
         next_note = w0 + 10.0
         while True:
             snap = obs.snapshot()
@@ -301,7 +327,7 @@ def run_case(n: int, *, duration_s: float, warmup_s: float, workdir: Path, locks
             if now - obs.clock_at > 60.0:
                 raise RuntimeError("no sim/clock for 60 s")
             time.sleep(0.05)
-        w1, s1, a1, c1 = sample()
+        w1, s1, a1, c1, t1 = sample()
         restarts = sum(sup.children[f"agent-{nm}"].restarts for nm in names)
     finally:
         sup.stopping = True            # agents first, then the simulator (SIGINT, then SIGKILL), as fleet up
@@ -313,6 +339,13 @@ def run_case(n: int, *, duration_s: float, warmup_s: float, workdir: Path, locks
         session.close()
     sim_s = s1["clock"] - s0["clock"]
     cpu_agents = {nm: (a1[nm] - a0[nm]) / sim_s for nm in names}
+    # by thread kind: main and native as measured, python the rest of the process's total (so
+    # threads that ended within the window count there)
+    split = {"main": 0.0, "native": 0.0}
+    for nm in names:
+        for kind in split:
+            split[kind] += (t1[nm][kind] - t0[nm][kind]) / sim_s / n
+    split["python"] = sum(cpu_agents.values()) / n - split["main"] - split["native"]
     pub = sum(s1["bytes"][nm] - s0["bytes"][nm] for nm in names)
     pulled = sum(s1["exchanged"].get(nm, 0) - s0["exchanged"].get(nm, 0) for nm in names) / 2.0
     rate = cfg.sensors.camera.rate_hz
@@ -337,6 +370,7 @@ def run_case(n: int, *, duration_s: float, warmup_s: float, workdir: Path, locks
         "real_time_factor": round(sim_s / (w1 - w0), 3),
         "cpu_s_per_agent_per_sim_s": round(sum(cpu_agents.values()) / n, 4),
         "cpu_s_per_agent_per_sim_s_max": round(max(cpu_agents.values()), 4),
+        "cpu_s_per_agent_per_sim_s_by_thread": {k: round(v, 4) for k, v in split.items()},
         "cpu_s_sim_per_sim_s": round((c1 - c0) / sim_s, 4),
         "frames_processed_min": round(min(frames), 3),
         "bus_bytes_per_agent_per_s": round((pub + pulled) / n / sim_s, 1),

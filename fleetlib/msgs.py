@@ -161,6 +161,7 @@ class Merged(Msg, kw_only=True):
     links: list[list[str]] = []        # [a, b]: fused maps sharing >= 2 landmarks (a chain merges the rest)
     links_complete: bool = True        # False: `links` is a spanning forest of those pairs (a large group)
     adopted_from: str = ""             # the peer whose consensus this is, re-expressed (merger.fusion.adopt_merged)
+    scales: dict[str, float] = {}      # fused map -> the scale it was fused at (slam.merge_scale_sd); {}: rigid
 
 
 class SparseMatrix(msgspec.Struct, kw_only=True):

@@ -570,7 +570,7 @@ def view(cons: Consensus, self_name: str, own: Prepared | None = None, light: bo
                     landmarks=landmarks, merged_with=tuple(nm for nm in cons.included if nm != self_name),
                     T_self_peer=T_self_peer, Omega=sp.csr_matrix(Omega), xi=np.asarray(xi), mu=mu,
                     slices=slices, versions=dict(cons.versions), excluded=dict(cons.excluded),
-                    links=tuple(cons.links), links_complete=cons.links_complete)
+                    links=tuple(cons.links), links_complete=cons.links_complete, scales=dict(cons.scales))
 
 
 def _express_landmarks(cons: Consensus, world: bool, Ra, ta, E_cols, Sa) -> dict:

@@ -172,6 +172,7 @@ class FusedMap:
     excluded: dict[str, str] = field(default_factory=dict)    # origin held but not fused -> reason
     links: tuple = ()                                          # (a, b): fused maps sharing >= 2 landmarks
     links_complete: bool = True                                # False: a spanning forest of them (large groups)
+    scales: dict[str, float] = field(default_factory=dict)     # the scale each map was fused at (map scales)
 
     @property
     def n(self) -> int:
@@ -286,7 +287,8 @@ def to_merged_msg(fused: FusedMap, stamp: float = 0.0, bytes_exchanged: int = 0)
         peer_poses={nm: [float(v) for v in p] for nm, (p, _C) in fused.peer_poses.items()},
         bytes_exchanged=int(bytes_exchanged), excluded=dict(fused.excluded),
         versions={nm: int(v) for nm, v in fused.versions.items()},
-        links=[[a, b] for a, b in fused.links], links_complete=fused.links_complete)
+        links=[[a, b] for a, b in fused.links], links_complete=fused.links_complete,
+        scales={nm: float(k) for nm, k in sorted(fused.scales.items())})
 
 
 def dominates(newer: dict, older: dict) -> bool:
@@ -369,4 +371,4 @@ def adopt_merged(msg: msgs.Merged, source: str, self_name: str, frame: str, pose
         bytes_exchanged=int(msg.bytes_exchanged),
         excluded={nm: r for nm, r in msg.excluded.items() if nm != self_name},
         versions=dict(msg.versions), links=[list(x) for x in msg.links], links_complete=msg.links_complete,
-        adopted_from=source)
+        adopted_from=source, scales=dict(msg.scales))

@@ -47,6 +47,13 @@ def test_bench_fleet_three_robots(tmp_path):
     assert case["merges_per_agent"] + case["adoptions_per_agent"] >= 3
     assert case["views_adopted_per_agent"] >= 1          # the computing member's exact view of the robot
     assert 0.0 < case["merge_cpu_s_per_agent_per_sim_s"] < case["cpu_s_per_agent_per_sim_s"]
+    # the split by thread: the main (camera) loop and Zenoh's runtime measured, the Python
+    # threads the rest; each a real share of the whole
+    split = case["cpu_s_per_agent_per_sim_s_by_thread"]
+    assert set(split) == {"main", "python", "native"}
+    assert split["main"] > 0.2 * case["cpu_s_per_agent_per_sim_s"] and split["native"] > 0.0
+    assert split["python"] > 0.0
+    assert sum(split.values()) == pytest.approx(case["cpu_s_per_agent_per_sim_s"], abs=2e-4)
     assert case["consensus_landmarks"] >= 4 and case["consensus_time_s"] is not None
     assert 2.0 < case["consensus_time_s"] <= 30.5
     assert case["merged_rmse_m_max"] < 0.2

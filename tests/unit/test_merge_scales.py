@@ -169,6 +169,12 @@ def test_scale_uncertainty_is_propagated_into_the_fused_covariance():
         assert np.min(np.linalg.eigvalsh(0.5 * (extra + extra.T))) > -1e-12
     fm = CS.view(g, "r0", preps["r0"])
     assert all(np.all(np.isfinite(c)) for _m, c in fm.landmarks.values())
+    # the merged message says at which scale each map was fused, and a light view says the same
+    from merger import fusion as F
+
+    msg = F.to_merged_msg(fm)
+    assert msg.scales == pytest.approx(g.scales) and set(msg.scales) == set(posts)
+    assert F.to_merged_msg(CS.view(g, "r0", preps["r0"], light=True)).scales == msg.scales
 
 
 def test_the_agents_merger_takes_the_fleet_files_scale_sd():
