@@ -80,6 +80,7 @@ class Prepared:
     pose_cov: np.ndarray           # 3x3 marginal of the robot pose
     map_input: joint.MapInput
     sources: frozenset
+    solver: object = field(default=None, compare=False, repr=False)   # Omega's factorisation (rescaling reuses it)
 
     @property
     def key(self) -> tuple:
@@ -106,7 +107,45 @@ def prepare(post: LocalPosterior, sources=None) -> Prepared:
         prior = anchored_prior(prior, post.anchor)
     mi = joint.MapInput(post.robot, post.ids, mu[3:].reshape(-1, 2), covs, prior, fcov)
     src = frozenset(sources) if sources else frozenset([post.robot])
-    return Prepared(post=post, mu=mu, pose_cov=blocks[0], map_input=mi, sources=src)
+    return Prepared(post=post, mu=mu, pose_cov=blocks[0], map_input=mi, sources=src, solver=solver)
+
+
+class _ScaledSolver:
+    """Solves with Omega' = D^-1 Omega D^-1 on Omega's factorisation: Omega'^-1 B = D Omega^-1 (D B)."""
+
+    def __init__(self, solver, dg: np.ndarray) -> None:
+        self.base, self.dg = solver, dg
+
+    def solve(self, B: np.ndarray) -> np.ndarray:
+        B = np.asarray(B, dtype=float)
+        d = self.dg if B.ndim == 1 else self.dg[:, None]
+        return d * self.base.solve(d * B)
+
+
+def prepare_scaled(p: Prepared, k: float) -> Prepared:
+    """``prepare(scaled(p.post, k, scale_centre(p.post)))`` without a new factorisation: the mean
+    and the marginals map exactly (mu' = D mu + b, C_l' = k^2 C_l, the pose block D_3 C D_3), and
+    the frame covariance takes three solves on the original factorisation (``_ScaledSolver``)."""
+    if p.solver is None:
+        return prepare(scaled(p.post, k, scale_centre(p.post)), p.sources)
+    post = p.post
+    c = scale_centre(post)
+    sp_post = scaled(post, k, c)
+    n = post.n
+    dg = np.ones(n)
+    dg[np.r_[0, 1, np.arange(3, n)]] = k
+    b = sp_post.mu - dg * post.mu                  # (1 - k) c in every position row
+    mu = dg * p.mu + b
+    covs = p.map_input.covs * (k * k)
+    d3 = dg[:3]
+    pose_cov = p.pose_cov * np.outer(d3, d3)
+    fcov = frame_covariance(_ScaledSolver(p.solver, dg), mu, covs) if len(post.ids) >= 2 else None
+    prior = fcov if post.frame == "world" else None
+    if prior is not None and post.anchor is not None:
+        prior = anchored_prior(prior, post.anchor)
+    mi = joint.MapInput(post.robot, post.ids, mu[3:].reshape(-1, 2), covs, prior, fcov)
+    return Prepared(post=sp_post, mu=mu, pose_cov=pose_cov, map_input=mi, sources=p.sources,
+                    solver=_ScaledSolver(p.solver, dg))
 
 
 def scale_centre(post: LocalPosterior) -> np.ndarray:
@@ -133,9 +172,11 @@ def scaled(post: LocalPosterior, k: float, c) -> LocalPosterior:
     b[0:2] = (1.0 - k) * cc
     b[3::2] = (1.0 - k) * cc[0]
     b[4::2] = (1.0 - k) * cc[1]
-    Dinv = sp.diags(1.0 / dg)
-    Omega = (Dinv @ post.Omega @ Dinv).tocsr()
-    xi = (post.xi + post.Omega @ (b / dg)) / dg
+    dinv = 1.0 / dg
+    Om = post.Omega                                       # CSR: scale every entry by dinv[row] dinv[col]
+    Omega = sp.csr_matrix((Om.data * dinv[np.repeat(np.arange(n), np.diff(Om.indptr))] * dinv[Om.indices],
+                           Om.indices, Om.indptr), shape=Om.shape)
+    xi = (post.xi + Om @ (b * dinv)) * dinv
     return LocalPosterior(robot=post.robot, frame=post.frame, ids=post.ids, Omega=Omega, xi=xi,
                           mu=dg * post.mu + b, version=post.version, stamp=post.stamp, anchor=post.anchor)
 
@@ -413,8 +454,11 @@ def solve(preps: dict[str, Prepared], scale_sigma: float | None = joint.SCALE_PR
         gnames = tuple(mp.name for mp in group)
         if len(group) < 2:
             continue
+        # with map scales the included maps are fitted after rescaling (_rescaled): the screen's
+        # own final fit of them would be thrown away
+        scaling = scale_sigma is not None and len(group) >= SCALE_MIN_MAPS
         try:
-            sc = joint.screen(group)
+            sc = joint.screen(group, final_fit=not scaling)
         except GeometryError as e:
             for nm in gnames:
                 excluded_all[nm] = f"offsets not observable: {e}"
@@ -427,12 +471,19 @@ def solve(preps: dict[str, Prepared], scale_sigma: float | None = joint.SCALE_PR
                 queue = sub + queue
                 continue
         f = sc.fit
-        if f is None or len(sc.included) < 2:
+        if len(sc.included) < 2:
             continue
         fused_preps = {nm: preps[nm] for nm in sc.included}
         scales, S_lam = {}, None
-        if scale_sigma is not None and len(sc.included) >= SCALE_MIN_MAPS:
+        if scaling and len(sc.included) >= SCALE_MIN_MAPS:
             fused_preps, scales, S_lam, f = _rescaled(fused_preps, sc.included, scale_sigma, f)
+        if f is None:
+            try:        # the rigid fit of the included maps (no scales: too few left, or not estimable)
+                f = joint.fit([preps[nm].map_input for nm in sc.included])
+            except GeometryError as e:
+                for nm in gnames:
+                    excluded_all[nm] = f"offsets not observable: {e}"
+                continue
         frame = "world" if any(preps[nm].post.frame == "world" for nm in sc.included) else f"{sc.included[0]}/start"
         T = {nm: f.T_of(nm) for nm in f.names}
         T_cov = {nm: f.cov_of(nm) for nm in f.names}
@@ -466,7 +517,7 @@ def _rescaled(preps: dict[str, Prepared], names, sigma: float, f: joint.JointFit
         k = float(np.exp(lam))
         scales[nm] = k
         p = preps[nm]
-        out[nm] = p if abs(k - 1.0) < 1e-12 else prepare(scaled(p.post, k, scale_centre(p.post)), p.sources)
+        out[nm] = p if abs(k - 1.0) < 1e-12 else prepare_scaled(p, k)
     try:
         f2 = joint.fit([out[nm].map_input for nm in names])
     except GeometryError:

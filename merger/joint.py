@@ -584,7 +584,8 @@ def fit_one(mp: MapInput, ref: JointFit, shape_scale: float = 1.0):
             "rms_m": float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))}
 
 
-def screen(maps: list[MapInput], p_fail: float = P_FAIL, ratio: float = OVERCONFIDENCE_RATIO) -> Screened:
+def screen(maps: list[MapInput], p_fail: float = P_FAIL, ratio: float = OVERCONFIDENCE_RATIO,
+           final_fit: bool = True) -> Screened:
     """Fit, exclude the map most inconsistent with the others, repeat (module docstring).
 
     Each round fits the included maps with free offsets (a test of shape: an offset, however
@@ -594,6 +595,8 @@ def screen(maps: list[MapInput], p_fail: float = P_FAIL, ratio: float = OVERCONF
     robust estimate of the fleet's common overconfidence) and ``r_i`` the redundancy of the
     group (the group test of adjustment theory, Koch sec. 4.4). The map with the smallest
     p-value below ``p_fail`` is excluded. Needs three maps (two cannot say which one is wrong).
+    ``final_fit=False``: the included maps are not fitted with their priors at the end (``fit`` is
+    None unless the last shape fit is the final one), for a caller that fits them itself.
     """
     included = list(maps)
     excluded: dict[str, str] = {}
@@ -631,7 +634,7 @@ def screen(maps: list[MapInput], p_fail: float = P_FAIL, ratio: float = OVERCONF
     if last is not None and last.names == tuple(mp.name for mp in included) and all(mp.prior_cov is None for mp in included):
         f = last            # no priors: the shape fit of the last round is the final fit
     else:
-        f = fit(included) if included else None
+        f = fit(included) if included and final_fit else None
     return Screened(fit=f, included=tuple(mp.name for mp in included), excluded=excluded, tests=tests)
 
 

@@ -187,3 +187,25 @@ def test_the_agents_merger_takes_the_fleet_files_scale_sd():
     m1 = CS.Merger("r0")
     m1.merge(own, peers)
     assert m1.scale_sd == JT.SCALE_PRIOR_SD and set(m1.groups[0].scales) == set(posts)
+
+
+def test_prepare_scaled_equals_preparing_the_rescaled_posterior():
+    """The rescaled map's mean, marginals and frame prior computed on the original factorisation
+    are those of preparing the rescaled posterior from scratch."""
+    rng = np.random.default_rng(21)
+    _truth, posts = _stretched_fleet(rng, {"r1": 1.04})
+    own = synth(rng, "r9", _truth, sorted(_truth))                     # a map in its own start frame
+    for post in list(posts.values()) + [own]:
+        p = CS.prepare(post)
+        for k in (0.97, 1.0, 1.035):
+            a = CS.prepare_scaled(p, k)
+            b = CS.prepare(CS.scaled(post, k, CS.scale_centre(post)))
+            assert np.allclose(a.mu, b.mu, rtol=1e-10, atol=1e-10)
+            assert np.allclose(a.pose_cov, b.pose_cov, rtol=1e-8, atol=1e-14)
+            assert np.allclose(a.map_input.covs, b.map_input.covs, rtol=1e-8, atol=1e-14)
+            assert np.allclose(a.map_input.means, b.map_input.means, rtol=1e-10, atol=1e-10)
+            for x, y in ((a.map_input.prior_cov, b.map_input.prior_cov), (a.map_input.frame_cov, b.map_input.frame_cov)):
+                assert (x is None) == (y is None)
+                if x is not None:
+                    assert np.allclose(x, y, rtol=1e-7, atol=1e-14)
+            assert np.allclose(a.post.Omega.toarray(), b.post.Omega.toarray()) and a.post.robot == post.robot
