@@ -97,7 +97,6 @@ def proc_cpu_s(pid: int, children: bool = False) -> float:
     return total
 
 
-
 def thread_cpu_s(pid: int) -> dict[str, float]:
     """User + system CPU seconds of a live process's threads by kind, from /proc/PID/task:
     ``main`` (the main thread: an agent's camera and filter loop), ``native`` (threads the
@@ -120,6 +119,7 @@ def thread_cpu_s(pid: int) -> dict[str, float]:
         kind = "main" if t == str(pid) else ("python" if name == comm else "native")
         out[kind] += (int(fields[11]) + int(fields[12])) / CLOCK_TICK
     return out
+
 
 class Observer:
     """What the bench needs from the bus: clock, status, per-agent bytes, stats, maps."""

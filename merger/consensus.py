@@ -101,13 +101,19 @@ def prepare(post: LocalPosterior, sources=None) -> Prepared:
     N = len(post.ids)
     blocks = solver.marginals([0] + [3 + 2 * k for k in range(N)], [3] + [2] * N)
     covs = np.array(blocks[1:]).reshape(N, 2, 2)
-    fcov = frame_covariance(solver, mu, covs) if N >= 2 else None
+    src = frozenset(sources) if sources else frozenset([post.robot])
+    return Prepared(post=post, mu=mu, pose_cov=blocks[0], map_input=_map_input(post, mu, covs, solver),
+                    sources=src, solver=solver)
+
+
+def _map_input(post: LocalPosterior, mu: np.ndarray, covs: np.ndarray, solver) -> joint.MapInput:
+    """The map as merger.joint sees it: means, marginals, its frame covariance and (world frame)
+    the offset prior, widened by the start pose's anchor."""
+    fcov = frame_covariance(solver, mu, covs) if len(post.ids) >= 2 else None
     prior = fcov if post.frame == "world" else None
     if prior is not None and post.anchor is not None:
         prior = anchored_prior(prior, post.anchor)
-    mi = joint.MapInput(post.robot, post.ids, mu[3:].reshape(-1, 2), covs, prior, fcov)
-    src = frozenset(sources) if sources else frozenset([post.robot])
-    return Prepared(post=post, mu=mu, pose_cov=blocks[0], map_input=mi, sources=src, solver=solver)
+    return joint.MapInput(post.robot, post.ids, mu[3:].reshape(-1, 2), covs, prior, fcov)
 
 
 class _ScaledSolver:
@@ -129,23 +135,12 @@ def prepare_scaled(p: Prepared, k: float) -> Prepared:
     if p.solver is None:
         return prepare(scaled(p.post, k, scale_centre(p.post)), p.sources)
     post = p.post
-    c = scale_centre(post)
-    sp_post = scaled(post, k, c)
-    n = post.n
-    dg = np.ones(n)
-    dg[np.r_[0, 1, np.arange(3, n)]] = k
-    b = sp_post.mu - dg * post.mu                  # (1 - k) c in every position row
+    dg, b = _scale_map(post.n, k, scale_centre(post))
     mu = dg * p.mu + b
     covs = p.map_input.covs * (k * k)
-    d3 = dg[:3]
-    pose_cov = p.pose_cov * np.outer(d3, d3)
-    fcov = frame_covariance(_ScaledSolver(p.solver, dg), mu, covs) if len(post.ids) >= 2 else None
-    prior = fcov if post.frame == "world" else None
-    if prior is not None and post.anchor is not None:
-        prior = anchored_prior(prior, post.anchor)
-    mi = joint.MapInput(post.robot, post.ids, mu[3:].reshape(-1, 2), covs, prior, fcov)
-    return Prepared(post=sp_post, mu=mu, pose_cov=pose_cov, map_input=mi, sources=p.sources,
-                    solver=_ScaledSolver(p.solver, dg))
+    solver = _ScaledSolver(p.solver, dg)
+    return Prepared(post=scaled(post, k, scale_centre(post)), mu=mu, pose_cov=p.pose_cov * np.outer(dg[:3], dg[:3]),
+                    map_input=_map_input(post, mu, covs, solver), sources=p.sources, solver=solver)
 
 
 def scale_centre(post: LocalPosterior) -> np.ndarray:
@@ -156,6 +151,18 @@ def scale_centre(post: LocalPosterior) -> np.ndarray:
     return np.zeros(2)
 
 
+def _scale_map(n: int, k: float, c) -> tuple[np.ndarray, np.ndarray]:
+    """(diag D, b) of x' = D x + b, every position of a state of size n scaled by k about c."""
+    dg = np.ones(n)
+    dg[np.r_[0, 1, np.arange(3, n)]] = k
+    b = np.zeros(n)
+    cc = np.asarray(c, dtype=float)
+    b[0:2] = (1.0 - k) * cc
+    b[3::2] = (1.0 - k) * cc[0]
+    b[4::2] = (1.0 - k) * cc[1]
+    return dg, b
+
+
 def scaled(post: LocalPosterior, k: float, c) -> LocalPosterior:
     """``post`` with every position scaled by ``k`` about ``c`` (headings unchanged).
 
@@ -164,14 +171,7 @@ def scaled(post: LocalPosterior, k: float, c) -> LocalPosterior:
     Omega' = D^-1 Omega D^-1, xi' = Omega' (D mu + b) = D^-1 (xi + Omega D^-1 b).
     """
     n = post.n
-    pos = np.r_[0, 1, np.arange(3, n)]
-    dg = np.ones(n)
-    dg[pos] = k
-    b = np.zeros(n)
-    cc = np.asarray(c, dtype=float)
-    b[0:2] = (1.0 - k) * cc
-    b[3::2] = (1.0 - k) * cc[0]
-    b[4::2] = (1.0 - k) * cc[1]
+    dg, b = _scale_map(n, k, c)
     dinv = 1.0 / dg
     Om = post.Omega                                       # CSR: scale every entry by dinv[row] dinv[col]
     Omega = sp.csr_matrix((Om.data * dinv[np.repeat(np.arange(n), np.diff(Om.indptr))] * dinv[Om.indices],
@@ -522,8 +522,6 @@ def _rescaled(preps: dict[str, Prepared], names, sigma: float, f: joint.JointFit
         f2 = joint.fit([out[nm].map_input for nm in names])
     except GeometryError:
         return preps, {}, None, f
-    if not scales or f2.names != tuple(names):
-        return out, scales, None, f2
     return out, scales, sf.log_scale_cov, f2
 
 

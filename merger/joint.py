@@ -731,7 +731,7 @@ def fit_scales(maps: list[MapInput], centres: np.ndarray, sigma: float, max_oute
     lam = np.zeros(M)
     s2 = np.ones(M)
     inv_var = 1.0 / float(sigma) ** 2
-    free = np.array([k for k in range(4 * M) if k >= 3], dtype=np.int64)   # map 0's t, alpha: the gauge
+    free = np.arange(3, 4 * M)                # map 0's t, alpha (the first three): the gauge
     rows = 4 * om[:, None] + np.arange(4)
 
     def terms(theta, m, lam):

@@ -197,6 +197,17 @@ def fit_center_with_silhouette(P, wd, E, sigma_edge_rad, radius, c0, iterations)
 
 
 @_jit
+def _square_has(blob, r, c, px, value):
+    """Whether a pixel of the (2 px + 1)^2 square about (r, c), within the image, is ``value``."""
+    h, w = blob.shape
+    for rr in range(max(r - px, 0), min(r + px + 1, h)):
+        for cc in range(max(c - px, 0), min(c + px + 1, w)):
+            if blob[rr, cc] == value:
+                return True
+    return False
+
+
+@_jit
 def blob_points(blob, z, erode_px, depth_min, depth_max, min_depth_pixels, fx, fy, cx, cy):
     """One pass over a blob's crop, as ``detect._measure`` does it in numpy:
 
@@ -215,21 +226,7 @@ def blob_points(blob, z, erode_px, depth_min, depth_max, min_depth_pixels, fx, f
             for c in range(w):
                 if not blob[r, c]:
                     continue
-                ok = True
-                for dr in range(-erode_px, erode_px + 1):
-                    rr = r + dr
-                    if rr < 0 or rr >= h:
-                        continue
-                    for dc in range(-erode_px, erode_px + 1):
-                        cc = c + dc
-                        if cc < 0 or cc >= w:
-                            continue
-                        if not blob[rr, cc]:
-                            ok = False
-                            break
-                    if not ok:
-                        break
-                if ok:
+                if not _square_has(blob, r, c, erode_px, False):
                     inner[r, c] = True
                     n_in += 1
     if erode_px <= 0 or n_in < min_depth_pixels:
@@ -304,19 +301,7 @@ def ring_occlusion(blob, z, ring_px, depth_min, depth_max, near):
         for c in range(w):
             if blob[r, c]:
                 continue
-            hit = False
-            for dr in range(-ring_px, ring_px + 1):
-                rr = r + dr
-                if rr < 0 or rr >= h:
-                    continue
-                for dc in range(-ring_px, ring_px + 1):
-                    cc = c + dc
-                    if cc >= 0 and cc < w and blob[rr, cc]:
-                        hit = True
-                        break
-                if hit:
-                    break
-            if not hit:
+            if not _square_has(blob, r, c, ring_px, True):
                 continue
             zz = z[r, c]
             if zz >= depth_min and zz <= depth_max:
