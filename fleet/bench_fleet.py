@@ -34,6 +34,9 @@ system time of each process and, for the simulator, of its render workers):
   robot), and the rounds it left to the member whose turn it was (``slam.merge_turns``);
   ``merge_cpu_s_per_agent_per_sim_s``: the CPU its merge rounds took (AgentStats.merge_cpu_s),
   part of ``cpu_s_per_agent_per_sim_s``;
+- ``peers_followed_mean``: how many peers' detections an agent followed (robot_agent.peer_feed:
+  the near ones), mean over the stats messages of the window and over agents;
+  ``beacons_per_agent_per_sim_s``: the beacons each agent sent to all the others;
 - ``consensus_time_s``: the first simulated time at which every robot's merged map holds
   every landmark mapped by anyone (``consensus_landmarks``: the landmarks in any robot's
   own map by the end of the window); None when some robot's merged map never does;
@@ -135,6 +138,7 @@ class Observer:
         self.alive: set[str] = set()
         self.bytes = {n: 0 for n in names}
         self.stats: dict[str, msgs.AgentStats] = {}
+        self.followed: dict[str, list[int]] = {n: [0, 0] for n in names}   # robot -> [sum, count] of peers_followed
         self.own_ids: dict[str, set[int]] = {n: set() for n in names}
         self.first_merged: dict[str, dict[int, float]] = {n: {} for n in names}   # robot -> id -> first stamp
         self.merged: dict[str, msgs.Merged] = {}
@@ -186,6 +190,8 @@ class Observer:
             if m is not None:
                 with self.lock:
                     self.stats[n] = m
+                    f = self.followed.setdefault(n, [0, 0])
+                    f[0], f[1] = f[0] + m.peers_followed, f[1] + 1
         elif topic == "map":
             m = self._decode(data, msgs.Map)
             if m is not None:
@@ -221,7 +227,9 @@ class Observer:
                     "merge_cpu": {n: s.merge_cpu_s for n, s in self.stats.items()},
                     "adoptions": {n: s.adoptions for n, s in self.stats.items()},
                     "turns_left": {n: s.turns_left for n, s in self.stats.items()},
-                    "views_adopted": {n: s.views_adopted for n, s in self.stats.items()}}
+                    "views_adopted": {n: s.views_adopted for n, s in self.stats.items()},
+                    "beacons": {n: s.beacons_sent for n, s in self.stats.items()},
+                    "followed": {n: list(v) for n, v in self.followed.items()}}
 
     def close(self) -> None:
         for s in self._subs:
@@ -241,6 +249,13 @@ def _wait(pred, timeout_s: float, what: str, sup: Supervisor | None = None) -> N
         if time.monotonic() > end:
             raise RuntimeError(f"timed out after {timeout_s:.0f} s waiting for {what}")
         time.sleep(0.05)
+
+
+def _followed_mean(f0: dict, f1: dict, names) -> float | None:
+    """The mean of the agents' ``peers_followed`` over the stats messages between two snapshots."""
+    total = sum(f1.get(n, [0, 0])[0] - f0.get(n, [0, 0])[0] for n in names)
+    count = sum(f1.get(n, [0, 0])[1] - f0.get(n, [0, 0])[1] for n in names)
+    return round(total / count, 2) if count else None
 
 
 def _rmse_max(cfg: config.FleetCfg, merged: dict[str, msgs.Merged]) -> float | None:
@@ -380,6 +395,9 @@ def run_case(n: int, *, duration_s: float, warmup_s: float, workdir: Path, locks
         "turns_left_per_agent": round(sum(s1["turns_left"].get(nm, 0) for nm in names) / n, 2),
         "views_adopted_per_agent": round(sum(s1["views_adopted"].get(nm, 0) for nm in names) / n, 2),
         "merge_turns": merge_turns,
+        "peers_followed_mean": _followed_mean(s0["followed"], s1["followed"], names),
+        "beacons_per_agent_per_sim_s": round(sum(s1["beacons"].get(nm, 0) - s0["beacons"].get(nm, 0)
+                                                 for nm in names) / n / sim_s, 3),
         "merge_cpu_s_per_agent_per_sim_s": round(sum(s1["merge_cpu"].get(nm, 0.0) - s0["merge_cpu"].get(nm, 0.0)
                                                      for nm in names) / n / sim_s, 4),
         "consensus_time_s": None if consensus_s is None else round(consensus_s, 2),

@@ -50,6 +50,11 @@ def detections(name: str) -> str:
     return _robot(name, "detections")
 
 
+def beacon(name: str) -> str:
+    """A robot's sparse detections for far peers' safety stops (robot_agent.peer_feed)."""
+    return _robot(name, "beacon")
+
+
 def landmarks(name: str) -> str:
     return _robot(name, "landmarks")
 
@@ -127,6 +132,7 @@ ALL_ROBOTS_LANDMARKS = all_robots("landmarks")
 ALL_ROBOTS_ALIVE = all_robots("alive")
 ALL_ROBOTS_POSE = all_robots("pose")
 ALL_ROBOTS_DETECTIONS = all_robots("detections")
+ALL_ROBOTS_BEACON = all_robots("beacon")
 ALL_ROBOTS_FRAME_ACK = all_robots("frame_ack")
 ALL_ROBOTS_MAP = all_robots("map")
 ALL_ROBOTS_MERGED = all_robots("merged")

@@ -138,6 +138,8 @@ class AgentStats(Msg, kw_only=True):
     turns_left: int = 0                 # merge rounds left to the member whose turn it was (slam.merge_turns)
     views_adopted: int = 0              # adoptions that were the computing member's view of this robot (exact)
     backlog_s: float = 0.0              # the newest input received minus the filter's last step, simulated seconds
+    peers_followed: int = 0             # peers whose detections it follows now (near ones; robot_agent.peer_feed)
+    beacons_sent: int = 0               # beacons published (robot/<name>/beacon)
 
 
 class PeerPose(msgspec.Struct, kw_only=True):

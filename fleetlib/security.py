@@ -95,7 +95,7 @@ ALL_MESSAGES = SPEAK + LISTEN
 # What an agent publishes, answers and declares about itself: robot/<name>/<topic>. An explicit
 # list (an allow on robot/<name>/** with denies for odom and camera would let a wildcard put
 # such as robot/<name>/* through).
-ROBOT_TOPICS = (keys.cmd_vel, keys.detections, keys.landmarks, keys.map_, keys.merged, keys.posterior,
+ROBOT_TOPICS = (keys.cmd_vel, keys.detections, keys.beacon, keys.landmarks, keys.map_, keys.merged, keys.posterior,
                 keys.alive, keys.pose, keys.stats, keys.frame_ack)
 
 

@@ -65,10 +65,16 @@ from merger.exchange import announce_period_s, my_turn, pull_timeout_s, round_in
 from merger.posterior import LocalPosterior
 from merger.posterior import to_msg as posterior_msg
 
-from . import behaviour, checkpoint, detect, safety
+from . import behaviour, checkpoint, detect, peer_feed, safety
+
+# ... and likewise OpenCV's: its pool's idle workers spin (sched_yield) between the detector's
+# calls, which cost an agent of twenty 0.007 cores; the detector's images are small
+detect.cv2.setNumThreads(1)
 from .core import IDLE_STEP_S, AgentCore, seif_config
 
 log = logging.getLogger("robot_agent")
+
+PEER_FIFO = 4000     # peers' beacons and detections queued in Zenoh between two reads of the camera loop
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -129,7 +135,6 @@ class Agent:
         self.drops = DropCounter()
         self.lock = threading.RLock()
         self.stop_event = threading.Event()
-        self.odom_q: queue.Queue = queue.Queue(maxsize=2000)
         # without a camera, odometry and detections share one queue, in arrival order (the
         # publisher's order), so that the filter's schedule does not depend on wall-clock timing
         self.det_q: queue.Queue = queue.Queue(maxsize=20000)
@@ -139,6 +144,13 @@ class Agent:
         self.robot_ahead_m = math.inf
         self.safety: safety.Safety | None = None      # the safety stop (made at the first frame)
         self.tracker = safety.PeerTracker(name)
+        # peers' detections only from the near ones, beacons from all (robot_agent.peer_feed)
+        self.beacons = peer_feed.BeaconSchedule()
+        self.near = peer_feed.NearPeers()
+        self._peer_det_subs: dict = {}                # peer -> its detections subscriber (a FIFO)
+        self._beacon_sub = None
+        self._odom_sub = None                         # with a camera: the newest odometry only (a ring)
+        self.beacons_sent = 0
         self.last_odom: msgs.Odom | None = None
         self.first_input_at: float | None = None     # monotonic time of the first sensor message
         self.last_input_at = -math.inf               # and of the latest
@@ -238,6 +250,8 @@ class Agent:
         dec_odom, dec_cam, dec_det = self._decoder(msgs.Odom), self._decoder(msgs.Camera), self._decoder(msgs.Detections)
         dec_lm = self._decoder(msgs.Landmarks)
 
+        self._dec_odom = dec_odom
+
         def on_odom(sample):
             _, m = dec_odom(sample)
             if m is not None:
@@ -245,7 +259,7 @@ class Agent:
                 self.last_input_at = time.monotonic()
                 self.newest_input_stamp = max(self.newest_input_stamp, m.stamp)
                 try:
-                    (self.odom_q if self.camera_on else self.det_q).put_nowait(m)
+                    self.det_q.put_nowait(m)
                 except queue.Full:
                     self.drops.drop(keys.odom(n), "self", "odometry queue full")
 
@@ -290,7 +304,8 @@ class Agent:
 
         on_peer_landmarks = from_peer(dec_lm, lambda peer, m: self.peers.on_landmarks(
             peer, m.ids, m.version, m.frame, m.revision, m.fused, now=time.monotonic()))
-        on_peer_detections = from_peer(dec_det, sightings_of_self)
+        self._dec_det = dec_det
+        self._sightings_of_self = sightings_of_self
 
         def on_query(query):
             packed_form = query.parameters.get(keys.POSTERIOR_FORM_PARAM) == keys.POSTERIOR_PACKED
@@ -305,10 +320,15 @@ class Agent:
                 self.bytes_sent += len(data)
 
         self.subs = [s.declare_subscriber(keys.ALL_ROBOTS_LANDMARKS, on_peer_landmarks)]
-        if self.camera_on:       # (with a camera, peers' detections feed the safety stop)
-            self.subs.append(s.declare_subscriber(keys.odom(n), on_odom))
+        if self.camera_on:
+            # odometry only for how far simulated time ran past a frame (the frame carries its
+            # own odometry pose): the newest sample, kept by Zenoh, read by the camera loop.
+            # Peers' beacons and the near peers' detections feed the safety stop, queued in
+            # Zenoh and read by the camera loop too (peer_feed): a callback per message on its
+            # own thread cost an agent of twenty a third of its CPU
+            self._odom_sub = s.declare_subscriber(keys.odom(n), zenoh.handlers.RingChannel(1))
             self.subs.append(s.declare_subscriber(keys.camera(n), on_camera))
-            self.subs.append(s.declare_subscriber(keys.ALL_ROBOTS_DETECTIONS, on_peer_detections))
+            self._beacon_sub = s.declare_subscriber(keys.ALL_ROBOTS_BEACON, zenoh.handlers.FifoChannel(PEER_FIFO))
         else:
             # odometry and detections through one subscriber: one callback thread, so they
             # reach the queue in their publisher's order (the filter's schedule follows it)
@@ -342,6 +362,7 @@ class Agent:
         self.pub = {
             "cmd": s.declare_publisher(keys.cmd_vel(n), congestion_control=block),
             "det": s.declare_publisher(keys.detections(n)),
+            "beacon": s.declare_publisher(keys.beacon(n)),
             "pose": s.declare_publisher(keys.pose(n)),
             "map": s.declare_publisher(keys.map_(n)),
             "merged": s.declare_publisher(keys.merged(n)),
@@ -361,6 +382,7 @@ class Agent:
         cmd = self.behaviour.command(pose, self.clearance, self.robot_ahead_m)
         if cmd is not None and self.safety is not None:
             # how far simulated time has run past this step's frame (the robot drives on meanwhile)
+            self._drain_odom()
             lag = max(0.0, self.last_odom.stamp - self.stamp) if self.last_odom is not None else 0.0
             with self.lock:
                 if self.safety.veto(cmd[0], cmd[1], lag):   # the arc ahead is not free: turn only
@@ -405,6 +427,12 @@ class Agent:
         det_msg = msgs.Detections(stamp=cam.stamp, detections=[d.to_msg() for d in dets], odom_pose=list(odom_pose),
                                   map_frame=self.core.frame, map_from_odom=map_from_odom)
         self.pub["det"].put(msgs.encode(det_msg))
+        if self.beacons.due(cam.stamp, {r for r, _, _ in sights}):
+            beacon = msgs.Detections(stamp=cam.stamp, detections=[d.to_msg() for d in dets if d.robot is not None],
+                                     odom_pose=list(odom_pose), map_frame=self.core.frame, map_from_odom=map_from_odom)
+            self.pub["beacon"].put(msgs.encode(beacon))
+            self.beacons_sent += 1
+        self._follow_near_peers(cam.stamp)
         cmd = self._process_detections(det_msg)
         # the command travels with the ack too: in lockstep the simulator applies it before
         # its next step, which makes a seeded run reproducible (cmd_vel alone may arrive late)
@@ -423,13 +451,56 @@ class Agent:
         return self._after_step(m.stamp)
 
     def _drain_odom(self) -> None:
-        while True:
-            try:
-                m = self.odom_q.get_nowait()
-            except queue.Empty:
-                return
+        """The newest odometry sample (with a camera), from Zenoh's ring of one."""
+        sub = self._odom_sub
+        sample = sub.try_recv() if sub is not None else None
+        if sample is None:
+            return
+        _, m = self._dec_odom(sample)
+        if m is not None:
             self.last_odom = m
-        # no measurements for a while (no camera frame yet, or a dataset gap): odometry alone
+            self.first_input_at = self.first_input_at or time.monotonic()
+            self.last_input_at = time.monotonic()
+            self.newest_input_stamp = max(self.newest_input_stamp, m.stamp)
+
+    def _drain_peers(self) -> None:
+        """Apply the peers' beacons and the followed peers' detections queued since the last
+        call (a followed peer's beacons repeat its detections: skipped)."""
+        got = []
+        for peer, sub in [("", self._beacon_sub), *self._peer_det_subs.items()]:
+            while sub is not None:
+                sample = sub.try_recv()
+                if sample is None:
+                    break
+                key, m = self._dec_det(sample)
+                src = keys.robot_of(key)
+                if m is None or not src or src == self.name or (not peer and src in self._peer_det_subs):
+                    continue
+                got.append((src, m))
+        if got:
+            with self.lock:
+                for src, m in got:
+                    self._sightings_of_self(src, m)
+
+    def _follow_near_peers(self, stamp: float) -> None:
+        """Subscribe to the detections of the peers near enough to matter, drop the others."""
+        import zenoh
+
+        sf = self.safety
+        with self.lock:
+            reasons = peer_feed.near_reasons(stamp, sf.sighted_at(), sf.reported_at(), sf.tracked_distances())
+        start, stop = self.near.update(stamp, reasons)
+        for p in sorted(stop):
+            sub = self._peer_det_subs.pop(p, None)
+            if sub is not None:
+                try:
+                    sub.undeclare()
+                except Exception as e:  # noqa: BLE001 - a closing session
+                    log.debug("undeclaring %s's detections: %s", p, e)
+        for p in sorted(start):
+            if p != self.name and p not in self._peer_det_subs and keys.is_valid_chunk(p):
+                self._peer_det_subs[p] = self.session.declare_subscriber(
+                    keys.detections(p), zenoh.handlers.FifoChannel(PEER_FIFO))
 
     def _motion_only_if_stale(self) -> None:
         m = self.last_odom
@@ -512,7 +583,8 @@ class Agent:
                 merge_cpu_s=round(self.merge_cpu_s, 4), adoptions=self.adoptions, turns_left=self.turns_left,
                 views_adopted=self.views_adopted,
                 backlog_s=round(max(0.0, self.newest_input_stamp - self.stamp), 3)
-                if self.newest_input_stamp > -math.inf and self.stamp > 0 else 0.0)
+                if self.newest_input_stamp > -math.inf and self.stamp > 0 else 0.0,
+                peers_followed=len(self._peer_det_subs), beacons_sent=self.beacons_sent)
         self.pub["stats"].put(msgs.encode(msg))
 
     # ----------------------------------------------------------------- merge
@@ -849,13 +921,15 @@ class Agent:
         while not self.stop_event.is_set():
             if duration_s and time.monotonic() - start > duration_s:
                 break
-            self._drain_odom()
             if self.camera_on:
+                self._drain_odom()
+                self._drain_peers()
                 if self.camera_event.wait(LOOP_WAIT_S):
                     self.camera_event.clear()
                     cam, self.camera_slot = self.camera_slot, None
                     if cam is not None:
                         self._drain_odom()
+                        self._drain_peers()
                         self._process_camera(cam)
             else:
                 # no camera (a dataset replay): odometry and detections in arrival order, the

@@ -347,6 +347,20 @@ class Safety:
             out.append((n, _pt_to_frame(self.pose, float(c[0]), float(c[1])), unc))
         return out
 
+    def sighted_at(self) -> dict[str, tuple[float, float]]:
+        """Robots we sighted (remembered): name -> (stamp of our latest sighting, its distance
+        from where we are now m)."""
+        return {n: (t, float(np.hypot(*q))) for n, q, t in
+                ((n, _pt_to_frame(self.pose, float(c[0]), float(c[1])), t) for n, (t, c) in self.robots.items())}
+
+    def reported_at(self) -> dict[str, tuple[float, float]]:
+        """Peers that reported a sighting of us: name -> (stamp of the latest, its range m)."""
+        return dict(self._peer_reports)
+
+    def tracked_distances(self) -> dict[str, tuple[float, float]]:
+        """Peers the tracker places now: name -> (distance from us m, uncertainty radius m)."""
+        return {n: (float(math.hypot(q[0], q[1])), float(unc)) for n, q, unc in self.tracked()}
+
     def blind_peer(self) -> str | None:
         """A peer that saw us near, recently, that we do not see ourselves (None if none)."""
         for peer, (t, r) in sorted(self._peer_reports.items()):
