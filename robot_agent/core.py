@@ -215,6 +215,7 @@ class AgentCore:
         gated: list[tuple[int, float, float]] = []
         seen_robots = []
         known_ok = 0
+        predicted = self._predicted(u, dt)
         for d in detections:
             if d.robot is not None:
                 seen_robots.append(d)
@@ -224,7 +225,7 @@ class AgentCore:
             if any(j == d.id for j, _, _ in z) or any(j == d.id for j, _, _ in gated):
                 continue
             if self.seif.has(d.id):
-                if not self._gate(d.id, d.range, d.bearing, u, dt):
+                if not self._gate(d.id, d.range, d.bearing, predicted):
                     gated.append((int(d.id), float(d.range), float(d.bearing)))
                     continue
                 known_ok += 1
@@ -249,8 +250,9 @@ class AgentCore:
             self.stats.relocalised += 1
             self._lockout = 0
             u, dt = (0.0, 0.0), 0.0
+            predicted = self.seif.pose
             for j, r, b in gated:
-                if self._gate(j, r, b, u, dt):
+                if self._gate(j, r, b, predicted):
                     z.append((j, r, b))
             gated = [g for g in gated if g not in z]
         self.stats.gated += len(gated)
@@ -273,16 +275,20 @@ class AgentCore:
             self.sightings.append(Sighting(stamp, d.robot, float(d.range), float(d.bearing), self.seif.pose, self.pose_cov.copy()))
         return [j for j, _, _ in z]
 
-    def _gate(self, j: int, r: float, b: float, u, dt: float) -> bool:
-        """Mahalanobis gate (robot_agent.gating) at the motion-predicted pose, with the
-        marginals cached every ``marginal_every`` steps (deterministic in steps, not time)."""
-        Sm = self._marg_lm.get(j)
-        if Sm is None or self._marg_pose is None:
-            return True
+    def _predicted(self, u, dt: float) -> np.ndarray:
+        """The pose the motion (u, dt) predicts from the current estimate (the gate's, once a step)."""
         pose = self.seif.pose
         if dt > 0:
             delta, _, _ = models.motion(pose, u, dt)
             pose = pose + delta
+        return pose
+
+    def _gate(self, j: int, r: float, b: float, pose: np.ndarray) -> bool:
+        """Mahalanobis gate (robot_agent.gating) at the motion-predicted ``pose``, with the
+        marginals cached every ``marginal_every`` steps (deterministic in steps, not time)."""
+        Sm = self._marg_lm.get(j)
+        if Sm is None or self._marg_pose is None:
+            return True
         accept, _ = gating.mahalanobis_gate(pose, self._marg_pose, self.seif.landmark_mean(j), Sm, (r, b),
                                             self.seif.Q, self.gate_chi2)
         return accept

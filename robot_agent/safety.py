@@ -175,17 +175,21 @@ class PeerTracker:
         self.own_map: np.ndarray | None = None                      # our T_map_odom (SLAM pose (+) odometry pose^-1)
         self.peer_map: dict[str, tuple[np.ndarray, str]] = {}       # peer -> (its T_map_odom, its map frame)
         self.links: dict[str, np.ndarray] = {}                      # peer -> T_ourmap_theirmap (the merge's)
+        self.rev = 0                                                # bumps on every input (Safety caches on it)
 
     def set_map(self, frame: str, map_from_odom) -> None:
         """Our SLAM frame and map-from-odometry transform (after a filter step)."""
         self.map_frame = str(frame)
         self.own_map = None if map_from_odom is None else np.asarray(map_from_odom, dtype=float)
+        self.rev += 1
 
     def set_links(self, links: dict) -> None:
         """The merge's transforms from each peer's map frame into ours (``T_self_peer``)."""
         self.links = {str(k): np.asarray(v, dtype=float) for k, v in links.items()}
+        self.rev += 1
 
     def on_own(self, stamp: float, odom_pose, sightings=()) -> None:
+        self.rev += 1
         self.own[float(stamp)] = np.asarray(odom_pose, dtype=float)
         for robot, r, b in sightings:
             self._pending.append((float(stamp), self.name, robot, float(r), float(b)))
@@ -196,6 +200,7 @@ class PeerTracker:
                 map_frame: str | None = None) -> None:
         if peer == self.name or odom_pose is None:
             return
+        self.rev += 1
         pose = np.asarray(odom_pose, dtype=float)
         if map_from_odom is not None and map_frame:
             self.peer_map[peer] = (np.asarray(map_from_odom, dtype=float), str(map_frame))
@@ -293,6 +298,8 @@ class Safety:
     tracker: PeerTracker | None = None
     vetoes: int = 0
     _vetoed: bool = False
+    _frames: int = 0                                   # frames seen (the tracked peers' cache key, with the tracker's rev)
+    _tracked: tuple = (-1, -1, [])
 
     # -- inputs -------------------------------------------------------------------------------
     def on_frame(self, stamp: float, odom_pose, depth: np.ndarray,
@@ -301,6 +308,7 @@ class Safety:
         """A depth frame at ``stamp`` taken at ``odom_pose``, with our sightings (robot, range,
         bearing) and landmark detections (id, range, bearing)."""
         self.stamp, self.pose = float(stamp), np.asarray(odom_pose, dtype=float)
+        self._frames += 1
         self.points = scan_from_depth(depth, self.cfg)
         # remembered points outside the field of view now (inside it, this frame shows what is there)
         keep = self.stamp - self._mem_t <= MEMORY_S
@@ -336,15 +344,19 @@ class Safety:
         return [(n, _pt_to_frame(pose, float(c[0]), float(c[1])), self.stamp - t) for n, (t, c) in self.robots.items()]
 
     def tracked(self) -> list[tuple[str, np.ndarray, float]]:
-        """Peers out of sight, tracked (``PeerTracker``): (name, centre in the robot frame, extra radius)."""
+        """Peers out of sight, tracked (``PeerTracker``): (name, centre in the robot frame, extra radius).
+        Computed once per frame and tracker state (the stop asks for it three times a frame)."""
         if self.tracker is None:
             return []
+        if self._tracked[:2] == (self._frames, self.tracker.rev):
+            return self._tracked[2]
         out = []
         for n, (c, unc) in self.tracker.positions(self.stamp).items():
             seen = self.robots.get(n)
             if seen is not None and self.stamp - seen[0] <= SIGHTING_FRESH_S:
                 continue                                   # in sight: the sighting is better
             out.append((n, _pt_to_frame(self.pose, float(c[0]), float(c[1])), unc))
+        self._tracked = (self._frames, self.tracker.rev, out)
         return out
 
     def sighted_at(self) -> dict[str, tuple[float, float]]:
