@@ -289,8 +289,8 @@ class AgentCore:
         Sm = self._marg_lm.get(j)
         if Sm is None or self._marg_pose is None:
             return True
-        accept, _ = gating.mahalanobis_gate(pose, self._marg_pose, self.seif.landmark_mean(j), Sm, (r, b),
-                                            self.seif.Q, self.gate_chi2)
+        accept, _ = gating.mahalanobis_gate_scalar(pose, self._marg_pose, self.seif.landmark_mean(j), Sm, (r, b),
+                                                   self.seif.Q, self.gate_chi2)
         return accept
 
     # ----------------------------------------------------------------- outputs

@@ -67,3 +67,50 @@ def mahalanobis_gate(pose, pose_cov, landmark, landmark_cov, z, Q, threshold: fl
     if not math.isfinite(d2) or d2 < 0.0:
         return False, math.inf
     return d2 <= threshold, d2
+
+
+def mahalanobis_gate_scalar(pose, pose_cov, landmark, landmark_cov, z, Q, threshold: float = CHI2_2_999) -> tuple[bool, float]:
+    """``mahalanobis_gate`` without a cross covariance, in closed form on Python floats (the
+    agent gates every known landmark at every step: numpy's small-array calls were a quarter
+    of a camera-less agent's filter time). Same answers to rounding (tests/unit/test_gating.py).
+
+    With dx, dy from the robot to the landmark, q = dx^2 + dy^2 and G = [[-dx, -dy] / sqrt(q),
+    [dy, -dx] / q], the Jacobians are H_x = [G | (0, -1)^T] and H_m = -G, so
+
+        S = G (P_xy + M) G^T + Q + [[0, -g0], [-g0, P_tt - 2 g1]],   g = G P_xt
+
+    (P_xy the pose covariance's position block, P_xt its position-heading column, P_tt its
+    heading variance)."""
+    if not (threshold > 0.0 and math.isfinite(threshold)):
+        raise ValueError(f"threshold must be finite and > 0, got {threshold}")
+    x, y, th = (float(v) for v in pose)
+    P = pose_cov.tolist() if isinstance(pose_cov, np.ndarray) else pose_cov
+    Mc = landmark_cov.tolist() if isinstance(landmark_cov, np.ndarray) else landmark_cov
+    Qc = Q.tolist() if isinstance(Q, np.ndarray) else Q
+    dx, dy = float(landmark[0]) - x, float(landmark[1]) - y
+    q = dx * dx + dy * dy
+    if not (q >= 1e-12 and math.isfinite(q) and math.isfinite(th)):
+        return False, math.inf
+    sq = math.sqrt(q)
+    g00, g01, g10, g11 = -dx / sq, -dy / sq, dy / q, -dx / q
+    a00 = P[0][0] + Mc[0][0]
+    a11 = P[1][1] + Mc[1][1]
+    a01 = 0.5 * (P[0][1] + P[1][0] + Mc[0][1] + Mc[1][0])
+    # G A G^T (A symmetric)
+    s00 = g00 * (g00 * a00 + g01 * a01) + g01 * (g00 * a01 + g01 * a11)
+    s01 = g00 * (g10 * a00 + g11 * a01) + g01 * (g10 * a01 + g11 * a11)
+    s11 = g10 * (g10 * a00 + g11 * a01) + g11 * (g10 * a01 + g11 * a11)
+    px, py = 0.5 * (P[0][2] + P[2][0]), 0.5 * (P[1][2] + P[2][1])
+    h0, h1 = g00 * px + g01 * py, g10 * px + g11 * py
+    s00 += Qc[0][0]
+    s01 += 0.5 * (Qc[0][1] + Qc[1][0]) - h0
+    s11 += Qc[1][1] + P[2][2] - 2.0 * h1
+    nu0 = float(z[0]) - sq
+    nu1 = wrap_angle(float(z[1]) - wrap_angle(math.atan2(dy, dx) - th))
+    det = s00 * s11 - s01 * s01
+    if not (math.isfinite(det) and det != 0.0):
+        return False, math.inf
+    d2 = (s11 * nu0 * nu0 - 2.0 * s01 * nu0 * nu1 + s00 * nu1 * nu1) / det
+    if not math.isfinite(d2) or d2 < 0.0:
+        return False, math.inf
+    return d2 <= threshold, d2

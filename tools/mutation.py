@@ -42,6 +42,8 @@ MODULES: dict[str, list[str]] = {
     "robot_agent/detect.py": ["tests/unit/test_detect.py", "tests/unit/test_detect_fast_paths.py",
                               "tests/unit/test_detect_rules.py"],
     "robot_agent/seif.py": ["tests/unit/test_seif.py", "tests/unit/test_seif_fast_step.py"],
+    "robot_agent/peer_feed.py": ["tests/unit/test_peer_feed.py"],
+    "robot_agent/gating.py": ["tests/unit/test_gating.py"],
 }
 # every package is copied (so nothing is imported from an installed copy); one is mutated
 PACKAGES = ["fleetlib", "robot_agent", "merger", "sim_server", "datasets", "fleet"]

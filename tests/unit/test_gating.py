@@ -62,3 +62,26 @@ def test_degenerate_inputs():
     assert not ok and math.isinf(d2)
     with pytest.raises(ValueError):
         gating.mahalanobis_gate(POSE, P, M, C, (1.0, 0.0), Q, threshold=0.0)
+
+
+def test_the_closed_form_gate_equals_the_matrix_one():
+    rng = np.random.default_rng(7)
+    Q = np.diag([0.13**2, 0.012**2])
+    for _ in range(2000):
+        pose = np.array([*rng.uniform(-5, 5, 2), rng.uniform(-4, 4)])
+        A = rng.normal(size=(3, 3)) * rng.uniform(0.001, 0.5)
+        B = rng.normal(size=(2, 2)) * rng.uniform(0.001, 0.5)
+        P, M = A @ A.T + 1e-9 * np.eye(3), B @ B.T + 1e-9 * np.eye(2)
+        m = pose[:2] + rng.uniform(0.3, 5.0) * np.array([math.cos(a := rng.uniform(-4, 4)), math.sin(a)])
+        z = np.array([rng.uniform(0.1, 6.0), rng.uniform(-4, 4)])
+        ok, d2 = gating.mahalanobis_gate(pose, P, m, M, z, Q, 9.21)
+        ok2, d2b = gating.mahalanobis_gate_scalar(pose, P, m, M, z, Q, 9.21)
+        assert d2b == pytest.approx(d2, rel=1e-8, abs=1e-10)
+        assert ok2 == ok or abs(d2 - 9.21) < 1e-6
+    # degenerate: the landmark at the robot, non-finite numbers, a bad threshold
+    P, M = np.eye(3) * 0.01, np.eye(2) * 0.01
+    assert gating.mahalanobis_gate_scalar([1.0, 1.0, 0.0], P, [1.0, 1.0], M, [1.0, 0.0], Q) == (False, math.inf)
+    assert gating.mahalanobis_gate_scalar([np.nan, 0.0, 0.0], P, [1.0, 1.0], M, [1.0, 0.0], Q) == (False, math.inf)
+    assert gating.mahalanobis_gate_scalar([0.0, 0.0, 0.0], P, [1.0, 1.0], M, [np.inf, 0.0], Q) == (False, math.inf)
+    with pytest.raises(ValueError):
+        gating.mahalanobis_gate_scalar([0.0, 0.0, 0.0], P, [1.0, 1.0], M, [1.0, 0.0], Q, threshold=0.0)
