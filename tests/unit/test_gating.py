@@ -85,3 +85,21 @@ def test_the_closed_form_gate_equals_the_matrix_one():
     assert gating.mahalanobis_gate_scalar([0.0, 0.0, 0.0], P, [1.0, 1.0], M, [np.inf, 0.0], Q) == (False, math.inf)
     with pytest.raises(ValueError):
         gating.mahalanobis_gate_scalar([0.0, 0.0, 0.0], P, [1.0, 1.0], M, [1.0, 0.0], Q, threshold=0.0)
+
+
+def test_the_closed_form_gate_with_correlated_noise_and_a_singular_innovation():
+    pose, m, z = np.array([0.2, -0.1, 0.4]), np.array([2.0, 1.0]), np.array([2.2, 0.05])
+    P = np.array([[0.02, 0.004, 0.001], [0.004, 0.03, -0.002], [0.001, -0.002, 0.01]])
+    M = np.array([[0.05, -0.01], [-0.01, 0.04]])
+    Q = np.array([[0.01, 0.0004], [0.0004, 0.0002]])          # range and bearing noise correlated
+    ok, d2 = gating.mahalanobis_gate(pose, P, m, M, z, Q)
+    assert gating.mahalanobis_gate_scalar(pose, P, m, M, z, Q)[1] == pytest.approx(d2, rel=1e-12)
+    # every covariance zero: S is singular, nothing is accepted
+    Z3, Z2 = np.zeros((3, 3)), np.zeros((2, 2))
+    assert gating.mahalanobis_gate(pose, Z3, m, Z2, z, Z2) == (False, math.inf)
+    assert gating.mahalanobis_gate_scalar(pose, Z3, m, Z2, z, Z2) == (False, math.inf)
+    # plain lists work as well as arrays; the threshold itself is accepted
+    d2l = gating.mahalanobis_gate_scalar(list(pose), P.tolist(), list(m), M.tolist(), list(z), Q.tolist())[1]
+    assert d2l == pytest.approx(d2, rel=1e-12)
+    assert gating.mahalanobis_gate_scalar(pose, P, m, M, z, Q, threshold=d2l)[0]
+    assert gating.mahalanobis_gate(pose, P, m, M, z, Q, threshold=d2)[0]

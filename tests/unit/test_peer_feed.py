@@ -60,3 +60,24 @@ def test_the_safety_stop_says_when_and_how_near_it_saw_its_peers():
     s.on_peer_sighting(1.1, "r3", 0.9)
     assert s.reported_at() == {"r3": (1.1, 0.9)}
     assert peer_feed.near_reasons(1.2, s.sighted_at(), s.reported_at(), s.tracked_distances()) == {"r2", "r3"}
+
+
+def test_the_boundaries_are_inclusive():
+    # a frame at the same stamp again is no restart, and no second beacon
+    b = BeaconSchedule(period_s=1.0, contact_s=5.0)
+    assert b.due(2.0, ()) and not b.due(2.0, ())
+    assert b.due(3.0, ())                                   # exactly one period later
+    b = BeaconSchedule(period_s=10.0, contact_s=5.0)
+    b.due(0.0, {"r2"})
+    assert not b.due(5.0, {"r2"})                           # 5.0 s ago: still the same contact
+    assert b.due(10.01 + 5.0, {"r2"})                       # more than 5 s unseen: new
+    # reasons at exactly HOLD_S old and exactly near_m away count
+    t = 10.0
+    assert near_reasons(t, {"a": (t - peer_feed.HOLD_S, 1.5)}, {"b": (t - peer_feed.HOLD_S, 1.5)},
+                        {"c": (1.9, 0.4)}, near_m=1.5) == {"a", "b", "c"}
+    # a peer is held until exactly hold_s after its last reason, and its later reason extends the hold
+    n = NearPeers(hold_s=3.0)
+    n.update(0.0, {"a"})
+    assert n.update(3.0, set()) == (set(), set())
+    n.update(3.0, {"a"})
+    assert n.update(5.9, set()) == (set(), set()) and n.until["a"] == 6.0
