@@ -499,8 +499,12 @@ class Agent:
                     log.debug("undeclaring %s's detections: %s", p, e)
         for p in sorted(start):
             if p != self.name and p not in self._peer_det_subs and keys.is_valid_chunk(p):
-                self._peer_det_subs[p] = self.session.declare_subscriber(
-                    keys.detections(p), zenoh.handlers.FifoChannel(PEER_FIFO))
+                try:
+                    self._peer_det_subs[p] = self.session.declare_subscriber(
+                        keys.detections(p), zenoh.handlers.FifoChannel(PEER_FIFO))
+                except Exception as e:  # noqa: BLE001 - a closing session: the next frame tries again
+                    self.near.until.pop(p, None)
+                    log.debug("subscribing to %s's detections: %s", p, e)
 
     def _motion_only_if_stale(self) -> None:
         m = self.last_odom
