@@ -66,13 +66,13 @@ from merger.posterior import LocalPosterior
 from merger.posterior import to_msg as posterior_msg
 
 from . import behaviour, checkpoint, detect, peer_feed, safety
-
-# ... and likewise OpenCV's: its pool's idle workers spin (sched_yield) between the detector's
-# calls, which cost an agent of twenty 0.007 cores; the detector's images are small
-detect.cv2.setNumThreads(1)
 from .core import IDLE_STEP_S, AgentCore, seif_config
 
 log = logging.getLogger("robot_agent")
+
+# OpenCV's thread pool too, like BLAS's above: its idle workers spin (sched_yield) between the
+# detector's calls, which cost an agent of twenty 0.007 cores; the detector's images are small
+detect.cv2.setNumThreads(1)
 
 PEER_FIFO = 4000     # peers' beacons and detections queued in Zenoh between two reads of the camera loop
 
