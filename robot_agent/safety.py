@@ -362,8 +362,8 @@ class Safety:
     def sighted_at(self) -> dict[str, tuple[float, float]]:
         """Robots we sighted (remembered): name -> (stamp of our latest sighting, its distance
         from where we are now m)."""
-        return {n: (t, float(np.hypot(*q))) for n, q, t in
-                ((n, _pt_to_frame(self.pose, float(c[0]), float(c[1])), t) for n, (t, c) in self.robots.items())}
+        x, y = float(self.pose[0]), float(self.pose[1])
+        return {n: (t, math.hypot(float(c[0]) - x, float(c[1]) - y)) for n, (t, c) in self.robots.items()}
 
     def reported_at(self) -> dict[str, tuple[float, float]]:
         """Peers that reported a sighting of us: name -> (stamp of the latest, its range m)."""
